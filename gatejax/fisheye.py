@@ -1,0 +1,518 @@
+"""Fisheye camera geometry: Kannala-Brandt projection, back-projection and frames.
+
+Paper IV-B (Eq. 3-7) and the authors' C++ node. Pure ``jax.numpy``: every function
+broadcasts over any leading batch shape and works under ``jit``, ``vmap``, ``grad`` and
+``jvp``. The dtype follows the inputs: camera, mount and pose parameters are cast to the
+floating dtype of the points / pixels they are applied to.
+
+Model (equidistant / Kannala-Brandt, as ``cv2.fisheye``)::
+
+    theta   = angle of the ray from the optical axis
+    theta_d = g(theta) = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
+    pixel   = (fx * theta_d * x / r + cx,  fy * theta_d * y / r + cy),  r = |(x, y)|
+
+The lens is only invertible on ``[0, theta_max)`` with
+``theta_max = min(pi/2, first theta > 0 where g'(theta) <= 0)``. Rays beyond it and
+pixels with ``theta_d >= g(theta_max)`` are flagged in a ``valid`` mask; their values are
+finite (clamped to ``theta_max``) and their gradients are zero, never NaN.
+
+Frames (Eq. 7). Optical frame: x right, y down, z forward. Body: x forward, y left, z up.
+``p_body = Ry(pitch) @ OPTICAL_TO_BODY @ p_cam + offset`` with ``Ry`` the right-handed
+rotation about body y. A positive rotation about y (left) turns x (forward) towards -z
+(down), so the default pitch of -0.3142 rad tilts the optical axis 18 deg UP.
+World from body: ``p_world = Rz(yaw) Ry(pitch) Rx(roll) @ p_body + position``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import yaml
+from flax import struct
+
+Array = Any
+
+# --------------------------------------------------------------------------- camera
+
+
+@struct.dataclass
+class Camera:
+    """Kannala-Brandt fisheye intrinsics (a pytree).
+
+    Leaves: ``fx, fy, cx, cy`` (scalars, px) and ``k`` (4,) = k1..k4.
+    ``size`` = (width, height) in px is static (aux data, not a leaf).
+    """
+
+    fx: Array
+    fy: Array
+    cx: Array
+    cy: Array
+    k: Array
+    size: tuple[int, int] = struct.field(pytree_node=False, default=(160, 120))
+
+
+# The authors' calibration at full resolution (1440x1080); REFERENCE.md gives it /9.
+_AUTHORS_FULL_SIZE = (1440, 1080)
+_AUTHORS_FULL = dict(
+    fx=635.3984250929781,
+    fy=635.3992921038243,
+    cx=715.4594697095278,
+    cy=542.0308149398195,
+    k=(0.007258083582203451, -0.0024109130635207566, 0.00399062145907147,
+       -0.0014809788398292363),
+)
+
+
+def _make_camera(fx, fy, cx, cy, k, size) -> Camera:
+    # float64 numpy leaves keep full precision; functions cast to the input dtype.
+    k = np.asarray(k, dtype=np.float64).reshape(-1)
+    if k.shape != (4,):
+        raise ValueError(f"need 4 distortion coefficients k1..k4, got {k.shape[0]}")
+    width, height = (int(s) for s in size)
+    return Camera(*(np.asarray(v, dtype=np.float64) for v in (fx, fy, cx, cy)), k=k,
+                  size=(width, height))
+
+
+def scaled(camera: Camera, new_size: tuple[int, int]) -> Camera:
+    """Intrinsics for the image resized to ``new_size`` = (width, height).
+
+    fx, cx scale by new_w / old_w; fy, cy by new_h / old_h; k is unchanged.
+    """
+    sx = new_size[0] / camera.size[0]
+    sy = new_size[1] / camera.size[1]
+    return Camera(fx=camera.fx * sx, fy=camera.fy * sy, cx=camera.cx * sx,
+                  cy=camera.cy * sy, k=camera.k,
+                  size=(int(new_size[0]), int(new_size[1])))
+
+
+def authors_camera(size: tuple[int, int] = (160, 120)) -> Camera:
+    """The authors' calibration (REFERENCE.md), scaled to ``size`` = (width, height)."""
+    full = _make_camera(**_AUTHORS_FULL, size=_AUTHORS_FULL_SIZE)
+    return scaled(full, size)
+
+
+_CAMERAS = {"gatenet-authors": authors_camera}
+
+
+def camera_by_name(name: str, size: tuple[int, int] | None = None) -> Camera:
+    """A known calibration by name (``"gatenet-authors"``), optionally scaled to size."""
+    if name not in _CAMERAS:
+        raise ValueError(f"unknown camera {name!r}; known: {sorted(_CAMERAS)}")
+    camera = _CAMERAS[name]()
+    return camera if size is None else scaled(camera, size)
+
+
+def from_k_d(K, D, size: tuple[int, int]) -> Camera:
+    """From OpenCV-style ``K`` (3, 3) and ``D`` (4,) (any shape with 4 entries).
+
+    Skew ``K[0, 1]`` must be zero (the model has none).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3x3, got shape {K.shape}")
+    if K[0, 1] != 0.0:
+        raise ValueError("K has skew (K[0, 1] != 0), which this model does not support")
+    return _make_camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], D, size)
+
+
+def to_k_d(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV-style ``K`` (3, 3) and ``D`` (4,) as float64 numpy arrays."""
+    K = np.array([[float(camera.fx), 0.0, float(camera.cx)],
+                  [0.0, float(camera.fy), float(camera.cy)],
+                  [0.0, 0.0, 1.0]])
+    return K, np.asarray(camera.k, dtype=np.float64).reshape(4).copy()
+
+
+def camera_to_dict(camera: Camera) -> dict:
+    """JSON-able dict (our camera file format)."""
+    return {"model": "kannala-brandt", "width": int(camera.size[0]),
+            "height": int(camera.size[1]), "fx": float(camera.fx),
+            "fy": float(camera.fy), "cx": float(camera.cx), "cy": float(camera.cy),
+            "k": [float(v) for v in np.asarray(camera.k).reshape(4)]}
+
+
+_DICT_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "k")
+
+
+def camera_from_dict(d: dict) -> Camera:
+    """Inverse of :func:`camera_to_dict`; ValueError on missing keys or another model."""
+    missing = [key for key in _DICT_KEYS if key not in d]
+    if missing:
+        raise ValueError(f"camera dict is missing keys {missing}; needs {list(_DICT_KEYS)}")
+    model = d.get("model", "kannala-brandt")
+    if model != "kannala-brandt":
+        raise ValueError(f"camera model {model!r} is not 'kannala-brandt'")
+    return _make_camera(d["fx"], d["fy"], d["cx"], d["cy"], d["k"],
+                        (d["width"], d["height"]))
+
+
+_ROS_FISHEYE_MODELS = ("equidistant", "fisheye", "kannala_brandt", "kannala-brandt")
+
+
+def camera_from_ros_yaml(text: str) -> Camera:
+    """From the text of a ROS ``camera_info`` YAML (``distortion_model: equidistant``).
+
+    Uses ``image_width``, ``image_height``, ``camera_matrix.data`` (9, row-major) and
+    ``distortion_coefficients.data`` (k1..k4). Parses a string; reads no file.
+    """
+    info = yaml.safe_load(text)
+    if not isinstance(info, dict):
+        raise ValueError("camera_info YAML must be a mapping")
+    for key in ("image_width", "image_height", "camera_matrix",
+                "distortion_coefficients"):
+        if key not in info:
+            raise ValueError(f"camera_info YAML is missing {key!r}")
+    model = str(info.get("distortion_model", "")).lower()
+    if model not in _ROS_FISHEYE_MODELS:
+        raise ValueError(f"distortion_model {model!r} is not a fisheye model "
+                         f"{_ROS_FISHEYE_MODELS}")
+    K = np.asarray(info["camera_matrix"]["data"], dtype=np.float64)
+    D = np.asarray(info["distortion_coefficients"]["data"], dtype=np.float64)
+    if K.size != 9:
+        raise ValueError(f"camera_matrix.data needs 9 numbers, got {K.size}")
+    if D.size != 4:
+        raise ValueError(f"equidistant distortion needs 4 coefficients, got {D.size}")
+    return from_k_d(K.reshape(3, 3), D, (info["image_width"], info["image_height"]))
+
+
+# ------------------------------------------------------------------ lens polynomial
+
+
+def _float_dtype(*xs):
+    return jnp.result_type(*xs, float)
+
+
+def _intrinsics(camera: Camera, dtype):
+    c = lambda v: jnp.asarray(v, dtype=dtype)
+    return c(camera.fx), c(camera.fy), c(camera.cx), c(camera.cy), c(camera.k)
+
+
+def _poly(theta2, k):
+    """P(theta^2) with theta_d = theta * P(theta^2)."""
+    return 1 + theta2 * (k[0] + theta2 * (k[1] + theta2 * (k[2] + theta2 * k[3])))
+
+
+def _dpoly(theta2, k):
+    """g'(theta) = d theta_d / d theta."""
+    return 1 + theta2 * (3 * k[0] + theta2 * (5 * k[1] + theta2 * (7 * k[2]
+                                                                    + theta2 * 9 * k[3])))
+
+
+def theta_d_of_theta(theta, k):
+    """theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)."""
+    return theta * _poly(theta * theta, k)
+
+
+_THETA_GRID = 1024
+
+
+def theta_max(k) -> Array:
+    """Largest ray angle the lens maps one-to-one: min(pi/2, first root of g').
+
+    The first root is bracketed on a 1024-point grid over (0, pi/2] and refined by
+    bisection; it is a constant of the camera (no gradient flows through it).
+    """
+    k = jax.lax.stop_gradient(jnp.asarray(k))
+    dtype = _float_dtype(k)
+    half_pi = jnp.asarray(math.pi / 2, dtype)
+    grid = jnp.linspace(0, half_pi, _THETA_GRID + 1, dtype=dtype)
+    bad = _dpoly(grid * grid, k) <= 0
+    any_bad = jnp.any(bad)
+    first = jnp.argmax(bad)  # grid[0] = 0 has g' = 1 > 0, so first >= 1 when any_bad
+
+    def bisect(_, bracket):
+        lo, hi = bracket
+        mid = 0.5 * (lo + hi)
+        mid_bad = _dpoly(mid * mid, k) <= 0
+        return jnp.where(mid_bad, lo, mid), jnp.where(mid_bad, mid, hi)
+
+    lo, _ = jax.lax.fori_loop(0, 60, bisect, (grid[first - 1], grid[first]))
+    return jnp.where(any_bad, lo, half_pi)
+
+
+# ----------------------------------------------------------------------- projection
+
+
+def _atan_over_u_series(u2):
+    """atan(u) / u as a series in u^2, accurate to 1e-17 for u < 0.1."""
+    out = jnp.zeros_like(u2)
+    for n in range(8, -1, -1):
+        out = out * u2 + (-1.0) ** n / (2 * n + 1)
+    return out
+
+
+def _theta_over_r(points):
+    """(theta / r, r^2) for points (..., 3): theta = atan2(r, z), r = |(x, y)|.
+
+    Near the optical axis (r < 0.1 z) a series in (r / z)^2 is used, so values and
+    gradients are exact and finite at r = 0 without a square root of zero.
+    """
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    r2 = x * x + y * y
+    near_axis = (z > 0) & (r2 < 0.01 * z * z)
+    z_near = jnp.where(near_axis, z, 1)
+    ratio_near = _atan_over_u_series(jnp.where(near_axis, r2 / (z_near * z_near), 0)) / z_near
+    far_ok = ~near_axis & (r2 > 0)
+    r_far = jnp.sqrt(jnp.where(far_ok, r2, 1))
+    ratio_far = jnp.arctan2(r_far, jnp.where(far_ok, z, 1)) / r_far
+    ratio = jnp.where(near_axis, ratio_near, jnp.where(far_ok, ratio_far, 0))
+    return ratio, r2
+
+
+def project(camera: Camera, points_cam: Array) -> Array:
+    """Kannala-Brandt projection of optical-frame points (..., 3) to pixels (..., 2).
+
+    pixel = f * theta_d / r * (x, y) + c. Finite for every input; see
+    :func:`project_valid` for where the result is meaningful.
+    """
+    points_cam = jnp.asarray(points_cam)
+    dtype = _float_dtype(points_cam)
+    points_cam = points_cam.astype(dtype)
+    fx, fy, cx, cy, k = _intrinsics(camera, dtype)
+    ratio, r2 = _theta_over_r(points_cam)
+    scale = ratio * _poly(ratio * ratio * r2, k)  # theta_d / r
+    u = fx * scale * points_cam[..., 0] + cx
+    v = fy * scale * points_cam[..., 1] + cy
+    return jnp.stack([u, v], axis=-1)
+
+
+def project_valid(camera: Camera, points_cam: Array) -> Array:
+    """Mask (...,): the point is not the origin and its angle from the optical axis is
+    below ``theta_max`` (so it is in front of the lens and inside its valid range)."""
+    points_cam = jnp.asarray(points_cam)
+    dtype = _float_dtype(points_cam)
+    points_cam = jax.lax.stop_gradient(points_cam.astype(dtype))
+    x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
+    r = jnp.sqrt(x * x + y * y)
+    theta = jnp.arctan2(r, z)
+    nonzero = (r > 0) | (z != 0)
+    return nonzero & (theta < theta_max(jnp.asarray(camera.k, dtype)))
+
+
+# ------------------------------------------------------------------ back-projection
+
+NEWTON_MAX_ITERATIONS = 10
+NEWTON_STEP_TOLERANCE = 1e-9
+
+
+def _newton_theta(theta_d, k, theta_hi):
+    """Solve g(theta) = theta_d by Newton from theta = theta_d (Eq. 4).
+
+    At most 10 iterations; an entry stops once its |step| < 1e-9. The loop runs while any
+    entry is active (``lax.while_loop``), so it is jit- and vmap-compatible. Iterates are
+    kept in [0, theta_hi], where g is increasing.
+    """
+    tiny = jnp.finfo(theta_d.dtype).tiny
+
+    def cond(state):
+        i, _, active = state
+        return (i < NEWTON_MAX_ITERATIONS) & jnp.any(active)
+
+    def body(state):
+        i, theta, active = state
+        theta2 = theta * theta
+        slope = jnp.maximum(_dpoly(theta2, k), tiny)
+        step = jnp.where(active, (theta * _poly(theta2, k) - theta_d) / slope, 0)
+        theta = jnp.clip(theta - step, 0, theta_hi)
+        return i + 1, theta, active & (jnp.abs(step) >= NEWTON_STEP_TOLERANCE)
+
+    state = (jnp.asarray(0), theta_d, jnp.ones(theta_d.shape, bool))
+    _, theta, _ = jax.lax.while_loop(cond, body, state)
+    return theta
+
+
+@jax.custom_jvp
+def solve_theta(theta_d, k, theta_hi):
+    """theta with g(theta; k) = theta_d (Eq. 4), exactly differentiable.
+
+    The derivative is that of the exact solution (implicit function theorem),
+    d theta = (d theta_d - sum_i theta^(2i+1) d k_i) / g'(theta), not that of the
+    truncated iteration. ``theta_hi`` (the lens limit) gets no derivative.
+    """
+    return _newton_theta(theta_d, k, theta_hi)
+
+
+@solve_theta.defjvp
+def _solve_theta_jvp(primals, tangents):
+    theta_d, k, theta_hi = primals
+    dtheta_d, dk, _ = tangents
+    theta = solve_theta(theta_d, k, theta_hi)
+    theta2 = theta * theta
+    slope = jnp.maximum(_dpoly(theta2, k), jnp.finfo(theta.dtype).tiny)
+    odd_powers = jnp.stack([theta * theta2 ** (i + 1) for i in range(4)], axis=-1)
+    dg_dk = jnp.sum(odd_powers * dk, axis=-1)
+    return theta, (dtheta_d - dg_dk) / slope
+
+
+def _residual_tolerance(dtype):
+    return float(jnp.finfo(dtype).eps) ** 0.75
+
+
+def pixel_rays(camera: Camera, pixels: Array) -> tuple[Array, Array]:
+    """Unit rays (..., 3) in the optical frame for pixels (..., 2), and a valid mask.
+
+    Eq. 3-6: (x, y) = K^-1 pixel, theta_d = |(x, y)|, theta from Newton, then the ray
+    (x, y) tan(theta) / theta_d, z = 1 normalised. That is written here as
+    (sin(theta) / theta_d * (x, y), cos(theta)), equal but finite up to theta = pi/2, and
+    sin(theta) / theta_d = sinc(theta) / P(theta^2), finite at the principal point.
+    Valid: theta_d < g(theta_max) and the Newton residual is at round-off level.
+    Invalid pixels get the ray at theta_max in their direction and zero gradients.
+    """
+    pixels = jnp.asarray(pixels)
+    dtype = _float_dtype(pixels)
+    pixels = pixels.astype(dtype)
+    fx, fy, cx, cy, k = _intrinsics(camera, dtype)
+    x = (pixels[..., 0] - cx) / fx
+    y = (pixels[..., 1] - cy) / fy
+    r2 = x * x + y * y
+    theta_d = jnp.sqrt(jnp.where(r2 > 0, r2, 1)) * (r2 > 0)  # grad 0, not NaN, at 0
+    theta_hi = theta_max(k)
+    in_range = theta_d < theta_d_of_theta(theta_hi, jax.lax.stop_gradient(k))
+    theta = solve_theta(jnp.where(in_range, theta_d, 0), k, theta_hi)
+    residual = jnp.abs(theta_d_of_theta(theta, k) - theta_d)
+    valid = in_range & (jax.lax.stop_gradient(residual)
+                        <= _residual_tolerance(dtype) * jnp.maximum(theta_d, 1))
+    # In range: sin(theta) / theta_d = sinc(theta) / P(theta^2). Out of range: the ray at
+    # theta_max in the pixel's direction (theta_d >= g(theta_max) > 0 there), no gradient.
+    xy_scale = jnp.where(
+        in_range, jnp.sinc(theta / math.pi) / _poly(theta * theta, k),
+        jax.lax.stop_gradient(jnp.sin(theta_hi) / jnp.where(in_range, 1, theta_d)))
+    cos_theta = jnp.where(in_range, jnp.cos(theta), jnp.cos(theta_hi))
+    dirs = jnp.stack([xy_scale * x, xy_scale * y, cos_theta], axis=-1)
+    dirs = jnp.where(in_range[..., None], dirs, jax.lax.stop_gradient(dirs))
+    return dirs, valid
+
+
+def backproject(camera: Camera, pixels: Array, distance_m: Array) -> tuple[Array, Array]:
+    """Points (..., 3) in the optical frame at ``distance_m`` (...) from the camera along
+    the pixels' rays (Eq. 3-6), so |point| == distance_m; and the valid mask (...)."""
+    rays, valid = pixel_rays(camera, pixels)
+    distance_m = jnp.asarray(distance_m, rays.dtype)
+    return rays * distance_m[..., None], valid
+
+
+# --------------------------------------------------------------------------- frames
+
+OPTICAL_TO_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@struct.dataclass
+class Mount:
+    """Camera mount on the body: pitch about body y (rad) and offset (3,) in m.
+
+    Default -0.3142 rad (optical axis 18 deg above the body x axis) and
+    (0.05, 0.00, 0.01) m, from the authors' node.
+    """
+
+    pitch_rad: Array = -0.3142
+    offset_m: Array = struct.field(default_factory=lambda: np.array([0.05, 0.0, 0.01]))
+
+
+@struct.dataclass
+class Pose:
+    """Drone pose: body -> world is p_world = Rz(yaw) Ry(pitch) Rx(roll) p_body + position."""
+
+    position_m: Array
+    yaw_rad: Array = 0.0
+    pitch_rad: Array = 0.0
+    roll_rad: Array = 0.0
+
+
+def _rot_x(a):
+    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
+    return jnp.stack([jnp.stack([o, z, z], -1), jnp.stack([z, c, -s], -1),
+                      jnp.stack([z, s, c], -1)], -2)
+
+
+def _rot_y(a):
+    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
+    return jnp.stack([jnp.stack([c, z, s], -1), jnp.stack([z, o, z], -1),
+                      jnp.stack([-s, z, c], -1)], -2)
+
+
+def _rot_z(a):
+    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
+    return jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1),
+                      jnp.stack([z, z, o], -1)], -2)
+
+
+def rotation_matrix(yaw, pitch, roll) -> Array:
+    """Body -> world rotation Rz(yaw) Ry(pitch) Rx(roll), shape (..., 3, 3)."""
+    yaw, pitch, roll = jnp.broadcast_arrays(
+        *(jnp.asarray(a, _float_dtype(yaw, pitch, roll)) for a in (yaw, pitch, roll)))
+    return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+
+
+def _apply(R, p):
+    return jnp.einsum("...ij,...j->...i", R, p)
+
+
+def _mount_rotation(mount: Mount, dtype):
+    pitch = jnp.asarray(mount.pitch_rad, dtype)
+    return _rot_y(pitch) @ jnp.asarray(OPTICAL_TO_BODY, dtype)
+
+
+def camera_to_body(points_cam: Array, mount: Mount = Mount()) -> Array:
+    """Eq. 7: p_body = Ry(pitch) OPTICAL_TO_BODY p_cam + offset. (..., 3) -> (..., 3)."""
+    points_cam = jnp.asarray(points_cam)
+    dtype = _float_dtype(points_cam)
+    R = _mount_rotation(mount, dtype)
+    return _apply(R, points_cam.astype(dtype)) + jnp.asarray(mount.offset_m, dtype)
+
+
+def body_to_camera(points_body: Array, mount: Mount = Mount()) -> Array:
+    """Inverse of :func:`camera_to_body`."""
+    points_body = jnp.asarray(points_body)
+    dtype = _float_dtype(points_body)
+    R = _mount_rotation(mount, dtype)
+    return _apply(jnp.swapaxes(R, -1, -2),
+                  points_body.astype(dtype) - jnp.asarray(mount.offset_m, dtype))
+
+
+def _pose_rotation(pose: Pose, dtype):
+    return rotation_matrix(jnp.asarray(pose.yaw_rad, dtype),
+                           jnp.asarray(pose.pitch_rad, dtype),
+                           jnp.asarray(pose.roll_rad, dtype))
+
+
+def body_to_world(points_body: Array, pose: Pose) -> Array:
+    """p_world = R(pose) p_body + position (..., 3)."""
+    points_body = jnp.asarray(points_body)
+    dtype = _float_dtype(points_body)
+    R = _pose_rotation(pose, dtype)
+    return _apply(R, points_body.astype(dtype)) + jnp.asarray(pose.position_m, dtype)
+
+
+def world_to_body(points_world: Array, pose: Pose) -> Array:
+    """p_body = R(pose)^T (p_world - position) (..., 3)."""
+    points_world = jnp.asarray(points_world)
+    dtype = _float_dtype(points_world)
+    R = _pose_rotation(pose, dtype)
+    return _apply(jnp.swapaxes(R, -1, -2),
+                  points_world.astype(dtype) - jnp.asarray(pose.position_m, dtype))
+
+
+def camera_to_world(points_cam: Array, pose: Pose, mount: Mount = Mount()) -> Array:
+    """Optical frame -> body (mount) -> world (pose), Eq. 7."""
+    return body_to_world(camera_to_body(points_cam, mount), pose)
+
+
+def world_to_camera(points_world: Array, pose: Pose, mount: Mount = Mount()) -> Array:
+    """World -> body -> optical frame (inverse of Eq. 7)."""
+    return body_to_camera(world_to_body(points_world, pose), mount)
+
+
+def world_to_pixels(camera: Camera, points_world: Array, pose: Pose,
+                    mount: Mount = Mount()) -> Array:
+    """World points (..., 3) to pixels (..., 2); validity: ``world_to_pixels_valid``."""
+    return project(camera, world_to_camera(points_world, pose, mount))
+
+
+def world_to_pixels_valid(camera: Camera, points_world: Array, pose: Pose,
+                          mount: Mount = Mount()) -> Array:
+    """Mask (...): the world point projects inside the lens's valid range."""
+    return project_valid(camera, world_to_camera(points_world, pose, mount))

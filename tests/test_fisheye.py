@@ -1,0 +1,176 @@
+"""gatejax.fisheye against cv2.fisheye (independent reference) and its own inverses."""
+
+import json
+import math
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gatejax import fisheye as fe
+
+FOV_HALF_RAD = math.radians(70.0)  # the full 140-degree field of view
+
+
+def random_points(rng, n, half_fov_rad=FOV_HALF_RAD, dist_range=(0.2, 30.0)):
+    """Points spread uniformly over the solid angle of the cone, random distances."""
+    theta = np.arccos(rng.uniform(math.cos(half_fov_rad), 1.0, n))
+    phi = rng.uniform(0.0, 2 * math.pi, n)
+    dist = rng.uniform(*dist_range, n)
+    rays = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                     np.cos(theta)], axis=-1)
+    return rays * dist[:, None], dist
+
+
+def cv2_project(camera, points):
+    K, D = fe.to_k_d(camera)
+    out, _ = cv2.fisheye.projectPoints(np.asarray(points, np.float64)[:, None, :],
+                                       np.zeros(3), np.zeros(3), K, D)
+    return out[:, 0]
+
+
+def cv2_undistort(camera, pixels):
+    K, D = fe.to_k_d(camera)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-15)
+    out = cv2.fisheye.undistortPoints(np.asarray(pixels, np.float64)[:, None, :], K, D,
+                                      criteria=criteria)
+    return out[:, 0]
+
+
+CAMERAS = {
+    "authors-160x120": lambda: fe.authors_camera(),
+    "authors-1440x1080": lambda: fe.authors_camera((1440, 1080)),
+    "strong-distortion": lambda: fe.from_k_d(
+        [[300.0, 0, 321.0], [0, 305.0, 238.0], [0, 0, 1]],
+        [-0.05, 0.01, -0.002, 0.0003], (640, 480)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CAMERAS))
+def test_project_matches_cv2(name):
+    rng = np.random.default_rng(1)
+    with jax.enable_x64(True):
+        camera = CAMERAS[name]()
+        points, _ = random_points(rng, 10_000)
+        ours = np.asarray(fe.project(camera, jnp.asarray(points)))
+        assert ours.dtype == np.float64
+        np.testing.assert_allclose(ours, cv2_project(camera, points), rtol=0, atol=1e-6)
+        assert bool(jnp.all(fe.project_valid(camera, points)))
+
+
+@pytest.mark.parametrize("name", sorted(CAMERAS))
+def test_backproject_matches_cv2_undistort(name):
+    rng = np.random.default_rng(2)
+    with jax.enable_x64(True):
+        camera = CAMERAS[name]()
+        points, dist = random_points(rng, 10_000)
+        pixels = cv2_project(camera, points)
+        rays, valid = fe.pixel_rays(camera, jnp.asarray(pixels))
+        rays = np.asarray(rays)
+        assert bool(jnp.all(valid))
+        np.testing.assert_allclose(rays[:, :2] / rays[:, 2:], cv2_undistort(camera, pixels),
+                                   rtol=0, atol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(rays, axis=-1), 1.0, atol=1e-12)
+        back, _ = fe.backproject(camera, pixels, dist)
+        np.testing.assert_allclose(np.asarray(back), points, rtol=0, atol=1e-9)
+
+
+def test_roundtrip_float32():
+    camera = fe.authors_camera()
+    rng = np.random.default_rng(3)
+    w, h = camera.size
+    pixels = rng.uniform([0, 0], [w, h], (10_000, 2)).astype(np.float32)
+    dist = rng.uniform(1, 10, 10_000).astype(np.float32)
+    points, valid = jax.jit(fe.backproject)(camera, pixels, dist)
+    assert points.dtype == jnp.float32
+    assert bool(jnp.all(valid))
+    again = fe.project(camera, points)
+    assert float(jnp.max(jnp.abs(again - pixels))) < 1e-3
+    np.testing.assert_allclose(np.linalg.norm(points, axis=-1), dist, rtol=1e-5)
+
+
+def test_authors_camera_and_scaling():
+    full = fe.authors_camera((1440, 1080))
+    small = fe.authors_camera()
+    assert small.size == (160, 120) and full.size == (1440, 1080)
+    np.testing.assert_allclose(float(small.fx), 635.3984250929781 / 9, rtol=1e-15)
+    np.testing.assert_allclose(float(small.cy), 542.0308149398195 / 9, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(small.k)[3], -0.0014809788398292363)
+    half = fe.scaled(small, (80, 30))
+    assert half.size == (80, 30)
+    np.testing.assert_allclose([float(half.fx), float(half.cx)],
+                               [float(small.fx) / 2, float(small.cx) / 2])
+    np.testing.assert_allclose([float(half.fy), float(half.cy)],
+                               [float(small.fy) / 4, float(small.cy) / 4])
+    named = fe.camera_by_name("gatenet-authors", (320, 240))
+    np.testing.assert_allclose(float(named.fx), 2 * float(small.fx))
+    with pytest.raises(ValueError, match="unknown camera"):
+        fe.camera_by_name("no-such-camera")
+
+
+def test_dict_and_k_d_roundtrip():
+    camera = fe.authors_camera()
+    d = json.loads(json.dumps(fe.camera_to_dict(camera)))
+    assert d["model"] == "kannala-brandt" and d["width"] == 160 and len(d["k"]) == 4
+    again = fe.camera_from_dict(d)
+    assert again.size == camera.size
+    for a, b in zip(jax.tree.leaves(camera), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    K, D = fe.to_k_d(camera)
+    assert K.shape == (3, 3) and D.shape == (4,)
+    assert fe.camera_to_dict(fe.from_k_d(K, D, camera.size)) == fe.camera_to_dict(camera)
+    broken = dict(d)
+    del broken["fy"]
+    with pytest.raises(ValueError, match="fy"):
+        fe.camera_from_dict(broken)
+
+
+def test_camera_is_pytree_with_static_size():
+    camera = fe.authors_camera()
+    leaves, treedef = jax.tree.flatten(camera)
+    assert len(leaves) == 5
+    assert jax.tree.unflatten(treedef, leaves).size == (160, 120)
+    doubled = jax.jit(lambda c: jax.tree.map(lambda v: 2 * v, c))(camera)
+    assert doubled.size == camera.size
+
+
+def test_mount_pitch_tilts_optical_axis_up():
+    axis_body = fe.camera_to_body(jnp.array([0.0, 0.0, 1.0])) - fe.camera_to_body(
+        jnp.zeros(3))
+    np.testing.assert_allclose(axis_body, [math.cos(0.3142), 0.0, math.sin(0.3142)],
+                               atol=1e-6)
+    # image right -> body right (-y), image down -> body down (-z), before the pitch
+    level = fe.Mount(pitch_rad=0.0, offset_m=np.zeros(3))
+    np.testing.assert_allclose(fe.camera_to_body(jnp.array([1.0, 2.0, 3.0]), level),
+                               [3.0, -1.0, -2.0], atol=1e-6)
+    np.testing.assert_allclose(fe.camera_to_body(jnp.zeros(3)), [0.05, 0.0, 0.01])
+
+
+def test_rotation_matrix_convention():
+    R = fe.rotation_matrix(math.pi / 2, 0.0, 0.0)  # yaw left: body x -> world y
+    np.testing.assert_allclose(R @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-6)
+    R = fe.rotation_matrix(0.0, 0.3, 0.0)  # positive pitch: nose down
+    assert float((R @ np.array([1.0, 0, 0]))[2]) < 0
+    R = fe.rotation_matrix(jnp.array([0.1, 0.2]), 0.3, jnp.array([[0.4], [0.5]]))
+    assert R.shape == (2, 2, 3, 3)
+    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, np.broadcast_to(np.eye(3),
+                                                                            R.shape),
+                               atol=1e-6)
+
+
+def test_frame_chain_roundtrip_and_world_to_pixels():
+    rng = np.random.default_rng(4)
+    pose = fe.Pose(position_m=jnp.array([1.0, -2.0, 1.5]), yaw_rad=0.7, pitch_rad=-0.1,
+                   roll_rad=0.05)
+    mount = fe.Mount()
+    points_cam = jnp.asarray(random_points(rng, 100)[0], jnp.float32)
+    world = fe.camera_to_world(points_cam, pose, mount)
+    np.testing.assert_allclose(fe.world_to_camera(world, pose, mount), points_cam,
+                               atol=1e-4)
+    body = fe.world_to_body(world, pose)
+    np.testing.assert_allclose(fe.body_to_camera(body, mount), points_cam, atol=1e-4)
+    camera = fe.authors_camera()
+    np.testing.assert_allclose(fe.world_to_pixels(camera, world, pose, mount),
+                               fe.project(camera, points_cam), atol=1e-3)
