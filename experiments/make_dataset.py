@@ -1,0 +1,54 @@
+"""Render the synthetic fisheye gate dataset in the AU-DR format.
+
+    python -m experiments.make_dataset --out data/synth --samples 10000 --seed 0 --size 160x120
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from experiments._common import parse_size
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.make_dataset", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, type=Path, help="output folder (created)")
+    ap.add_argument("--samples", type=int, default=1000, help="number of images (default 1000)")
+    ap.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical output")
+    ap.add_argument("--size", type=parse_size, default=(160, 120), help="stored image size WxH (default 160x120)")
+    ap.add_argument("--supersample", type=int, default=2, help="rays per pixel side for anti-aliasing (default 2)")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    ap.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    if args.samples <= 0:
+        ap.error("--samples must be positive")
+    if args.supersample < 1:
+        ap.error("--supersample must be >= 1")
+    if args.out.exists() and any(args.out.iterdir()) and not args.force:
+        ap.error(f"{args.out} exists and is not empty (use --force to overwrite)")
+
+    from gatejax.data import synthetic
+
+    t0 = time.perf_counter()
+    synthetic.generate_dataset(
+        args.out,
+        samples=args.samples,
+        seed=args.seed,
+        size=args.size,
+        supersample=args.supersample,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    dt = time.perf_counter() - t0
+    workers = args.workers or min(os.cpu_count() or 1, args.samples)
+    print(f"wrote {args.samples} samples to {args.out} in {dt:.1f} s ({args.samples / dt:.0f} img/s, {workers} workers)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

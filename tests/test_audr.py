@@ -1,0 +1,175 @@
+"""AU-DR reader/writer: the authors' format as it is, ours, round trips and bad input."""
+
+import json
+import shutil
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gatejax import fisheye
+from gatejax.data import audr, batching
+
+
+def _img(w, h, value):
+    img = np.zeros((h, w, 3), np.uint8)
+    img[..., 0] = value  # red channel in RGB
+    img[: h // 2, : w // 2, 2] = 200  # a blue block top-left
+    return img
+
+
+def _authors_folder(tmp_path):
+    """A folder written by hand in exactly the authors' format (720x540, no scene, no camera)."""
+    root = tmp_path / "authors"
+    (root / "images").mkdir(parents=True)
+    for i in range(3):
+        cv2.imwrite(str(root / "images" / f"frame_{i}.jpg"), _img(720, 540, 40 * i + 20)[..., ::-1])
+    doc = {
+        "annotations": [
+            {
+                "image": "frame_0.jpg",
+                "annotations": [
+                    {"class_id": 1, "xmin": 100, "ymin": 50, "xmax": 400, "ymax": 380,
+                     "center_x": 250.5, "center_y": 215.0, "distance": 3.2, "yaw_relative": -0.4}
+                ],
+            },
+            {
+                "image": "frame_1.jpg",
+                "annotations": [
+                    {"class_id": 1, "xmin": 0, "ymin": 0, "xmax": 90, "ymax": 200,
+                     "center_x": -30.0, "center_y": 100.0, "distance": 1.9, "yaw_relative": 0.2,
+                     "gx": -1.0, "gy": 0.1, "gz": 1.5},
+                    {"class_id": 1, "xmin": 500, "ymin": 100, "xmax": 600, "ymax": 200,
+                     "center_x": 550, "center_y": 150, "distance": 7.5, "yaw_relative": 0.0},
+                ],
+            },
+            {"image": "frame_2.jpg", "annotations": []},
+        ]
+    }
+    (root / "annotations.json").write_text(json.dumps(doc))
+    np.save(root / "train-indices.npy", np.array([0, 2]))
+    np.save(root / "test-indices.npy", np.array([1]))
+    return root
+
+
+def test_reads_the_authors_format_as_it_is(tmp_path):
+    root = _authors_folder(tmp_path)
+    ds = audr.read_dataset(root, size=(160, 120), cache=False)
+    assert ds.images.shape == (3, 120, 160, 3) and ds.images.dtype == np.uint8
+    assert ds.camera is None and list(ds.scene) == ["", "", ""]
+    assert ds.source_size == (720, 540)
+    assert ds.center_px.shape == (3, 2, 2)
+    s = 160 / 720
+    np.testing.assert_allclose(ds.center_px[0, 0], [250.5 * s, 215.0 * s], rtol=1e-6)
+    np.testing.assert_allclose(ds.center_px[1, 0], [-30.0 * s, 100.0 * s], rtol=1e-6)
+    assert ds.mask.tolist() == [[True, False], [True, True], [False, False]]
+    np.testing.assert_allclose(ds.distance_m[1], [1.9, 7.5], rtol=1e-6)
+    np.testing.assert_allclose(ds.yaw_rad[0, 0], -0.4, rtol=1e-6)
+    assert ds.splits["val"].size == 0 and ds.splits["test"].tolist() == [1]
+    # nearest-neighbour resize of the decoded RGB image (JPEG is lossy: compare loosely)
+    ref = cv2.resize(cv2.imread(str(root / "images" / "frame_1.jpg"))[..., ::-1], (160, 120), interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_array_equal(ds.images[1], ref)
+    assert abs(int(ds.images[1, 100, 150, 0]) - 60) <= 3 and ds.images[1, 10, 10, 2] > 150
+    # targets for the grid come from the encoder
+    t = batching.targets(ds, (3, 4))
+    assert t.shape == (3, 3, 4, 5) and t[..., 0].sum() == 3
+
+
+def test_write_read_round_trip_with_camera_and_scenes(tmp_path):
+    cam = fisheye.authors_camera((320, 240))
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(4)]
+    samples = []
+    for i in range(4):
+        gates = [audr.gate_record((10.0 + 50 * i, 20.5), 2.0 + i, 0.1 * i, (0, 0, 30, 40), (0.1, 0.2, 2.0))] * (i % 3)
+        samples.append({"image": f"{i:06d}.png", "annotations": gates, "scene": ["single", "far", "close", "partial"][i]})
+    splits = audr.split_indices(4, seed=0)
+    audr.write_dataset(tmp_path / "ds", images, samples, splits, cam)
+    ds = audr.read_dataset(tmp_path / "ds", size=(320, 240), max_gates=3)
+    np.testing.assert_array_equal(ds.images, np.stack(images))  # PNG is lossless
+    assert list(ds.scene) == ["single", "far", "close", "partial"]
+    assert ds.mask.sum(1).tolist() == [0, 1, 2, 0]
+    np.testing.assert_allclose(ds.center_px[2, 1], [110.0, 20.5])
+    for k in splits:
+        np.testing.assert_array_equal(ds.splits[k], splits[k])
+    np.testing.assert_allclose(float(ds.camera.fx), float(cam.fx), rtol=1e-6)
+    # read at half size: centres and camera scale together
+    half = audr.read_dataset(tmp_path / "ds", size=(160, 120), max_gates=3)
+    np.testing.assert_allclose(half.center_px[2, 1], [55.0, 10.25], rtol=1e-6)
+    np.testing.assert_allclose(float(half.camera.cx), float(cam.cx) / 2, rtol=1e-6)
+    # the decoded-image cache is used on the second read and gives the same array
+    assert list((tmp_path / "ds" / ".cache").glob("images-*.npz"))
+    again = audr.read_dataset(tmp_path / "ds", size=(160, 120), max_gates=3)
+    np.testing.assert_array_equal(again.images, half.images)
+
+
+def test_too_many_gates_for_max_gates(tmp_path):
+    root = _authors_folder(tmp_path)
+    with pytest.raises(audr.DatasetError, match=r"sample 1 \(frame_1.jpg\) has 2 gates"):
+        audr.read_dataset(root, max_gates=1, cache=False)
+
+
+def _mutate(root, fn):
+    doc = json.loads((root / "annotations.json").read_text())
+    fn(doc)
+    (root / "annotations.json").write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(
+    "mutation,pattern",
+    [
+        (lambda d: d["annotations"][1]["annotations"][0].pop("distance"), r"sample 1 \(frame_1.jpg\), gate 0: missing key 'distance'"),
+        (lambda d: d["annotations"][0]["annotations"][0].update(center_x="12"), r"sample 0 \(frame_0.jpg\), gate 0: key 'center_x' must be a number"),
+        (lambda d: d["annotations"][0]["annotations"][0].update(yaw_relative=True), r"key 'yaw_relative' must be a number"),
+        (lambda d: d["annotations"][2].pop("image"), r"sample 2: missing key 'image'"),
+        (lambda d: d["annotations"][2].pop("annotations"), r"sample 2 \(frame_2.jpg\): missing key 'annotations'"),
+        (lambda d: d.pop("annotations"), r"expected an object with an 'annotations' list"),
+        (lambda d: d["annotations"][0].update(image="nope.jpg"), r"sample 0 \(nope.jpg\): image file .*nope.jpg is missing"),
+    ],
+)
+def test_bad_annotations_give_clear_errors(tmp_path, mutation, pattern):
+    root = _authors_folder(tmp_path)
+    _mutate(root, mutation)
+    with pytest.raises(audr.DatasetError, match=pattern):
+        audr.read_dataset(root, cache=False)
+
+
+def test_nan_is_rejected(tmp_path):
+    root = _authors_folder(tmp_path)
+    text = (root / "annotations.json").read_text().replace('"distance": 3.2', '"distance": NaN')
+    (root / "annotations.json").write_text(text)
+    with pytest.raises(audr.DatasetError, match=r"sample 0 \(frame_0.jpg\), gate 0: key 'distance' is not finite"):
+        audr.read_dataset(root, cache=False)
+
+
+def test_unreadable_image_and_bad_indices(tmp_path):
+    root = _authors_folder(tmp_path)
+    (root / "images" / "frame_2.jpg").write_bytes(b"not an image")
+    with pytest.raises(audr.DatasetError, match=r"sample 2 \(frame_2.jpg\): image file .* is unreadable"):
+        audr.read_dataset(root, cache=False)
+    root2 = _authors_folder(tmp_path / "b")
+    np.save(root2 / "test-indices.npy", np.array([1, 3]))
+    with pytest.raises(audr.DatasetError, match=r"test-indices.npy: index 3 is outside the annotation list \(0..2\)"):
+        audr.read_dataset(root2, cache=False)
+    np.save(root2 / "test-indices.npy", np.array([0.5]))
+    with pytest.raises(audr.DatasetError, match="1-D integer array"):
+        audr.read_dataset(root2, cache=False)
+    (root2 / "train-indices.npy").unlink()
+    with pytest.raises(audr.DatasetError, match="train-indices.npy: missing"):
+        audr.read_dataset(root2, cache=False)
+    (root2 / "annotations.json").write_text("{broken")
+    with pytest.raises(audr.DatasetError, match="not valid JSON"):
+        audr.read_dataset(root2, cache=False)
+
+
+def test_batches_are_deterministic_and_cover_the_epoch():
+    a = list(batching.batches(100, 32, seed=3, epoch=1))
+    b = list(batching.batches(100, 32, seed=3, epoch=1))
+    c = list(batching.batches(100, 32, seed=3, epoch=2))
+    assert len(a) == 3 and all(len(x) == 32 for x in a)
+    assert all((x == y).all() for x, y in zip(a, b))
+    assert not all((x == y).all() for x, y in zip(a, c))
+    full = np.concatenate(list(batching.batches(100, 32, seed=3, epoch=1, drop_last=False)))
+    assert sorted(full.tolist()) == list(range(100))
