@@ -752,3 +752,35 @@ def generate_dataset(
         if bar is not None:
             bar.close()
     audr.write_index(root, results, audr.split_indices(samples, seed), camera)
+
+
+class ViewRenderer:
+    """Render the hall with gates at given world poses from given drone poses (e.g. a flight).
+
+    ``render(drone_position_m, drone_ypr_rad, gates, seed)`` -> RGB uint8 ``(H, W, 3)``,
+    where ``gates`` is a sequence of ``(center_xyz_m, normal_yaw_rad)`` in the world frame
+    (gate centre height above the floor = its z). ``seed`` draws the room textures, lighting
+    and camera effects; keep it fixed along a flight for a steady scene (noise still varies
+    with ``frame``).
+    """
+
+    def __init__(self, camera, supersample: int = 2):
+        self.geo = _Geometry(camera, supersample)
+        self.supersample = supersample
+
+    def render(self, drone_position_m, drone_ypr_rad, gates, seed: int = 0, frame: int = 0, distractors=()):
+        scene_rng = np.random.default_rng([seed, 1])
+        room, light = _room(scene_rng), _light(scene_rng)
+        panels = [
+            Panel(center=np.asarray(c, np.float64), yaw=float(y), width=GATE_OUTER_M, height=GATE_OUTER_M, kind="gate", seed=k)
+            for k, (c, y) in enumerate(gates)
+        ]
+        panels += list(distractors)
+        scene = Scene("flight", np.asarray(drone_position_m), np.asarray(drone_ypr_rad), panels, len(gates), light, room)
+        _, cam_to_world, origin = self.geo.camera_pose(scene.drone_position, scene.drone_ypr)
+        col, _, _ = render(scene, self.geo.rays, cam_to_world, origin)
+        width, height = self.geo.camera.size
+        s = self.supersample
+        img = cv2.resize(col.reshape(height * s, width * s, 3), (width, height), interpolation=cv2.INTER_AREA)
+        fx_rng = np.random.default_rng([seed, 2, frame])
+        return _finish(img, fx_rng)
