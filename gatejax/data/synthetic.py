@@ -543,6 +543,8 @@ def sample_scene(rng: np.random.Generator, label: str, geo: _Geometry):
         width = rng.uniform(0.5, 1.3) * GATE_OUTER_M * scale
         height = rng.uniform(0.5, 1.5) * GATE_OUTER_M * scale
         kind = "person" if rng.random() < 0.35 else "occluder"
+        if kind == "person":  # human proportions
+            width = 0.3 * height
         panels.append(
             Panel(
                 center=center,
@@ -601,8 +603,8 @@ def _finish(img_lin: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     img = np.clip(img, 0, 1) ** np.float32(1 / rng.uniform(1.6, 2.6))  # gamma / contrast
     contrast = rng.uniform(0.75, 1.25)
     img = (img - 0.5) * contrast + 0.5 + rng.uniform(-0.08, 0.08)
-    if rng.random() < 0.35:  # motion blur along a random direction
-        length = int(rng.integers(2, 6))
+    if rng.random() < 0.3:  # motion blur along a random direction
+        length = int(rng.integers(1, 4))
         k = np.zeros((length * 2 + 1, length * 2 + 1), np.float32)
         ang = rng.uniform(0, math.pi)
         for s in np.linspace(-length, length, 4 * length + 1):
