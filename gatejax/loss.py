@@ -1,0 +1,76 @@
+"""GateNet loss (paper Eq. 1) with the five lambdas as a pytree argument.
+
+Reduction: each term is **summed over the R x C cells** of a sample (and over the two
+offsets for the coordinate term) and **averaged over the batch**. The authors' Keras loss
+sums the squared errors over the last (5-channel) axis and lets Keras average the remaining
+per-cell values, i.e. it divides by the batch size *and* the number of cells averaged by
+Keras (``R*C`` when Keras averages over rows and columns). Our value is therefore the
+authors' value times that number of cells. Under Adam this constant only matters relative
+to the L2 penalty (``gatejax.train``): against our sum-over-cells data term the authors'
+``2e-4 * sum(w^2)`` is relatively ``R*C`` times weaker than in their code.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW
+
+
+class LossWeights(NamedTuple):
+    """The lambdas of Eq. 1 (defaults: the authors' values). A pytree: vmap or sweep it."""
+
+    coord: float | jax.Array = 5.0
+    obj: float | jax.Array = 5.0
+    noobj: float | jax.Array = 0.5
+    dist: float | jax.Array = 5.0
+    ori: float | jax.Array = 5.0
+
+
+TERMS = ("coord", "dist", "ori", "obj", "noobj")
+
+
+def loss(
+    pred: jax.Array, target: jax.Array, weights: LossWeights = LossWeights()
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Eq. 1 of the paper.
+
+    L = sum_cells  lambda_coord 1obj [(x - x^)^2 + (y - y^)^2]
+                 + lambda_dist  1obj (d - d^)^2
+                 + lambda_ori   1obj (theta - theta^)^2
+                 + lambda_obj   1obj (c - c^)^2
+                 + lambda_noobj (1 - 1obj) (c - c^)^2,
+
+    with 1obj = the target confidence of the cell (0 or 1).
+
+    Args:
+      pred: (B, R, C, 5) network output.
+      target: (B, R, C, 5) encoded ground truth (``gatejax.encoding.encode``).
+      weights: the five lambdas (scalars, or arrays broadcastable against the batch).
+
+    Returns:
+      ``(total, parts)``: the scalar loss, and ``parts[name]`` for each name in
+      :data:`TERMS`, the weighted term (sum over cells, mean over batch); ``total`` is
+      their sum.
+    """
+    pred = pred.astype(jnp.float32)
+    target = target.astype(jnp.float32)
+    obj = target[..., CONF]
+    noobj = 1.0 - obj
+    sq = jnp.square(pred - target)
+
+    def reduce(per_cell):  # (B, R, C) -> scalar: sum over cells, mean over batch
+        return jnp.mean(jnp.sum(per_cell, axis=(-2, -1)))
+
+    parts = {
+        "coord": weights.coord * reduce(obj * (sq[..., X_OFF] + sq[..., Y_OFF])),
+        "dist": weights.dist * reduce(obj * sq[..., DIST]),
+        "ori": weights.ori * reduce(obj * sq[..., YAW]),
+        "obj": weights.obj * reduce(obj * sq[..., CONF]),
+        "noobj": weights.noobj * reduce(noobj * sq[..., CONF]),
+    }
+    total = sum(parts[name] for name in TERMS)
+    return total, parts

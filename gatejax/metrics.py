@@ -1,0 +1,119 @@
+"""Evaluation metrics: paper Eq. 2 (E_c, E_d, E_theta) and gate detection counts.
+
+All functions take grids ``pred`` / ``target`` of shape (N, R, C, 5) (channel order of
+``gatejax.encoding``) as NumPy or JAX arrays and compute on the host in float64.
+
+Eq. 2 as the authors compute it: per sample, the absolute errors are summed over the cells
+that hold a ground-truth gate (the error is multiplied by the target confidence, whatever
+the predicted confidence), then averaged over the N samples of the group, samples without
+a gate included (they add 0). E_c adds the x and y offset errors (cell units), E_d is in
+metres, E_theta in radians.
+
+Detection (cell level, at a confidence threshold, default 0.7 as the authors): a cell with
+predicted confidence > threshold is a true positive when the target cell holds a gate and a
+false positive otherwise; a gate cell without such a detection is a false negative.
+``false_negative_pct`` is the percentage of images that hold at least one gate but have no
+detection at all (the companion work's definition).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable
+
+import numpy as np
+
+from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW
+
+DEFAULT_THRESHOLD = 0.7
+# Scene labels in the column order of the paper's Table I; other labels follow, sorted.
+TABLE_I_LABELS = ("single", "multiple", "occlusion", "partial", "too_close")
+
+
+def per_sample(pred: Any, target: Any, threshold: float = DEFAULT_THRESHOLD) -> dict[str, np.ndarray]:
+    """Per-sample sums (each (N,)): Eq. 2 errors and detection counts.
+
+    Returns:
+      dict with ``e_c``, ``e_d``, ``e_theta`` (sums over gate cells), ``gates`` (gate cells),
+      ``tp``, ``fp``, ``fn`` (cell counts at ``threshold``) and ``detections`` (cells above it).
+    """
+    pred = np.asarray(pred, np.float64)
+    target = np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.ndim != 4 or pred.shape[-1] != 5:
+        raise ValueError(f"pred and target must both be (N, R, C, 5), got {pred.shape} and {target.shape}")
+    gate = target[..., CONF] > 0.5
+    err = np.abs(pred - target) * gate[..., None]
+    detected = pred[..., CONF] > threshold
+    axes = (1, 2)
+    return {
+        "e_c": np.sum(err[..., X_OFF] + err[..., Y_OFF], axis=axes),
+        "e_d": np.sum(err[..., DIST], axis=axes),
+        "e_theta": np.sum(err[..., YAW], axis=axes),
+        "gates": np.sum(gate, axis=axes),
+        "tp": np.sum(detected & gate, axis=axes),
+        "fp": np.sum(detected & ~gate, axis=axes),
+        "fn": np.sum(~detected & gate, axis=axes),
+        "detections": np.sum(detected, axis=axes),
+    }
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num) / float(den) if den > 0 else float("nan")
+
+
+def aggregate(sums: dict[str, np.ndarray]) -> dict[str, float]:
+    """Group metrics from the per-sample sums of :func:`per_sample` (restricted to a group).
+
+    Returns ``n_samples``, ``n_gates``, ``e_c``, ``e_d``, ``e_theta`` (Eq. 2: means over the
+    samples), ``precision``, ``recall``, ``false_negative_pct`` and ``tp``/``fp``/``fn``.
+    Ratios with a zero denominator are NaN.
+    """
+    n = int(sums["e_c"].shape[0])
+    tp, fp, fn = (int(np.sum(sums[k])) for k in ("tp", "fp", "fn"))
+    with_gate = sums["gates"] > 0
+    missed = with_gate & (sums["detections"] == 0)
+    return {
+        "n_samples": n,
+        "n_gates": int(np.sum(sums["gates"])),
+        "e_c": _ratio(np.sum(sums["e_c"]), n),
+        "e_d": _ratio(np.sum(sums["e_d"]), n),
+        "e_theta": _ratio(np.sum(sums["e_theta"]), n),
+        "precision": _ratio(tp, tp + fp),
+        "recall": _ratio(tp, tp + fn),
+        "false_negative_pct": 100.0 * _ratio(np.sum(missed), np.sum(with_gate)),
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+    }
+
+
+def label_order(labels: Iterable[str]) -> list[str]:
+    """Distinct non-empty labels, Table I's columns first, then the rest sorted."""
+    present = {str(label) for label in labels if str(label)}
+    known = [label for label in TABLE_I_LABELS if label in present]
+    return known + sorted(present - set(known))
+
+
+def evaluate(
+    pred: Any, target: Any, scene: Any = None, threshold: float = DEFAULT_THRESHOLD
+) -> dict[str, Any]:
+    """Eq. 2 errors and detection metrics overall and per scene label.
+
+    Args:
+      pred, target: (N, R, C, 5).
+      scene: (N,) scene labels (``""`` = unlabelled, counted only in ``overall``), or None.
+      threshold: detection confidence threshold.
+
+    Returns:
+      ``{"threshold": t, "overall": {...}, "labels": {label: {...}}}`` with the entries of
+      :func:`aggregate`; labels in :func:`label_order`.
+    """
+    sums = per_sample(pred, target, threshold)
+    n = sums["e_c"].shape[0]
+    scene = np.full(n, "", dtype=object) if scene is None else np.asarray(scene).astype(str)
+    if scene.shape != (n,):
+        raise ValueError(f"scene must have shape ({n},), got {scene.shape}")
+    labels = {}
+    for label in label_order(scene):
+        sel = scene == label
+        labels[label] = aggregate({k: v[sel] for k, v in sums.items()})
+    return {"threshold": float(threshold), "overall": aggregate(sums), "labels": labels}

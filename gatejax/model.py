@@ -1,0 +1,125 @@
+"""GateNet (paper Fig. 2): six 3x3 conv blocks and one linear dense head onto an R x C x 5 grid.
+
+The network is a Flax ``linen`` module used only through pure functions of
+``variables = {"params": ..., "batch_stats": ...}``:
+
+* :func:`init_variables` -- fresh He-normal variables for a grid and an input size;
+* :func:`apply_train` -- BatchNorm in train mode (batch statistics), returns the updated
+  ``batch_stats``;
+* :func:`apply_eval` -- BatchNorm in eval mode (running statistics); the inference function
+  that the ONNX exporter and the evaluator use.
+
+Images are NHWC float32 in [0, 1]; the output channel order is
+``[confidence, x_offset, y_offset, distance_m, yaw_rad]`` (``gatejax.encoding``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Variables = dict[str, Any]
+
+# Authors' Keras model: filters per conv, BatchNorm(momentum=0.997, epsilon=1e-5).
+FILTERS = (16, 32, 16, 16, 16, 16)
+BN_MOMENTUM = 0.997
+BN_EPSILON = 1e-5
+CHANNELS = 5
+
+
+def max_pool_2x2(x: jax.Array) -> jax.Array:
+    """2x2 max-pooling, stride 2, 'valid' (odd trailing rows/columns dropped, as in Keras).
+
+    Written as a reshape + max rather than ``nn.max_pool``: same forward values, but its
+    gradient avoids XLA's select-and-scatter, which is several times slower on CPU.
+    """
+    b, h, w, c = x.shape
+    x = x[:, : h // 2 * 2, : w // 2 * 2]
+    return x.reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
+
+
+class GateNet(nn.Module):
+    """GateNet backbone + linear head.
+
+    Attributes:
+      grid: ``(R, C)`` rows and columns of the output grid.
+      filters: output channels of the six conv blocks; the first ``len(filters) - 1``
+        blocks are followed by 2x2 max-pooling (stride 2, 'valid' like Keras).
+    """
+
+    grid: tuple[int, int] = (3, 4)
+    filters: Sequence[int] = FILTERS
+
+    @nn.compact
+    def __call__(self, images: jax.Array, train: bool) -> jax.Array:
+        """images (B, H, W, 3) float in [0, 1] -> (B, R, C, 5)."""
+        init = nn.initializers.he_normal()
+        x = images
+        for i, features in enumerate(self.filters):
+            x = nn.Conv(features, (3, 3), padding="SAME", kernel_init=init, name=f"conv{i}")(x)
+            x = nn.BatchNorm(
+                use_running_average=not train,
+                momentum=BN_MOMENTUM,
+                epsilon=BN_EPSILON,
+                name=f"bn{i}",
+            )(x)
+            x = nn.relu(x)
+            if i < len(self.filters) - 1:
+                x = max_pool_2x2(x)
+        x = x.reshape(x.shape[0], -1)
+        rows, cols = self.grid
+        x = nn.Dense(rows * cols * CHANNELS, kernel_init=init, name="head")(x)
+        return x.reshape(x.shape[0], rows, cols, CHANNELS)
+
+
+def feature_shape(image_size: tuple[int, int], n_pool: int = len(FILTERS) - 1) -> tuple[int, int]:
+    """(h, w) of the last feature map for an input ``image_size=(W, H)`` ('valid' pooling floors)."""
+    w, h = image_size
+    for _ in range(n_pool):
+        w, h = w // 2, h // 2
+    if w < 1 or h < 1:
+        raise ValueError(f"input size {image_size} is too small for {n_pool} 2x2 poolings")
+    return h, w
+
+
+def init_variables(rng: jax.Array, grid: tuple[int, int], image_size: tuple[int, int]) -> Variables:
+    """Fresh variables ``{"params", "batch_stats"}`` for ``grid=(R, C)`` and ``image_size=(W, H)``."""
+    feature_shape(image_size)
+    w, h = image_size
+    dummy = jnp.zeros((1, h, w, 3), jnp.float32)
+    return _init(rng, dummy, tuple(grid))
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _init(rng: jax.Array, dummy: jax.Array, grid: tuple[int, int]) -> Variables:
+    # Jitted: eager init would dispatch (and compile) every initializer op separately.
+    variables = GateNet(grid=grid).init(rng, dummy, train=False)
+    return {"params": variables["params"], "batch_stats": variables["batch_stats"]}
+
+
+def apply_train(
+    variables: Variables, images: jax.Array, grid: tuple[int, int]
+) -> tuple[jax.Array, Any]:
+    """Forward pass in train mode: (B, H, W, 3) float [0, 1] -> ((B, R, C, 5), new batch_stats)."""
+    pred, updates = GateNet(grid=tuple(grid)).apply(
+        variables, images, train=True, mutable=["batch_stats"]
+    )
+    return pred, updates["batch_stats"]
+
+
+def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int, int]) -> jax.Array:
+    """Inference (BatchNorm with running statistics): (B, H, W, 3) float [0, 1] -> (B, R, C, 5).
+
+    ``grid`` is static (bind it with ``functools.partial`` before ``jax.jit``/export); the
+    head's size fixes only R*C, so it cannot be read back from ``variables``.
+    """
+    return GateNet(grid=tuple(grid)).apply(variables, images_float01, train=False)
+
+
+def count_params(tree: Any) -> int:
+    """Number of scalars in a pytree (e.g. ``variables["params"]``)."""
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))

@@ -1,0 +1,84 @@
+"""Eq. 2 and detection metrics against a hand-computed example."""
+
+import numpy as np
+import pytest
+
+from gatejax import metrics
+
+
+def grid(cells):
+    """(R=1, C=3, 5) grid from {col: [conf, x, y, d, yaw]}."""
+    g = np.zeros((1, 3, 5))
+    for col, values in cells.items():
+        g[0, col] = values
+    return g
+
+
+@pytest.fixture()
+def example():
+    # Sample 0 ("single"): one gate in col 1; predicted with conf 0.9, errors x 0.1, y 0.2,
+    # d 0.5, yaw 0.05; col 2 is a false positive (conf 0.8 > 0.7).
+    t0 = grid({1: [1, 0.5, 0.5, 3.0, 0.10]})
+    p0 = grid({1: [0.9, 0.6, 0.3, 3.5, 0.15], 2: [0.8, 0.4, 0.4, 9.0, 1.0]})
+    # Sample 1 ("multiple"): gates in cols 0 and 2; col 0 found (conf 0.75), col 2 missed
+    # (conf 0.6) but still scored by Eq. 2 (errors x 0.2, y 0, d 1.0, yaw 0.2 and
+    # x 0, y 0.1, d 2.0, yaw 0.1).
+    t1 = grid({0: [1, 0.2, 0.8, 2.0, -0.3], 2: [1, 0.5, 0.5, 6.0, 0.4]})
+    p1 = grid({0: [0.75, 0.4, 0.8, 3.0, -0.1], 2: [0.6, 0.5, 0.6, 4.0, 0.5]})
+    # Sample 2 ("single"): gate in col 0, no detection at all (conf 0.1): an image-level miss.
+    t2 = grid({0: [1, 0.5, 0.5, 4.0, 0.0]})
+    p2 = grid({0: [0.1, 0.5, 0.5, 4.0, 0.0]})
+    # Sample 3 ("multiple"): no gate, nothing predicted.
+    t3, p3 = grid({}), grid({})
+    pred = np.stack([p0, p1, p2, p3])
+    target = np.stack([t0, t1, t2, t3])
+    return pred, target, np.array(["single", "multiple", "single", "multiple"])
+
+
+def test_hand_computed_example(example):
+    pred, target, scene = example
+    out = metrics.evaluate(pred, target, scene, threshold=0.7)
+    overall = out["overall"]
+    assert overall["n_samples"] == 4 and overall["n_gates"] == 4
+    # Sums over gate cells: E_c 0.3 + (0.2 + 0.1) + 0 + 0 = 0.6 over N = 4 samples.
+    assert overall["e_c"] == pytest.approx(0.6 / 4)
+    assert overall["e_d"] == pytest.approx((0.5 + 1.0 + 2.0) / 4)
+    assert overall["e_theta"] == pytest.approx((0.05 + 0.2 + 0.1) / 4)
+    # Cells: TP = s0c1, s1c0; FP = s0c2; FN = s1c2, s2c0.
+    assert (overall["tp"], overall["fp"], overall["fn"]) == (2, 1, 2)
+    assert overall["precision"] == pytest.approx(2 / 3)
+    assert overall["recall"] == pytest.approx(2 / 4)
+    # Images with a gate: s0, s1, s2; without any detection: s2.
+    assert overall["false_negative_pct"] == pytest.approx(100 / 3)
+
+    single, multiple = out["labels"]["single"], out["labels"]["multiple"]
+    assert list(out["labels"]) == ["single", "multiple"]
+    assert single["e_c"] == pytest.approx(0.3 / 2) and single["e_d"] == pytest.approx(0.5 / 2)
+    assert single["precision"] == pytest.approx(1 / 2) and single["recall"] == pytest.approx(1 / 2)
+    assert single["false_negative_pct"] == pytest.approx(50.0)
+    assert multiple["e_c"] == pytest.approx(0.3 / 2) and multiple["e_d"] == pytest.approx(3.0 / 2)
+    assert multiple["e_theta"] == pytest.approx(0.3 / 2)
+    assert multiple["precision"] == pytest.approx(1.0) and multiple["recall"] == pytest.approx(1 / 2)
+    assert multiple["false_negative_pct"] == pytest.approx(0.0)
+
+
+def test_threshold_is_strict_and_moves_precision_recall(example):
+    pred, target, scene = example
+    low = metrics.evaluate(pred, target, scene, threshold=0.05)["overall"]
+    assert (low["tp"], low["fp"], low["fn"]) == (4, 1, 0)
+    at = metrics.evaluate(pred, target, scene, threshold=0.75)["overall"]  # 0.75 is not > 0.75
+    assert (at["tp"], at["fp"], at["fn"]) == (1, 1, 3)
+
+
+def test_label_order_follows_table_i_then_sorted_rest():
+    labels = ["zeta", "too_close", "", "single", "distant", "partial", "single"]
+    assert metrics.label_order(labels) == ["single", "partial", "too_close", "distant", "zeta"]
+
+
+def test_empty_group_ratios_are_nan_and_shapes_are_checked():
+    empty = np.zeros((2, 3, 4, 5))
+    out = metrics.evaluate(empty, empty)["overall"]
+    assert out["e_c"] == 0.0 and np.isnan(out["precision"]) and np.isnan(out["recall"])
+    assert np.isnan(out["false_negative_pct"])
+    with pytest.raises(ValueError, match="pred and target"):
+        metrics.evaluate(empty, empty[:, :2])

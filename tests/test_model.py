@@ -1,0 +1,93 @@
+"""GateNet architecture: output shapes, parameter counts, pooling, BatchNorm modes."""
+
+from functools import partial
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gatejax import model
+
+
+def shapes(rng, grid, image_size):
+    """Variable shapes without computing them."""
+    return jax.eval_shape(partial(model.init_variables, grid=grid, image_size=image_size), rng)
+
+
+def expected_params(grid, image_size):
+    """Closed-form count from the REFERENCE.md architecture (conv + BN scale/offset + head)."""
+    filters, c_in, total = (16, 32, 16, 16, 16, 16), 3, 0
+    for f in filters:
+        total += 3 * 3 * c_in * f + f + 2 * f
+        c_in = f
+    w, h = image_size
+    for _ in range(5):
+        w, h = w // 2, h // 2
+    rows, cols = grid
+    return total + (h * w * 16 + 1) * rows * cols * 5
+
+
+def test_gatenet_3x4_160x120_has_31356_trainable_parameters():
+    variables = shapes(jax.random.PRNGKey(0), (3, 4), (160, 120))
+    assert model.count_params(variables["params"]) == 31_356
+    # BatchNorm running mean + variance: 2 * (16 + 32 + 4 * 16)
+    assert model.count_params(variables["batch_stats"]) == 224
+    assert variables["params"]["head"]["kernel"].shape == (3 * 5 * 16, 3 * 4 * 5)
+
+
+@pytest.mark.parametrize(
+    "grid,image_size", [((3, 4), (160, 120)), ((6, 8), (160, 120)), ((1, 1), (80, 60)), ((2, 5), (96, 64))]
+)
+def test_output_shape_and_parameter_count(grid, image_size):
+    variables = shapes(jax.random.PRNGKey(1), grid, image_size)
+    assert model.count_params(variables["params"]) == expected_params(grid, image_size)
+    w, h = image_size
+    images = jax.ShapeDtypeStruct((2, h, w, 3), jnp.float32)
+    assert jax.eval_shape(partial(model.apply_eval, grid=grid), variables, images).shape == (2, *grid, 5)
+    pred, stats = jax.eval_shape(partial(model.apply_train, grid=grid), variables, images)
+    assert pred.shape == (2, *grid, 5)
+    assert jax.tree_util.tree_structure(stats) == jax.tree_util.tree_structure(variables["batch_stats"])
+
+
+def test_too_small_input_is_rejected():
+    with pytest.raises(ValueError, match="too small"):
+        model.init_variables(jax.random.PRNGKey(0), (3, 4), (16, 16))
+
+
+@pytest.mark.parametrize("shape", [(2, 8, 10, 3), (1, 7, 9, 4), (3, 15, 20, 2)])
+def test_max_pool_matches_flax_valid_pooling(shape):
+    x = np.random.default_rng(2).normal(size=shape).astype(np.float32)
+    np.testing.assert_array_equal(
+        model.max_pool_2x2(x), nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID")
+    )
+
+
+@pytest.fixture(scope="module")
+def variables_80x60():
+    return model.init_variables(jax.random.PRNGKey(3), (3, 4), (80, 60))
+
+
+def test_eval_mode_is_per_sample_and_train_mode_uses_batch_statistics(variables_80x60):
+    grid, variables = (3, 4), variables_80x60
+    images = jax.random.uniform(jax.random.PRNGKey(4), (4, 60, 80, 3))
+    apply_eval = jax.jit(model.apply_eval, static_argnums=2)
+    apply_train = jax.jit(model.apply_train, static_argnums=2)
+    full = apply_eval(variables, images, grid)
+    first = apply_eval(variables, images[:1], grid)
+    np.testing.assert_allclose(full[:1], first, rtol=1e-5, atol=1e-5)
+    # Train mode normalises with the batch statistics, so the batch changes sample 0's output,
+    # and it moves the running statistics away from their initial values.
+    t_full, stats = apply_train(variables, images, grid)
+    t_pair, _ = apply_train(variables, images[:2], grid)
+    assert not np.allclose(t_full[:1], t_pair[:1], atol=1e-4)
+    assert not np.allclose(stats["bn0"]["mean"], variables["batch_stats"]["bn0"]["mean"])
+
+
+def test_initialisation_is_he_normal_with_zero_biases(variables_80x60):
+    conv1 = variables_80x60["params"]["conv1"]
+    fan_in = 3 * 3 * 16
+    std = float(np.std(conv1["kernel"]))
+    assert 0.7 * np.sqrt(2 / fan_in) < std < 1.1 * np.sqrt(2 / fan_in)
+    assert np.all(np.asarray(conv1["bias"]) == 0)

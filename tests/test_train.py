@@ -1,0 +1,151 @@
+"""Train state, schedule, L2, augmentation, jitted steps: overfitting, determinism, scan epoch."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gatejax import encoding, model
+from gatejax import train as T
+
+SIZE = (80, 60)  # (W, H): a small input keeps compilation and steps cheap
+
+
+def fake_arrays(n, size=SIZE, gates=3, seed=0):
+    """Random uint8 images with random (partly masked) gate labels, as a batch dict."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    return {
+        "images": rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8),
+        "center_px": np.stack([rng.uniform(0, w - 1, (n, gates)), rng.uniform(0, h - 1, (n, gates))], -1).astype(np.float32),
+        "distance_m": rng.uniform(1.0, 8.0, (n, gates)).astype(np.float32),
+        "yaw_rad": rng.uniform(-1.0, 1.0, (n, gates)).astype(np.float32),
+        "mask": np.arange(gates)[None, :] < rng.integers(1, gates + 1, (n, 1)),
+    }
+
+
+CONFIG = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.5, seed=0)
+OVERFIT = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.0, lr_boundaries=(), lr_multipliers=())
+
+
+def run_steps(config, batches, seed):
+    state = T.create_train_state(jax.random.PRNGKey(seed), config, steps_per_epoch=len(batches))
+    losses = []
+    for batch in batches:
+        state, m = T.train_step(state, batch, config.lambdas)
+        losses.append(float(m["loss"]))
+    return state, losses
+
+
+def test_learning_rate_follows_the_authors_code_by_epoch():
+    sched = T.learning_rate_schedule(T.TrainConfig(), steps_per_epoch=10)
+    got = [float(sched(s)) for s in (0, 49, 50, 79, 80, 5000)]
+    np.testing.assert_allclose(got, [1e-3, 1e-3, 1e-4, 1e-4, 1e-5, 1e-5], rtol=1e-6)
+    paper = T.TrainConfig(learning_rate=1e-2, lr_multipliers=(0.1, 0.01))
+    assert float(T.learning_rate_schedule(paper, 10)(55)) == pytest.approx(1e-3)
+    flat = T.learning_rate_schedule(OVERFIT, 10)
+    assert float(flat(10_000)) == pytest.approx(1e-3)
+
+
+def test_config_round_trips_through_json_and_is_hashable():
+    cfg = T.TrainConfig(grid=[2, 5], lambdas={"coord": 1.0, "obj": 2.0, "noobj": 0.1, "dist": 3.0, "ori": 4.0})
+    back = T.TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg and hash(back) == hash(cfg) and back.grid == (2, 5)
+    assert back.lambdas == T.LossWeights(1.0, 2.0, 0.1, 3.0, 4.0)
+    with pytest.raises(ValueError, match="unknown"):
+        T.TrainConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+    with pytest.raises(ValueError, match="same length"):
+        T.TrainConfig(lr_boundaries=(5,), lr_multipliers=(0.1, 0.01))
+
+
+def test_l2_covers_conv_and_dense_kernels_and_biases_but_not_batchnorm():
+    params = jax.tree_util.tree_map(jnp.ones_like, T.create_train_state(jax.random.PRNGKey(0), CONFIG, 1).params)
+    expected = sum(x.size for name, layer in params.items() if not name.startswith("bn")
+                   for x in jax.tree_util.tree_leaves(layer))
+    assert float(T.l2_penalty(params)) == pytest.approx(expected)
+    assert expected < model.count_params(params)  # BatchNorm scale/offset left out
+
+
+def test_flip_moves_the_labels_with_the_image():
+    w, h = SIZE
+    batch = fake_arrays(4, gates=2, seed=3)
+    batch["center_px"] = np.round(batch["center_px"])
+    batch["images"][:] = 0
+    for n in range(4):  # a white pixel at each gate centre
+        for g in range(2):
+            x, y = batch["center_px"][n, g].astype(int)
+            batch["images"][n, y, x] = 255
+    flipped = T.augment(batch, jax.random.PRNGKey(0), T.TrainConfig(image_size=SIZE, flip_prob=1.0))
+    for n in range(4):
+        for g in range(2):
+            x, y = np.asarray(flipped["center_px"][n, g]).astype(int)
+            assert x == w - 1 - batch["center_px"][n, g, 0]
+            assert int(flipped["images"][n, y, x, 0]) == 255
+    np.testing.assert_array_equal(flipped["yaw_rad"], -batch["yaw_rad"])
+    np.testing.assert_array_equal(flipped["distance_m"], batch["distance_m"])
+    np.testing.assert_array_equal(flipped["center_px"][..., 1], batch["center_px"][..., 1])
+    kept = T.augment(batch, jax.random.PRNGKey(0), T.TrainConfig(image_size=SIZE, flip_prob=0.0))
+    np.testing.assert_array_equal(kept["images"], batch["images"])
+
+
+def test_a_few_hundred_steps_on_8_fixed_samples_drive_the_loss_near_zero():
+    batch = fake_arrays(8, seed=1)
+    state = T.create_train_state(jax.random.PRNGKey(0), OVERFIT, steps_per_epoch=1)
+    first = None
+    for _ in range(300):
+        state, m = T.train_step(state, batch, OVERFIT.lambdas)
+        first = float(m["loss"]) if first is None else first
+    last = float(m["loss"])
+    assert int(state.step) == 300
+    assert last < 0.02 * first and last < 0.5, (first, last)
+
+
+@pytest.fixture(scope="module")
+def five_batches():
+    data = fake_arrays(40, seed=2)
+    return [T.select(data, np.arange(i * 8, (i + 1) * 8)) for i in range(5)]
+
+
+def test_same_seed_gives_identical_losses_and_params(five_batches):
+    s1, l1 = run_steps(CONFIG, five_batches, seed=7)
+    s2, l2 = run_steps(CONFIG, five_batches, seed=7)
+    assert l1 == l2
+    for a, b in zip(jax.tree_util.tree_leaves(s1.params), jax.tree_util.tree_leaves(s2.params)):
+        np.testing.assert_array_equal(a, b)
+    _, l3 = run_steps(CONFIG, five_batches, seed=8)
+    assert l3 != l1
+
+
+def test_train_epoch_scan_matches_a_loop_of_train_steps(five_batches):
+    state_loop, losses = run_steps(CONFIG, five_batches, seed=3)
+    data = {k: np.concatenate([b[k] for b in five_batches]) for k in T.BATCH_KEYS}
+    order = np.arange(40).reshape(5, 8)
+    state = T.create_train_state(jax.random.PRNGKey(3), CONFIG, steps_per_epoch=5)
+    state, m = jax.jit(T.train_epoch)(state, data, order, CONFIG.lambdas)
+    assert m["loss"].shape == (5,) and int(state.step) == 5
+    # Same computation, separately compiled: equal up to float reassociation. (Parameters are
+    # not compared: Adam turns float noise in near-zero gradients into +-lr steps.)
+    np.testing.assert_allclose(np.asarray(m["loss"]), losses, rtol=1e-4)
+
+
+def test_train_step_reports_terms_and_updates_batch_statistics(five_batches):
+    state = T.create_train_state(jax.random.PRNGKey(0), CONFIG, steps_per_epoch=5)
+    stats0 = jax.tree_util.tree_map(np.asarray, state.batch_stats)
+    state, m = T.train_step(state, five_batches[0], CONFIG.lambdas)
+    assert set(m) == {"loss", "coord", "dist", "ori", "obj", "noobj", "l2", "learning_rate"}
+    assert float(m["loss"]) == pytest.approx(sum(float(m[k]) for k in T.TERMS), rel=1e-5)
+    assert float(m["l2"]) > 0 and float(m["learning_rate"]) == pytest.approx(1e-3)
+    assert not np.allclose(state.batch_stats["bn0"]["mean"], stats0["bn0"]["mean"])
+
+
+def test_eval_step_uses_running_statistics_and_no_augmentation(five_batches):
+    state, _ = run_steps(CONFIG, five_batches[:2], seed=0)
+    batch = five_batches[3]
+    metrics, pred, target = T.eval_step(state, batch, CONFIG.lambdas)
+    images = jnp.asarray(batch["images"], jnp.float32) / 255.0
+    np.testing.assert_allclose(pred, model.apply_eval(state.variables, images, CONFIG.grid), rtol=1e-4, atol=1e-5)
+    enc = jax.vmap(lambda c, d, y, m: encoding.encode(c, d, y, m, CONFIG.grid, SIZE))
+    np.testing.assert_array_equal(target, enc(batch["center_px"], batch["distance_m"], batch["yaw_rad"], batch["mask"]))
+    assert set(metrics) == {"loss", *T.TERMS}
