@@ -1,0 +1,407 @@
+"""Gate map: one extended Kalman filter per gate (paper Eq. 8), data association, batching.
+
+State of a gate (``STATE_DIM = 4``): its centre in the world frame and the world yaw of its
+normal, ``[x_m, y_m, z_m, yaw_rad]``. Gates do not move, so the process model is Eq. 8's
+static one, ``x- = x+``, ``P- = P+ + Q``; ``Q`` lets a moved gate be re-learnt.
+
+Two measurement models, both ``z`` of size 4:
+
+* **world** (linear): the detection back-projected to the world (``fisheye.backproject``
+  then ``camera_to_world``) and its world yaw ``drone_yaw + yaw_relative``; ``h(x) = x``.
+* **camera** (nonlinear): the raw network output ``[cx_px, cy_px, distance_m, yaw_rad]``;
+  ``h`` = world -> optical frame -> pixels (``gatejax.fisheye``), the norm of the optical
+  frame point, and ``yaw - drone_yaw``.
+
+In both, ``H = jax.jacfwd(h)`` at the predicted mean (for the world model that is ``I``).
+
+Update (Eq. 8 with Joseph's form, as ``filterpy.kalman.ExtendedKalmanFilter.update``)::
+
+    y  = wrap(z - h(x-))         (only the yaw entry is wrapped)
+    S  = H P- H^T + R,   K = P- H^T S^-1
+    x+ = x- + K y,       P+ = (I - K H) P- (I - K H)^T + K R K^T
+
+``P+`` is then symmetrised, ``(P+ + P+^T) / 2``, so it stays exactly symmetric (Joseph's
+form keeps it positive definite for any gain).
+
+Yaw and the symmetry of gates. A gate looks the same from both sides, so the network's
+``yaw_relative`` (``gatejax.data.synthetic``: gate normal yaw minus drone yaw, wrapped to
+``(-pi/2, pi/2]``) only fixes the world yaw modulo pi. The yaw innovation is therefore
+wrapped with a period ``yaw_period_rad``: ``pi`` (the default of :class:`MapConfig`, the
+right one for symmetric gates) wraps it to ``(-pi/2, pi/2]``, so a measurement and the
+state may differ by any multiple of pi; ``2 pi`` wraps it to ``(-pi, pi]`` for gates whose
+two sides are told apart. The state's yaw itself is left unwrapped (it is continuous over
+time); wrap it for display with :func:`wrap_angle`.
+
+Measurement noise (the authors' node): detections at 2-5 m are trusted, 2.5-3 m most. The
+noise standard deviations are scaled by a piecewise constant of the *measured* distance:
+``1`` in ``best_range_m``, ``trusted_scale`` elsewhere in ``trusted_range_m``,
+``untrusted_scale`` outside it.
+
+Association (:func:`associate`): each valid detection goes to the gate filter whose
+predicted position is nearest in 3-D Euclidean distance to the detection's back-projected
+world position, if that distance is below ``gate_threshold_m`` (default 2.25 m: the outer
+width of a gate and half the ~4.5 m gate spacing of the track, beyond which a detection is
+as close to a neighbour's slot as to its own). A filter takes at most one detection per
+frame, the nearest; every other valid detection is counted as unmatched, not fused. The
+filters are seeded from the coarse map of gate positions.
+
+Everything is pure ``jax.numpy`` with fixed-size padded arrays: ``lax.scan`` over time,
+``vmap`` over gates and over independent flights; dtypes follow the inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gatejax import fisheye
+
+Array = Any
+
+STATE_DIM = 4  # [x_m, y_m, z_m, yaw_rad] in the world frame
+MEAS_DIM = 4
+YAW = 3  # index of the yaw in the state and in both measurements
+
+WORLD = "world"
+CAMERA = "camera"
+MODELS = (WORLD, CAMERA)
+
+
+class GaussState(NamedTuple):
+    """Gaussian belief: ``mean (..., 4)``, ``cov (..., 4, 4)``."""
+
+    mean: Array
+    cov: Array
+
+
+def wrap_angle(angle_rad: Array, period_rad: Array = 2 * math.pi) -> Array:
+    """Wrap to ``(-period/2, period/2]``: ``(-pi, pi]`` for 2 pi, ``(-pi/2, pi/2]`` for pi."""
+    return angle_rad + period_rad * jnp.floor((period_rad / 2 - angle_rad) / period_rad)
+
+
+# ------------------------------------------------------------------------ Eq. 8
+
+
+def predict(state: GaussState, Q: Array) -> GaussState:
+    """Eq. 8, static gate: ``x- = x+``, ``P- = P+ + Q``. Broadcasts over leading axes."""
+    return GaussState(state.mean, state.cov + Q)
+
+
+def innovation(z: Array, hx: Array, yaw_period_rad: Array) -> Array:
+    """``z - h(x)`` (4,) with its yaw entry wrapped to ``(-period/2, period/2]``."""
+    y = z - hx
+    return y.at[YAW].set(wrap_angle(y[YAW], yaw_period_rad))
+
+
+def update(
+    state: GaussState,
+    z: Array,
+    R: Array,
+    h: Callable[..., Array],
+    h_args: tuple = (),
+    mask: Array = True,
+    yaw_period_rad: Array = math.pi,
+) -> GaussState:
+    """Eq. 8 measurement update of one gate, Joseph form, ``H = jacfwd(h)``.
+
+    Args:
+      state: prior ``mean (4,)``, ``cov (4, 4)``.
+      z: measurement ``(4,)``.
+      R: measurement noise ``(4, 4)``.
+      h: measurement function ``h(mean, *h_args) -> (4,)``.
+      h_args: extra arguments of ``h`` (e.g. camera, pose, mount).
+      mask: bool scalar; where False the prior is returned unchanged (no measurement).
+      yaw_period_rad: period of the yaw innovation (pi for symmetric gates).
+
+    Returns:
+      The posterior (or the prior where ``mask`` is False).
+    """
+    mean, P = state
+    hx = h(mean, *h_args)
+    H = jax.jacfwd(h)(mean, *h_args)
+    y = innovation(z, hx, yaw_period_rad)
+    S = H @ P @ H.T + R
+    K = jnp.linalg.solve(S, H @ P).T  # = P H^T S^-1 (P and S symmetric)
+    I_KH = jnp.eye(mean.shape[-1], dtype=P.dtype) - K @ H
+    P_post = I_KH @ P @ I_KH.T + K @ R @ K.T
+    P_post = 0.5 * (P_post + P_post.T)
+    mean_post = mean + K @ y
+    mask = jnp.asarray(mask, bool)
+    return GaussState(jnp.where(mask, mean_post, mean), jnp.where(mask, P_post, P))
+
+
+# ---------------------------------------------------------------- measurement models
+
+
+def world_measurement(mean: Array) -> Array:
+    """Model (a): the back-projected world position and world yaw, ``h(x) = x``."""
+    return mean
+
+
+def camera_measurement(mean: Array, camera: fisheye.Camera, pose: fisheye.Pose,
+                       mount: fisheye.Mount | None = None) -> Array:
+    """Model (b): gate state -> raw network output ``[cx_px, cy_px, distance_m, yaw_rad]``.
+
+    World -> optical frame (Eq. 7 inverted) -> Kannala-Brandt pixels; distance = norm of the
+    optical-frame point; yaw = gate yaw minus drone yaw (wrapped by the innovation).
+    """
+    p_cam = fisheye.world_to_camera(mean[:3], pose, _mount(mount))
+    px = fisheye.project(camera, p_cam)
+    distance_m = jnp.sqrt(jnp.sum(p_cam * p_cam))
+    yaw_rel = mean[YAW] - jnp.asarray(pose.yaw_rad, mean.dtype)
+    return jnp.concatenate([px, distance_m[None], yaw_rel[None]])
+
+
+def _mount(mount: fisheye.Mount | None) -> fisheye.Mount:
+    # A fresh default per call: a shared module-level Mount() closed over by jit fails to
+    # lower when one process traces it both without and with x64 (seen with jax 0.10.2).
+    return fisheye.Mount() if mount is None else mount
+
+
+def _model_fn(model: str):
+    if model == WORLD:
+        return world_measurement
+    if model == CAMERA:
+        return camera_measurement
+    raise ValueError(f"unknown measurement model {model!r}; known: {MODELS}")
+
+
+# -------------------------------------------------------------------- noise model
+
+
+class NoiseModel(NamedTuple):
+    """Measurement noise, standard deviations scaled by the trust in the measured distance.
+
+    ``camera_std`` (4,): ``[px, px, m, rad]`` for model (b); ``world_std`` (4,):
+    ``[m, m, m, rad]`` for model (a); both at the most trusted distances.
+    """
+
+    camera_std: Array
+    world_std: Array
+    best_range_m: Array  # (2,) most trusted distances (authors: 2.5-3.0 m)
+    trusted_range_m: Array  # (2,) trusted distances (authors: 2-5 m)
+    trusted_scale: Array  # std multiplier in trusted_range_m outside best_range_m
+    untrusted_scale: Array  # std multiplier outside trusted_range_m
+
+
+def default_noise() -> NoiseModel:
+    return NoiseModel(
+        camera_std=jnp.array([2.0, 2.0, 0.1, 0.08]),
+        world_std=jnp.array([0.1, 0.1, 0.1, 0.08]),
+        best_range_m=jnp.array([2.5, 3.0]),
+        trusted_range_m=jnp.array([2.0, 5.0]),
+        trusted_scale=jnp.asarray(1.5),
+        untrusted_scale=jnp.asarray(3.0),
+    )
+
+
+def trust_scale(distance_m: Array, noise: NoiseModel) -> Array:
+    """Std multiplier for a measured distance: 1 / trusted_scale / untrusted_scale."""
+    in_best = (distance_m >= noise.best_range_m[0]) & (distance_m <= noise.best_range_m[1])
+    in_trusted = (distance_m >= noise.trusted_range_m[0]) & (
+        distance_m <= noise.trusted_range_m[1])
+    return jnp.where(in_best, 1.0, jnp.where(in_trusted, noise.trusted_scale,
+                                             noise.untrusted_scale))
+
+
+def measurement_noise(distance_m: Array, noise: NoiseModel, model: str) -> Array:
+    """``R (..., 4, 4)`` diagonal, for the measured ``distance_m (...)``."""
+    std = noise.world_std if model == WORLD else noise.camera_std
+    std = std * trust_scale(distance_m, noise)[..., None]
+    return jnp.eye(MEAS_DIM, dtype=std.dtype) * (std * std)[..., None, :]
+
+
+# --------------------------------------------------------------- single-gate filter
+
+
+def filter_sequence(
+    init: GaussState,
+    z: Array,
+    R: Array,
+    mask: Array,
+    Q: Array,
+    model: str = WORLD,
+    h_args: tuple = (),
+    yaw_period_rad: Array = math.pi,
+) -> GaussState:
+    """One gate over time: predict then (masked) update at every step, ``lax.scan``.
+
+    Args:
+      init: ``mean (4,)``, ``cov (4, 4)`` before the first step.
+      z: ``(T, 4)`` measurements; R: ``(T, 4, 4)``; mask: ``(T,)`` bool.
+      Q: ``(4, 4)`` process noise per step.
+      model: ``"world"`` or ``"camera"`` (static).
+      h_args: for ``"camera"``, ``(camera, poses, mount)`` with ``poses`` a ``Pose`` whose
+        leaves have a leading ``T`` axis (the camera and mount are shared).
+
+    Returns:
+      The posterior after every step, ``mean (T, 4)``, ``cov (T, 4, 4)``.
+    """
+    h = _model_fn(model)
+    if model == CAMERA:
+        camera, poses, mount = h_args
+    else:
+        camera = poses = mount = None
+
+    def step(state, inputs):
+        z_t, R_t, m_t, pose_t = inputs
+        args = (camera, pose_t, mount) if model == CAMERA else ()
+        state = update(predict(state, Q), z_t, R_t, h, args, m_t, yaw_period_rad)
+        return state, state
+
+    _, out = jax.lax.scan(step, init, (z, R, mask, poses))
+    return out
+
+
+# ---------------------------------------------------------------- detections, map
+
+
+class FrameDetections(NamedTuple):
+    """One frame's detections (K padded slots) and the drone pose.
+
+    ``raw (K, 4)``: ``[cx_px, cy_px, distance_m, yaw_rel_rad]`` as the network outputs;
+    ``mask (K,)`` bool; ``pose``: the drone's :class:`fisheye.Pose` (scalars).
+    """
+
+    raw: Array
+    mask: Array
+    pose: fisheye.Pose
+
+
+def from_decoded(detections, pose: fisheye.Pose) -> FrameDetections:
+    """From ``gatejax.encoding.Detections`` (one image) and the drone pose."""
+    raw = jnp.concatenate([detections.center_px, detections.distance_m[..., None],
+                           detections.yaw_rad[..., None]], axis=-1)
+    return FrameDetections(raw, detections.mask, pose)
+
+
+def detections_to_world(frame: FrameDetections, camera: fisheye.Camera,
+                        mount: fisheye.Mount | None = None) -> tuple[Array, Array]:
+    """Back-project (Eq. 3-7): world measurements ``(K, 4)`` ``[x, y, z, yaw]`` and valid (K,).
+
+    Valid = detected and its pixel inside the lens's valid range.
+    """
+    pts_cam, ok = fisheye.backproject(camera, frame.raw[..., :2], frame.raw[..., 2])
+    pts_world = fisheye.camera_to_world(pts_cam, frame.pose, _mount(mount))
+    yaw = jnp.asarray(frame.pose.yaw_rad, frame.raw.dtype) + frame.raw[..., YAW]
+    return jnp.concatenate([pts_world, yaw[..., None]], axis=-1), frame.mask & ok
+
+
+class Association(NamedTuple):
+    """Result of :func:`associate` for G gates and K detections."""
+
+    det_of_gate: Array  # (G,) int32: index of the detection fused into each gate
+    gate_mask: Array  # (G,) bool: the gate gets a measurement this frame
+    gate_of_det: Array  # (K,) int32: gate a detection is fused into, -1 if none
+    n_unmatched: Array  # int32: valid detections that were not fused
+
+
+def associate(gate_positions_m: Array, det_positions_m: Array, det_valid: Array,
+              threshold_m: Array) -> Association:
+    """Nearest-gate association (paper: coarse map, nearest by Euclidean distance).
+
+    Args:
+      gate_positions_m: ``(G, 3)`` predicted gate centres.
+      det_positions_m: ``(K, 3)`` back-projected detections; det_valid ``(K,)`` bool.
+      threshold_m: a detection farther than this from every gate is not fused.
+    """
+    diff = det_positions_m[:, None, :] - gate_positions_m[None, :, :]
+    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))  # (K, G)
+    nearest = jnp.argmin(dist, axis=1)
+    d_near = jnp.min(dist, axis=1)
+    candidate = det_valid & (d_near < threshold_m)
+    num_gates = gate_positions_m.shape[0]
+    claims = candidate[:, None] & (nearest[:, None] == jnp.arange(num_gates)[None, :])
+    cost = jnp.where(claims, d_near[:, None], jnp.inf)  # (K, G)
+    det_of_gate = jnp.argmin(cost, axis=0).astype(jnp.int32)
+    gate_mask = jnp.any(claims, axis=0)
+    k = jnp.arange(det_positions_m.shape[0])
+    fused = candidate & (det_of_gate[nearest] == k)
+    return Association(
+        det_of_gate=det_of_gate,
+        gate_mask=gate_mask,
+        gate_of_det=jnp.where(fused, nearest, -1).astype(jnp.int32),
+        n_unmatched=jnp.sum(det_valid & ~fused).astype(jnp.int32),
+    )
+
+
+class MapConfig(NamedTuple):
+    """Filter parameters shared by all gates (array leaves: vmappable for sweeps)."""
+
+    Q: Array  # (4, 4) process noise per frame
+    noise: NoiseModel
+    gate_threshold_m: Array  # association threshold (see module docstring)
+    yaw_period_rad: Array  # pi: gates are symmetric
+
+
+def default_config(frame_rate_hz: float = 50.0) -> MapConfig:
+    """Q: random walk of 0.05 m/sqrt(s) in position and 0.02 rad/sqrt(s) in yaw."""
+    per_s = jnp.array([0.05, 0.05, 0.05, 0.02]) ** 2
+    return MapConfig(Q=jnp.diag(per_s / frame_rate_hz), noise=default_noise(),
+                     gate_threshold_m=jnp.asarray(2.25),
+                     yaw_period_rad=jnp.asarray(math.pi))
+
+
+class StepOutput(NamedTuple):
+    """Per-frame output of :func:`map_step` (besides the new map)."""
+
+    posterior: GaussState  # (G, 4), (G, 4, 4)
+    det_world: Array  # (K, 4) back-projected detections
+    det_valid: Array  # (K,)
+    association: Association
+
+
+def map_step(gates: GaussState, frame: FrameDetections, camera: fisheye.Camera,
+             config: MapConfig, model: str = WORLD,
+             mount: fisheye.Mount | None = None) -> tuple[GaussState, StepOutput]:
+    """One frame for a map of G gates: predict all, associate, update the matched ones.
+
+    ``gates``: ``mean (G, 4)``, ``cov (G, 4, 4)``. The association uses the back-projected
+    positions in both models; the update fuses the world measurement (model ``"world"``)
+    or the raw network output (model ``"camera"``) of the associated detection.
+    """
+    prior = predict(gates, config.Q)
+    det_world, det_valid = detections_to_world(frame, camera, mount)
+    assoc = associate(prior.mean[:, :3], det_world[:, :3], det_valid,
+                      config.gate_threshold_m)
+    R_all = measurement_noise(frame.raw[:, 2], config.noise, model)  # (K, 4, 4)
+    z_all = det_world if model == WORLD else frame.raw
+    z = z_all[assoc.det_of_gate]
+    R = R_all[assoc.det_of_gate]
+    h = _model_fn(model)
+    if model == CAMERA:
+        upd = jax.vmap(lambda s, z_g, R_g, m_g: update(
+            s, z_g, R_g, h, (camera, frame.pose, mount), m_g, config.yaw_period_rad))
+    else:
+        upd = jax.vmap(lambda s, z_g, R_g, m_g: update(
+            s, z_g, R_g, h, (), m_g, config.yaw_period_rad))
+    post = upd(prior, z, R, assoc.gate_mask)
+    return post, StepOutput(post, det_world, det_valid, assoc)
+
+
+def run_map(init: GaussState, frames: FrameDetections, camera: fisheye.Camera,
+            config: MapConfig, model: str = WORLD,
+            mount: fisheye.Mount | None = None) -> StepOutput:
+    """:func:`map_step` over T frames (``lax.scan``); ``frames`` leaves have a leading T.
+
+    Returns the :class:`StepOutput` of every frame (leading T axis). ``vmap`` it over
+    independent flights (``init`` and ``frames`` with a leading flight axis).
+    """
+
+    def step(gates, frame):
+        return map_step(gates, frame, camera, config, model, mount)
+
+    _, out = jax.lax.scan(step, init, frames)
+    return out
+
+
+def initial_map(coarse_map: Array, position_std_m: Array, yaw_std_rad: Array) -> GaussState:
+    """Filters seeded from the coarse map ``(G, 4)`` with diagonal prior covariance."""
+    coarse_map = jnp.asarray(coarse_map)
+    std = jnp.concatenate([jnp.broadcast_to(jnp.asarray(position_std_m, coarse_map.dtype), (3,)),
+                           jnp.asarray(yaw_std_rad, coarse_map.dtype)[None]])
+    cov = jnp.broadcast_to(jnp.diag(std * std), coarse_map.shape[:-1] + (4, 4))
+    return GaussState(coarse_map, cov)

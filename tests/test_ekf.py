@@ -1,0 +1,299 @@
+"""gatejax.ekf against filterpy's ExtendedKalmanFilter (float64), plus association and batching."""
+
+import math
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from filterpy.kalman import ExtendedKalmanFilter
+
+from gatejax import ekf
+from gatejax import fisheye as fe
+
+T = 40
+
+
+def np_wrap(a, period):
+    """Independent wrap to (-period/2, period/2] (the synthetic labels' convention)."""
+    return -((-a + period / 2) % period - period / 2)
+
+
+def random_spd(rng, n, scale):
+    A = rng.normal(size=(n, n))
+    return scale * (A @ A.T / n + 0.1 * np.eye(n))
+
+
+def camera_problem(rng):
+    """A gate ahead of the drone and T drone poses that keep it in view."""
+    gate = np.array([4.0, 0.5, 1.8, 0.3])
+    t = np.linspace(0, 1, T)
+    positions = np.stack([0.5 + 1.5 * t, -0.3 + 0.4 * t, 1.5 + 0.2 * np.sin(3 * t)], -1)
+    poses = fe.Pose(position_m=jnp.asarray(positions),
+                    yaw_rad=jnp.asarray(0.1 * np.sin(2 * t)),
+                    pitch_rad=jnp.asarray(0.05 + 0.02 * t),
+                    roll_rad=jnp.asarray(-0.04 * t))
+    return gate, poses
+
+
+def pose_at(poses, i):
+    return jax.tree_util.tree_map(lambda leaf: leaf[i], poses)
+
+
+def run_filterpy(init, Q, z, R, mask, hx, hjac, period):
+    kf = ExtendedKalmanFilter(dim_x=4, dim_z=4)
+    kf.x = init.mean.reshape(4, 1).copy()
+    kf.P = init.cov.copy()
+    kf.Q = Q.copy()
+
+    def residual(a, b):
+        y = a - b
+        y[ekf.YAW] = np_wrap(y[ekf.YAW], period)
+        return y
+
+    means, covs = [], []
+    for i in range(len(z)):
+        kf.predict()
+        if mask[i]:
+            kf.update(z[i].reshape(4, 1), lambda x: hjac(x[:, 0], i),
+                      lambda x: hx(x[:, 0], i).reshape(4, 1), R=R[i], residual=residual)
+        means.append(kf.x[:, 0].copy())
+        covs.append(kf.P.copy())
+    return np.array(means), np.array(covs)
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+@pytest.mark.parametrize("period", [math.pi, 2 * math.pi])
+def test_matches_filterpy(model, period):
+    rng = np.random.default_rng(hash((model, period)) % 2**32)
+    with jax.enable_x64(True):
+        camera = fe.authors_camera()
+        mount = fe.Mount()
+        if model == "world":
+            truth = rng.normal(size=4)
+            z_true = np.tile(truth, (T, 1))
+            std = np.array([0.2, 0.2, 0.2, 0.1])
+            poses = None
+            hx = lambda x, i: x
+            hjac = lambda x, i: np.eye(4)
+            h_args = ()
+        else:
+            truth, poses = camera_problem(rng)
+            h = jax.jit(ekf.camera_measurement)
+            jac = jax.jit(jax.jacfwd(ekf.camera_measurement))
+            hx = lambda x, i: np.asarray(h(jnp.asarray(x), camera, pose_at(poses, i), mount))
+            hjac = lambda x, i: np.asarray(jac(jnp.asarray(x), camera, pose_at(poses, i), mount))
+            z_true = np.stack([hx(truth, i) for i in range(T)])
+            std = np.array([2.0, 2.0, 0.1, 0.1])
+            h_args = (camera, poses, mount)
+        z = z_true + rng.normal(size=(T, 4)) * std
+        # yaw measurements near the wrap-around, so the residual wrapping is exercised
+        z[:, ekf.YAW] += period * rng.integers(-2, 3, size=T)
+        R = np.stack([random_spd(rng, 4, 1.0) * np.outer(std, std) for _ in range(T)])
+        mask = rng.uniform(size=T) < 0.7
+        mask[:3] = [True, False, True]
+        init = ekf.GaussState(truth + rng.normal(size=4) * [0.5, 0.5, 0.3, 0.2],
+                              random_spd(rng, 4, 0.3))
+        Q = random_spd(rng, 4, 1e-3)
+
+        out = jax.jit(ekf.filter_sequence, static_argnames="model")(
+            ekf.GaussState(jnp.asarray(init.mean), jnp.asarray(init.cov)), jnp.asarray(z),
+            jnp.asarray(R), jnp.asarray(mask), jnp.asarray(Q), model=model, h_args=h_args,
+            yaw_period_rad=period)
+        assert out.mean.dtype == jnp.float64
+        ref_mean, ref_cov = run_filterpy(init, Q, z, R, mask, hx, hjac, period)
+        np.testing.assert_allclose(np.asarray(out.mean), ref_mean, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(out.cov), ref_cov, rtol=1e-9, atol=1e-12)
+        # the estimate actually moved towards the truth (the test is not vacuous)
+        assert np.abs(wrapped_error(ref_mean[-1], truth, period)).max() < np.abs(
+            wrapped_error(init.mean, truth, period)).max() + 0.05
+        cov = np.asarray(out.cov)
+        np.testing.assert_array_equal(cov, np.swapaxes(cov, -1, -2))
+        assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def wrapped_error(x, truth, period):
+    e = np.asarray(x, float) - truth
+    e[ekf.YAW] = np_wrap(e[ekf.YAW], period)
+    return e
+
+
+def test_camera_measurement_matches_cv2_and_finite_differences():
+    with jax.enable_x64(True):
+        camera = fe.authors_camera()
+        mount = fe.Mount()
+        gate, poses = camera_problem(np.random.default_rng(0))
+        for i in (0, T // 2, T - 1):
+            pose = pose_at(poses, i)
+            z = np.asarray(ekf.camera_measurement(jnp.asarray(gate), camera, pose, mount))
+            # independent chain: numpy rotations, then cv2.fisheye.projectPoints
+            p_cam = np_world_to_camera(gate[None, :3], pose)[0]
+            K, D = fe.to_k_d(camera)
+            px, _ = cv2.fisheye.projectPoints(p_cam[None, None], np.zeros(3), np.zeros(3), K, D)
+            np.testing.assert_allclose(z[:2], px[0, 0], atol=1e-6)
+            np.testing.assert_allclose(z[2], np.linalg.norm(p_cam), rtol=1e-12)
+            np.testing.assert_allclose(z[3], gate[3] - float(pose.yaw_rad), rtol=1e-12)
+            J = np.asarray(jax.jacfwd(ekf.camera_measurement)(jnp.asarray(gate), camera, pose,
+                                                               mount))
+            eps = 1e-6
+            for j in range(4):
+                dx = np.zeros(4)
+                dx[j] = eps
+                fd = (np.asarray(ekf.camera_measurement(jnp.asarray(gate + dx), camera, pose,
+                                                        mount)) - np.asarray(
+                    ekf.camera_measurement(jnp.asarray(gate - dx), camera, pose, mount))) / (2 * eps)
+                np.testing.assert_allclose(J[:, j], fd, rtol=1e-5, atol=1e-6)
+
+
+def np_world_to_camera(points, pose, mount=fe.Mount()):
+    """Independent numpy chain (Eq. 7 inverted): world -> body -> optical frame."""
+    R_wb = rz(float(pose.yaw_rad)) @ ry(float(pose.pitch_rad)) @ rx(float(pose.roll_rad))
+    p_body = (np.asarray(points, float) - np.asarray(pose.position_m, float)) @ R_wb
+    R_bc = ry(float(mount.pitch_rad)) @ fe.OPTICAL_TO_BODY
+    return (p_body - np.asarray(mount.offset_m, float)) @ R_bc
+
+
+def rx(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def ry(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rz(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def test_wrap_angle():
+    a = jnp.array([-7.0, -math.pi, -1.0, 0.0, 1.0, math.pi, 7.0, math.pi / 2, -math.pi / 2])
+    for period in (math.pi, 2 * math.pi):
+        w = np.asarray(ekf.wrap_angle(a, period))
+        assert np.all(w > -period / 2 - 1e-12) and np.all(w <= period / 2 + 1e-12)
+        np.testing.assert_allclose(np.sin(2 * np.pi * (w - np.asarray(a)) / period), 0, atol=1e-6)
+        np.testing.assert_allclose(w, np_wrap(np.asarray(a), period), atol=1e-6)
+    assert float(ekf.wrap_angle(jnp.float32(math.pi))) == pytest.approx(math.pi)
+    assert float(ekf.wrap_angle(jnp.float32(math.pi / 2), math.pi)) == pytest.approx(math.pi / 2)
+
+
+def test_masked_update_is_predict_only():
+    state = ekf.GaussState(jnp.ones(4), jnp.eye(4))
+    Q = 0.01 * jnp.eye(4)
+    prior = ekf.predict(state, Q)
+    post = ekf.update(prior, jnp.zeros(4), jnp.eye(4), ekf.world_measurement, (), False)
+    np.testing.assert_array_equal(post.mean, prior.mean)
+    np.testing.assert_array_equal(post.cov, prior.cov)
+    post = ekf.update(prior, jnp.zeros(4), jnp.eye(4), ekf.world_measurement, (), True)
+    assert float(jnp.max(jnp.abs(post.mean))) < 0.6
+
+
+def test_yaw_symmetry_of_gates():
+    """A measurement pi away from the state is the same gate yaw (period pi), not a flip."""
+    state = ekf.GaussState(jnp.array([0.0, 0.0, 1.0, 0.1]), jnp.eye(4))
+    z = jnp.array([0.0, 0.0, 1.0, 0.1 + math.pi])
+    post = ekf.update(state, z, jnp.eye(4), ekf.world_measurement, (), True, math.pi)
+    assert float(post.mean[3]) == pytest.approx(0.1, abs=1e-6)
+    post = ekf.update(state, z, jnp.eye(4), ekf.world_measurement, (), True, 2 * math.pi)
+    assert abs(float(post.mean[3]) - 0.1) > 1.0
+
+
+def test_noise_trusts_distances_like_the_authors():
+    noise = ekf.default_noise()
+    s = np.asarray(ekf.trust_scale(jnp.array([1.0, 2.2, 2.7, 4.0, 6.0]), noise))
+    assert s[2] == 1.0 and s[1] == s[3] > 1.0 and s[0] == s[4] > s[1]
+    R = ekf.measurement_noise(jnp.array([2.7, 6.0]), noise, "camera")
+    assert R.shape == (2, 4, 4)
+    np.testing.assert_allclose(np.diag(R[0]), np.asarray(noise.camera_std) ** 2, rtol=1e-6)
+
+
+def test_associate_nearest_threshold_one_per_gate():
+    gates = jnp.array([[0.0, 0, 0], [4.5, 0, 0], [4.5, 4.5, 0]])
+    dets = jnp.array([
+        [0.3, 0.0, 0.0],   # gate 0
+        [4.0, 0.2, 0.0],   # gate 1 (nearer than the next one)
+        [5.5, 0.0, 0.0],   # gate 1 too, farther: unmatched
+        [10.0, 10.0, 0.0],  # beyond the threshold: unmatched
+        [4.5, 4.4, 0.0],   # gate 2 but not valid
+    ])
+    valid = jnp.array([True, True, True, True, False])
+    a = ekf.associate(gates, dets, valid, 2.25)
+    np.testing.assert_array_equal(a.gate_mask, [True, True, False])
+    np.testing.assert_array_equal(a.det_of_gate[:2], [0, 1])
+    np.testing.assert_array_equal(a.gate_of_det, [0, 1, -1, -1, -1])
+    assert int(a.n_unmatched) == 2
+    a = jax.jit(ekf.associate)(gates, dets, jnp.zeros(5, bool), 2.25)
+    assert not bool(jnp.any(a.gate_mask)) and int(a.n_unmatched) == 0
+
+
+def _world_frames(rng, truth, n_frames, k=3, dtype=jnp.float32):
+    """Oracle frames whose back-projection is the truth plus noise (model "world")."""
+    camera = fe.authors_camera()
+    t = np.arange(n_frames) / 50.0
+    positions = np.stack([-1.0 + 0.5 * t, 0.1 * t, 1.5 + 0 * t], -1)
+    poses = fe.Pose(position_m=jnp.asarray(positions, dtype), yaw_rad=jnp.zeros(n_frames, dtype),
+                    pitch_rad=jnp.zeros(n_frames, dtype), roll_rad=jnp.zeros(n_frames, dtype))
+    raws, masks = [], []
+    for i in range(n_frames):
+        pose = pose_at(poses, i)
+        p_cam = np_world_to_camera(truth[:, :3], pose)
+        px = cv2.fisheye.projectPoints(p_cam[:, None], np.zeros(3), np.zeros(3),
+                                       *fe.to_k_d(camera))[0][:, 0]
+        raw = np.concatenate([px + rng.normal(size=px.shape), np.linalg.norm(p_cam, axis=1)[:, None],
+                              (truth[:, 3] - float(pose.yaw_rad))[:, None]], -1)
+        raw = np.concatenate([raw, np.zeros((k - len(truth), 4))], 0)
+        raws.append(raw)
+        masks.append(np.r_[rng.uniform(size=len(truth)) < 0.8, np.zeros(k - len(truth), bool)])
+    return camera, ekf.FrameDetections(jnp.asarray(np.array(raws), dtype),
+                                       jnp.asarray(np.array(masks)), poses)
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+def test_run_map_converges_and_vmaps_over_flights(model):
+    rng = np.random.default_rng(3)
+    truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
+    camera, frames = _world_frames(rng, truth, 60)
+    config = ekf.default_config()
+    coarse = truth + np.array([[0.5, -0.3, 0.2, 0.2], [-0.4, 0.4, -0.2, -0.15]])
+    init = ekf.initial_map(jnp.asarray(coarse, jnp.float32), 0.5, 0.3)
+    run = jax.jit(ekf.run_map, static_argnames="model")
+    out = run(init, frames, camera, config, model=model)
+    err = np.abs(np.asarray(out.posterior.mean[-1]) - truth)
+    assert err[:, :3].max() < 0.25 and err[:, 3].max() < 0.05
+    assert np.asarray(out.association.gate_mask).sum() > 60
+    # two flights at once equal two separate runs
+    frames2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a[::-1]]), frames)
+    init2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a + 0.1]), init)
+    both = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)),
+                   static_argnums=4)(init2, frames2, camera, config, model)
+    second = run(jax.tree_util.tree_map(lambda a: a[1], init2),
+                 jax.tree_util.tree_map(lambda a: a[1], frames2), camera, config, model=model)
+    np.testing.assert_allclose(both.posterior.mean[1], second.posterior.mean, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(both.posterior.cov[1], second.posterior.cov, rtol=1e-5, atol=1e-8)
+
+
+def test_map_step_equals_single_gate_filter():
+    """The map's per-gate updates are filter_sequence's with the associated measurements."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(5)
+        truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
+        camera, frames = _world_frames(rng, truth, 25, dtype=jnp.float64)
+        config = ekf.default_config()
+        init = ekf.initial_map(jnp.asarray(truth + 0.2), 0.5, 0.3)
+        out = ekf.run_map(init, frames, camera, config, model="camera")
+        a = out.association
+        k = a.det_of_gate.T  # (G, T)
+        z = frames.raw[jnp.arange(25)[None, :], k]  # (G, T, 4)
+        R = ekf.measurement_noise(z[..., 2], config.noise, "camera")
+        single = jax.vmap(lambda m, P, z_g, R_g, mask_g: ekf.filter_sequence(
+            ekf.GaussState(m, P), z_g, R_g, mask_g, config.Q, "camera",
+            (camera, frames.pose, fe.Mount()), config.yaw_period_rad))(
+            init.mean, init.cov, z, R, a.gate_mask.T)
+        np.testing.assert_allclose(out.posterior.mean, np.swapaxes(single.mean, 0, 1),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out.posterior.cov, np.swapaxes(single.cov, 0, 1),
+                                   rtol=1e-12, atol=1e-15)
+        assert 10 < int(a.gate_mask.sum()) < 50
