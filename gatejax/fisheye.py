@@ -210,6 +210,7 @@ def theta_d_of_theta(theta, k):
 _THETA_GRID = 1024
 
 
+@jax.jit
 def theta_max(k) -> Array:
     """Largest ray angle the lens maps one-to-one: min(pi/2, first root of g').
 
@@ -263,6 +264,7 @@ def _theta_over_r(points):
     return ratio, r2
 
 
+@jax.jit
 def project(camera: Camera, points_cam: Array) -> Array:
     """Kannala-Brandt projection of optical-frame points (..., 3) to pixels (..., 2).
 
@@ -280,6 +282,7 @@ def project(camera: Camera, points_cam: Array) -> Array:
     return jnp.stack([u, v], axis=-1)
 
 
+@jax.jit
 def project_valid(camera: Camera, points_cam: Array) -> Array:
     """Mask (...,): the point is not the origin and its angle from the optical axis is
     below ``theta_max`` (so it is in front of the lens and inside its valid range)."""
@@ -326,7 +329,7 @@ def _newton_theta(theta_d, k, theta_hi):
 
 
 @jax.custom_jvp
-def solve_theta(theta_d, k, theta_hi):
+def _solve_theta(theta_d, k, theta_hi):
     """theta with g(theta; k) = theta_d (Eq. 4), exactly differentiable.
 
     The derivative is that of the exact solution (implicit function theorem),
@@ -336,11 +339,11 @@ def solve_theta(theta_d, k, theta_hi):
     return _newton_theta(theta_d, k, theta_hi)
 
 
-@solve_theta.defjvp
+@_solve_theta.defjvp
 def _solve_theta_jvp(primals, tangents):
     theta_d, k, theta_hi = primals
     dtheta_d, dk, _ = tangents
-    theta = solve_theta(theta_d, k, theta_hi)
+    theta = _solve_theta(theta_d, k, theta_hi)
     theta2 = theta * theta
     slope = jnp.maximum(_dpoly(theta2, k), jnp.finfo(theta.dtype).tiny)
     odd_powers = jnp.stack([theta * theta2 ** (i + 1) for i in range(4)], axis=-1)
@@ -348,10 +351,14 @@ def _solve_theta_jvp(primals, tangents):
     return theta, (dtheta_d - dg_dk) / slope
 
 
+solve_theta = jax.jit(_solve_theta)
+
+
 def _residual_tolerance(dtype):
     return float(jnp.finfo(dtype).eps) ** 0.75
 
 
+@jax.jit
 def pixel_rays(camera: Camera, pixels: Array) -> tuple[Array, Array]:
     """Unit rays (..., 3) in the optical frame for pixels (..., 2), and a valid mask.
 
@@ -372,7 +379,7 @@ def pixel_rays(camera: Camera, pixels: Array) -> tuple[Array, Array]:
     theta_d = jnp.sqrt(jnp.where(r2 > 0, r2, 1)) * (r2 > 0)  # grad 0, not NaN, at 0
     theta_hi = theta_max(k)
     in_range = theta_d < theta_d_of_theta(theta_hi, jax.lax.stop_gradient(k))
-    theta = solve_theta(jnp.where(in_range, theta_d, 0), k, theta_hi)
+    theta = _solve_theta(jnp.where(in_range, theta_d, 0), k, theta_hi)
     residual = jnp.abs(theta_d_of_theta(theta, k) - theta_d)
     valid = in_range & (jax.lax.stop_gradient(residual)
                         <= _residual_tolerance(dtype) * jnp.maximum(theta_d, 1))
@@ -387,6 +394,7 @@ def pixel_rays(camera: Camera, pixels: Array) -> tuple[Array, Array]:
     return dirs, valid
 
 
+@jax.jit
 def backproject(camera: Camera, pixels: Array, distance_m: Array) -> tuple[Array, Array]:
     """Points (..., 3) in the optical frame at ``distance_m`` (...) from the camera along
     the pixels' rays (Eq. 3-6), so |point| == distance_m; and the valid mask (...)."""
@@ -440,6 +448,7 @@ def _rot_z(a):
                       jnp.stack([z, z, o], -1)], -2)
 
 
+@jax.jit
 def rotation_matrix(yaw, pitch, roll) -> Array:
     """Body -> world rotation Rz(yaw) Ry(pitch) Rx(roll), shape (..., 3, 3)."""
     yaw, pitch, roll = jnp.broadcast_arrays(
@@ -456,6 +465,7 @@ def _mount_rotation(mount: Mount, dtype):
     return _rot_y(pitch) @ jnp.asarray(OPTICAL_TO_BODY, dtype)
 
 
+@jax.jit
 def camera_to_body(points_cam: Array, mount: Mount = Mount()) -> Array:
     """Eq. 7: p_body = Ry(pitch) OPTICAL_TO_BODY p_cam + offset. (..., 3) -> (..., 3)."""
     points_cam = jnp.asarray(points_cam)
@@ -464,6 +474,7 @@ def camera_to_body(points_cam: Array, mount: Mount = Mount()) -> Array:
     return _apply(R, points_cam.astype(dtype)) + jnp.asarray(mount.offset_m, dtype)
 
 
+@jax.jit
 def body_to_camera(points_body: Array, mount: Mount = Mount()) -> Array:
     """Inverse of :func:`camera_to_body`."""
     points_body = jnp.asarray(points_body)
@@ -479,6 +490,7 @@ def _pose_rotation(pose: Pose, dtype):
                            jnp.asarray(pose.roll_rad, dtype))
 
 
+@jax.jit
 def body_to_world(points_body: Array, pose: Pose) -> Array:
     """p_world = R(pose) p_body + position (..., 3)."""
     points_body = jnp.asarray(points_body)
@@ -487,6 +499,7 @@ def body_to_world(points_body: Array, pose: Pose) -> Array:
     return _apply(R, points_body.astype(dtype)) + jnp.asarray(pose.position_m, dtype)
 
 
+@jax.jit
 def world_to_body(points_world: Array, pose: Pose) -> Array:
     """p_body = R(pose)^T (p_world - position) (..., 3)."""
     points_world = jnp.asarray(points_world)
@@ -496,22 +509,26 @@ def world_to_body(points_world: Array, pose: Pose) -> Array:
                   points_world.astype(dtype) - jnp.asarray(pose.position_m, dtype))
 
 
+@jax.jit
 def camera_to_world(points_cam: Array, pose: Pose, mount: Mount = Mount()) -> Array:
     """Optical frame -> body (mount) -> world (pose), Eq. 7."""
     return body_to_world(camera_to_body(points_cam, mount), pose)
 
 
+@jax.jit
 def world_to_camera(points_world: Array, pose: Pose, mount: Mount = Mount()) -> Array:
     """World -> body -> optical frame (inverse of Eq. 7)."""
     return body_to_camera(world_to_body(points_world, pose), mount)
 
 
+@jax.jit
 def world_to_pixels(camera: Camera, points_world: Array, pose: Pose,
                     mount: Mount = Mount()) -> Array:
     """World points (..., 3) to pixels (..., 2); validity: ``world_to_pixels_valid``."""
     return project(camera, world_to_camera(points_world, pose, mount))
 
 
+@jax.jit
 def world_to_pixels_valid(camera: Camera, points_world: Array, pose: Pose,
                           mount: Mount = Mount()) -> Array:
     """Mask (...): the world point projects inside the lens's valid range."""
