@@ -25,8 +25,9 @@ import numpy as np
 from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW
 
 DEFAULT_THRESHOLD = 0.7
-# Scene labels in the column order of the paper's Table I; other labels follow, sorted.
-TABLE_I_LABELS = ("single", "multiple", "occlusion", "partial", "too_close")
+# Scene labels in the column order of the paper's Table I (with the synthetic set's names
+# "close" and "far" for "too close" and "too far"); other labels follow, sorted.
+TABLE_I_LABELS = ("single", "multiple", "occlusion", "partial", "close", "too_close", "far", "too_far")
 
 
 def per_sample(pred: Any, target: Any, threshold: float = DEFAULT_THRESHOLD) -> dict[str, np.ndarray]:

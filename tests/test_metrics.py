@@ -71,8 +71,8 @@ def test_threshold_is_strict_and_moves_precision_recall(example):
 
 
 def test_label_order_follows_table_i_then_sorted_rest():
-    labels = ["zeta", "too_close", "", "single", "distant", "partial", "single"]
-    assert metrics.label_order(labels) == ["single", "partial", "too_close", "distant", "zeta"]
+    labels = ["zeta", "far", "too_close", "", "single", "distant", "partial", "single", "close"]
+    assert metrics.label_order(labels) == ["single", "partial", "close", "too_close", "far", "distant", "zeta"]
 
 
 def test_empty_group_ratios_are_nan_and_shapes_are_checked():
