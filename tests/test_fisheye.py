@@ -174,3 +174,58 @@ def test_frame_chain_roundtrip_and_world_to_pixels():
     camera = fe.authors_camera()
     np.testing.assert_allclose(fe.world_to_pixels(camera, world, pose, mount),
                                fe.project(camera, points_cam), atol=1e-3)
+
+
+AUTHORS_ROS_YAML = """\
+image_width: 1440
+image_height: 1080
+camera_name: fisheye
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [635.3984250929781, 0, 715.4594697095278, 0, 635.3992921038243, 542.0308149398195, 0, 0, 1]
+distortion_model: equidistant
+distortion_coefficients:
+  rows: 1
+  cols: 4
+  data: [0.007258083582203451, -0.0024109130635207566, 0.00399062145907147, -0.0014809788398292363]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [635.3984250929781, 0, 715.4594697095278, 0, 0, 635.3992921038243, 542.0308149398195, 0, 0, 0, 1, 0]
+"""
+
+
+def test_camera_from_ros_yaml():
+    camera = fe.camera_from_ros_yaml(AUTHORS_ROS_YAML)
+    assert camera.size == (1440, 1080)
+    assert fe.camera_to_dict(fe.scaled(camera, (160, 120))) == fe.camera_to_dict(
+        fe.authors_camera())
+    fisheye = fe.camera_from_ros_yaml(AUTHORS_ROS_YAML.replace("equidistant", "fisheye"))
+    assert fe.camera_to_dict(fisheye) == fe.camera_to_dict(camera)
+    with pytest.raises(ValueError, match="not a fisheye model"):
+        fe.camera_from_ros_yaml(AUTHORS_ROS_YAML.replace("equidistant", "plumb_bob"))
+    with pytest.raises(ValueError, match="image_width"):
+        fe.camera_from_ros_yaml(AUTHORS_ROS_YAML.replace("image_width: 1440\n", ""))
+
+
+SHARED_CAMERA = fe.authors_camera()  # numpy leaves, used under both x64 settings
+
+
+@pytest.mark.parametrize("x64_first", [False, True])
+def test_closed_over_camera_under_both_x64_settings(x64_first):
+    """A camera closed over by a caller's jit works with and without x64 (jax 0.10 fails
+    to lower numpy arrays passed into a nested jit once x64 is toggled)."""
+    pixels = np.array([[10.0, 20.0], [80.0, 60.0]])
+    for x64 in (x64_first, not x64_first):
+        with jax.enable_x64(x64):
+            rays, valid = jax.jit(lambda p: fe.pixel_rays(SHARED_CAMERA, p))(
+                jnp.asarray(pixels))
+            assert rays.dtype == (jnp.float64 if x64 else jnp.float32)
+            assert bool(jnp.all(valid))
+            moved = jax.jit(lambda p: fe.camera_to_world(p, fe.Pose(jnp.zeros(3))))(rays)
+            assert moved.shape == (2, 3)
