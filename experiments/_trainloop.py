@@ -277,8 +277,8 @@ def train_and_evaluate(
         ``out_dir`` (which is then resumed).
       data_root: dataset folder (AU-DR format).
       out_dir: output folder (see the module docstring).
-      max_seconds: stop after the epoch during which this much training time has passed
-        (counted over resumes); None = no limit.
+      max_seconds: training-time budget (epochs incl. validation, counted over resumes): stop
+        when another epoch as long as the last one would exceed it; None = no limit.
       progress: show a tqdm bar.
       on_step: ``on_step(epoch, global_step)`` after every step (tests kill the process here).
       log: where one-line messages go.
@@ -400,8 +400,8 @@ def train_and_evaluate(
                 meta["finished"] = f"early stop: no better validation loss for {config.patience} epochs"
             elif meta["epoch"] >= config.epochs:
                 meta["finished"] = f"reached {config.epochs} epochs"
-            elif max_seconds is not None and meta["train_seconds"] >= max_seconds:
-                meta["finished"] = f"time limit of {max_seconds:.0f} s reached"
+            elif max_seconds is not None and meta["train_seconds"] + seconds > max_seconds:
+                meta["finished"] = f"time limit: another epoch would pass {max_seconds:.0f} s"
             if improved:
                 save_checkpoint(out / BEST, state, meta)
             save_checkpoint(out / LATEST, state, meta)

@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--patience", type=int, default=d.patience, help="early-stopping patience in epochs")
     ap.add_argument("--threshold", type=float, default=d.threshold, help="confidence threshold of validation metrics")
     ap.add_argument("--seed", type=int, default=d.seed)
-    ap.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this training time")
+    ap.add_argument("--max-minutes", type=float, default=None, help="training-time budget: stop before an epoch that would exceed it")
     ap.add_argument("--samples", type=int, default=None, help="size of the default synthetic set (without --data)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
