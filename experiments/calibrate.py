@@ -52,7 +52,10 @@ class Config:
     frames: int = 200                # flight frames used for the mount study (10 Hz)
     sensitivity_size: tuple = (160, 120)  # the network's input size: detections live here
     distances_m: tuple = (2.0, 5.0, 10.0)
-    pipeline_perturbations: int = 0  # unused unless the pipeline study runs
+    checkpoint: str | None = None    # pipeline: trained GateNet (else oracle detections)
+    pipeline_seeds: int = 4          # pipeline: detection-noise / coarse-map draws
+    pipeline_laps: int = 2
+    pipeline_draws: int = 8          # pipeline: calibrations drawn from the study-1 posterior
 
 
 # ------------------------------------------------------------------------- helpers
@@ -521,11 +524,176 @@ def pipeline_missing() -> str | None:
     return None
 
 
+def _pipeline_perturbations(calib: np.ndarray, planar_cov_160: np.ndarray | None,
+                            rng: np.random.Generator, draws: int):
+    """(name, calibration (12,)) pairs: the truth, one-parameter errors, and draws from
+    the posterior of the study-1 checkerboard calibration (scaled to 160x120)."""
+    out = [("truth", calib.copy())]
+
+    def shifted(i, delta):
+        c = calib.copy()
+        c[i] += delta
+        return c
+
+    for i, n in enumerate(("fx", "fy", "cx", "cy")):
+        out.append((f"{n} +1%", shifted(i, 0.01 * abs(calib[i]))))
+    for i in range(4, 8):
+        out.append((f"k{i - 3} +1%", shifted(i, 0.01 * abs(calib[i]))))
+    no_k = calib.copy()
+    no_k[4:8] = 0
+    out.append(("k1..k4 = 0", no_k))
+    for deg in (1.0, -1.0, 3.0):
+        out.append((f"pitch {deg:+g} deg", shifted(8, math.radians(deg))))
+    out.append(("offset x +1 cm", shifted(9, 0.01)))
+    out.append(("offset z +1 cm", shifted(11, 0.01)))
+    if planar_cov_160 is not None:
+        for j, d in enumerate(rng.multivariate_normal(np.zeros(8), planar_cov_160, draws)):
+            c = calib.copy()
+            c[:8] += d
+            out.append((f"checkerboard draw {j}", c))
+    return out
+
+
 def study_pipeline(cfg: Config, out: Path, quiet: bool) -> dict:
+    """A perturbed calibration through detections -> decode -> back-project -> EKF.
+
+    Detections do not depend on the calibration (the network sees pixels), so they are
+    made once per seed, from a trained GateNet when ``checkpoint`` is given (frames are
+    rendered) or else from experiments.track's oracle (truth + Table-I-like noise); the
+    EKF of experiments.track then runs once per perturbed calibration, vmapped.
+    """
     reason = pipeline_missing()
     if reason:
         raise RuntimeError(reason)
-    raise RuntimeError("the pipeline study is not implemented yet")
+    import jax
+    import jax.numpy as jnp
+
+    checkpoint = Path(cfg.checkpoint) if cfg.checkpoint else None
+    seeds, laps, draws = cfg.pipeline_seeds, cfg.pipeline_laps, cfg.pipeline_draws
+
+    from experiments import _track, track
+    from gatejax import calibration as cal
+    from gatejax import ekf
+    from gatejax import fisheye as fe
+
+    argv = (["--checkpoint", str(checkpoint)] if checkpoint else ["--oracle-noise", "1.0"])
+    targs = track.parse_args(argv + ["--laps", str(laps), "--seed", str(cfg.seed)]
+                             + (["--no-progress"] if quiet else []))
+    targs.map_noise_std = max(targs.map_noise, 0.05)  # as experiments.track.main
+    targs.map_yaw_std = 0.15
+
+    # the checkerboard posterior of study 1, scaled from 1440x1080 to 160x120
+    size_full = tuple(cfg.image_size)
+    board = cal.checkerboard_points(*cfg.board)
+    rng = np.random.default_rng(cfg.seed)
+    camera_full = fe.authors_camera(size_full)
+    _, _, clean = cal.synthetic_board_views(camera_full, board, cfg.views, rng)
+    planar = cal.calibrate_planar(jnp.asarray(clean + cfg.noise_px * rng.normal(size=clean.shape)),
+                                  jnp.asarray(board), size_full)
+
+    with jax.enable_x64(False):  # experiments.track runs the filter in float32
+        detector = track.Detector(targs)
+        size = tuple(detector.camera.size)
+        scale = np.diag([size[0] / size_full[0], size[1] / size_full[1],
+                         size[0] / size_full[0], size[1] / size_full[1], 1, 1, 1, 1])
+        cov_160 = scale @ np.asarray(planar.covariance) @ scale
+        calib = np.concatenate([np.asarray(cal.camera_to_vector(detector.camera), np.float64),
+                                np.asarray(cal.mount_to_vector(fe.Mount()), np.float64)])
+        perturbations = _pipeline_perturbations(calib, cov_160, rng, draws)
+        names = [p[0] for p in perturbations]
+        calibs = jnp.asarray(np.stack([p[1] for p in perturbations]), jnp.float32)
+
+        gates = _track.default_track()
+        flight = _track.fly(gates, targs.laps, targs.speed, targs.rate)
+        poses = flight.poses(jnp.float32)
+        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), seeds)
+        t0 = time.perf_counter()
+        frames = []
+        for s in _progress(range(seeds), seeds, "detect", quiet):
+            if checkpoint and s > 0:
+                frames.append(frames[0])  # the network is deterministic: reuse its output
+            else:
+                frames.append(detector(keys[s], jnp.asarray(flight.gates_true), poses))
+        frames = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
+        t_detect = time.perf_counter() - t0
+        map_rng = np.random.default_rng(cfg.seed + 7)
+        coarse = np.stack([track.coarse_map(map_rng, gates, targs.map_noise_std,
+                                            targs.map_yaw_std) for _ in range(seeds)])
+        init = ekf.initial_map(jnp.asarray(coarse, jnp.float32), targs.map_noise_std,
+                               targs.map_yaw_std)
+        config = ekf.default_config(targs.rate)
+
+        def one(c, init_s, frames_s):
+            camera = cal.vector_to_camera(c[:8], size)
+            return ekf.run_map(init_s, frames_s, camera, config, targs.model,
+                               cal.vector_to_mount(c[8:12])).posterior.mean
+
+        # perturbations (inner) x seeds (outer): one compiled program
+        run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, None, None)), in_axes=(None, 0, 0)))
+        means, t_ekf = timed(lambda: run(calibs, init, frames), 1)
+        means = np.asarray(means)  # (S, P, T, G, 4)
+
+    gates_true = np.asarray(flight.gates_true)
+    rows, per = [], {}
+    for p, name in enumerate(names):
+        final, nxt, frac, yaw = [], [], [], []
+        for s in range(seeds):
+            pos_err, yaw_err = _track.map_errors(means[s, p], gates_true)
+            final.append(float(np.mean(pos_err[-1])))
+            yaw.append(float(np.degrees(np.mean(yaw_err[-1]))))
+            errs = [r["position_error_m"] for r in track.next_gate_errors(flight, means[s, p],
+                                                                          gates_true)]
+            nxt.append(float(np.mean(errs)))
+            frac.append(float(np.mean(np.array(errs) < 0.25)))
+        per[name] = {"final_map_error_m": final, "next_gate_error_at_pass_m": nxt,
+                     "fraction_next_gate_below_0.25m": frac, "final_yaw_error_deg": yaw}
+        rows.append([name, float(np.mean(final)), float(np.mean(final)) - 0.0,
+                     float(np.mean(nxt)), float(np.mean(frac)), float(np.mean(yaw))])
+    base = rows[0][1]
+    for r in rows:
+        r[2] = r[1] - base
+    draw_rows = [r for r in rows if r[0].startswith("checkerboard draw")]
+    table_rows = [r for r in rows if not r[0].startswith("checkerboard draw")]
+    if draw_rows:
+        table_rows.append([f"checkerboard posterior ({len(draw_rows)} draws, mean)",
+                           *[float(np.mean([r[i] for r in draw_rows])) for i in range(1, 6)]])
+        table_rows.append([f"checkerboard posterior (worst draw)",
+                           *max(draw_rows, key=lambda r: r[1])[1:]])
+    source = (f"GateNet checkpoint {checkpoint}" if checkpoint else
+              "oracle detections (truth + 1 px / 2% / 0.03 rad noise, 5% misses; no trained "
+              "checkpoint used)")
+    text = format_table(
+        ["calibration used by the filter", "final map err m", "vs truth m",
+         "next-gate err at pass m", "next-gate < 0.25 m", "final yaw err deg"],
+        table_rows, title=(
+            f"pipeline: {source} -> decode -> back-project -> associate -> EKF "
+            f"({targs.model} model), {laps} laps, {len(flight.time_s)} frames at "
+            f"{targs.rate:g} Hz, mean over {seeds} seeds (detection noise + coarse map); "
+            "the detections are made with the true calibration"))
+    text += (f"\ntime: detections {t_detect:.1f} s; {len(names)} calibrations x {seeds} seeds "
+             f"of EKF in one vmapped program: {t_ekf['first_wall_s']:.1f} s with jit, "
+             f"{t_ekf['median_wall_s']:.2f} s warm")
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 5))
+    labels = [r[0] for r in table_rows]
+    ax.barh(range(len(labels)), [r[1] for r in table_rows], color="tab:blue")
+    ax.axvline(base, color="k", lw=0.8, ls="--", label="true calibration")
+    ax.set(yticks=range(len(labels)), xlabel="final map position error (m), mean of gates",
+           title="map error per calibration perturbation")
+    ax.set_yticklabels(labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "pipeline_map_error.png", dpi=110)
+    plt.close(fig)
+
+    payload = {"source": source, "checkpoint": str(checkpoint) if checkpoint else None,
+               "names": names, "calibrations": np.asarray(calibs, np.float64),
+               "per_perturbation": per, "table_rows": table_rows,
+               "timing": {"detect_s": t_detect, "ekf": t_ekf}, "seeds": seeds, "laps": laps,
+               "frames": len(flight.time_s), "table": text}
+    return {"text": text, "json": payload, "plots": ["pipeline_map_error.png"]}
 
 
 RUNNERS = {"intrinsics": study_intrinsics, "mount": study_mount,
@@ -555,6 +723,10 @@ def main(argv=None) -> int:
                     help="flight frames (mount study, default 200)")
     ap.add_argument("--repeats", type=int, default=Config.repeats,
                     help="timing repeats (default 5)")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="pipeline: a trained GateNet checkpoint (default: oracle detections)")
+    ap.add_argument("--pipeline-seeds", type=int, default=Config.pipeline_seeds,
+                    help="pipeline: detection-noise and coarse-map draws (default 4)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
 
@@ -568,14 +740,18 @@ def main(argv=None) -> int:
         ap.error(f"unknown study {args.study!r}; choose one of {', '.join(STUDIES)} or 'all'")
     if args.study == "pipeline" and pipeline_missing():
         ap.error(pipeline_missing())
-    for name in ("views", "trials", "frames", "repeats"):
+    for name in ("views", "trials", "frames", "repeats", "pipeline_seeds"):
         if getattr(args, name) < (2 if name == "trials" else 1):
-            ap.error(f"--{name} is too small")
+            ap.error(f"--{name.replace('_', '-')} is too small")
     if args.noise_px < 0:
         ap.error("--noise-px must be >= 0")
 
+    if args.checkpoint is not None and not args.checkpoint.exists():
+        ap.error(f"checkpoint {args.checkpoint} does not exist")
     cfg = Config(seed=args.seed, noise_px=args.noise_px, views=args.views,
-                 trials=args.trials, frames=args.frames, repeats=args.repeats)
+                 trials=args.trials, frames=args.frames, repeats=args.repeats,
+                 checkpoint=str(args.checkpoint) if args.checkpoint else None,
+                 pipeline_seeds=args.pipeline_seeds)
     args.out.mkdir(parents=True, exist_ok=True)
 
     import jax

@@ -207,3 +207,14 @@ def test_posterior_covariance_of_linear_least_squares():
         cond = cal.conditional_std(cov, jnp.array([0]))
         np.testing.assert_allclose(cond, np.sqrt(res[0] / 47 / (A[:, 0] @ A[:, 0])),
                                    rtol=1e-8)
+
+
+def test_cli_help_and_unknown_study(capsys, tmp_path):
+    from experiments import calibrate
+
+    with pytest.raises(SystemExit) as e:
+        calibrate.main(["--help"])
+    assert e.value.code == 0 and "--study" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        calibrate.main(["--study", "nope", "--out", str(tmp_path)])
+    assert e.value.code == 2 and "unknown study 'nope'" in capsys.readouterr().err
