@@ -1,0 +1,114 @@
+"""Training many configurations of one grid size at once (PureJaxRL-style), or one by one.
+
+Configurations that share a grid and input size have identical shapes, so their train
+states stack along a leading "config" axis. Three strategies train such a stack for one
+epoch; each is the same math as :func:`gatejax.train.train_epoch` applied to every
+configuration (tests check they agree):
+
+* ``"sequential"``: one compiled epoch, called once per configuration;
+* ``"vmap"``: ``jax.jit(jax.vmap(train_epoch))`` -- one program for the whole stack
+  (vmapped convolutions become grouped convolutions);
+* ``"map"``: ``lax.map`` over the stack inside one program (a compiled loop: one program,
+  no grouped convolutions).
+
+With several devices the stack is sharded along its config axis with ``jax.sharding``
+(XLA's SPMD partitioner splits the vmapped program across devices); see :func:`shard`.
+Which strategy is fastest depends on the backend; ``benchmarks/sweep.py`` measures it.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from gatejax import train
+
+STRATEGIES = ("sequential", "vmap", "map")
+
+
+def stack(trees: Sequence[Any]) -> Any:
+    """Stack pytrees of equal structure along a new leading axis (static fields must agree)."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def unstack(tree: Any, k: int) -> list[Any]:
+    """The ``k`` pytrees of a stacked pytree."""
+    return [jax.tree_util.tree_map(lambda x, i=i: x[i], tree) for i in range(k)]
+
+
+def stack_weights(weights: Sequence[train.LossWeights]) -> train.LossWeights:
+    """A :class:`LossWeights` of float32 ``(K,)`` arrays from K weightings."""
+    return train.LossWeights(*(jnp.asarray([float(w[i]) for w in weights], jnp.float32) for i in range(5)))
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _epoch_one(state, data, order, weights):
+    return train.train_epoch(state, data, order, weights)
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _epoch_vmap(states, data, orders, weights):
+    return jax.vmap(train.train_epoch, in_axes=(0, None, 0, 0))(states, data, orders, weights)
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _epoch_map(states, data, orders, weights):
+    return jax.lax.map(lambda xs: train.train_epoch(xs[0], data, xs[1], xs[2]), (states, orders, weights))
+
+
+def train_epochs(
+    strategy: str,
+    states: Any,
+    data: dict[str, jax.Array],
+    orders: jax.Array,
+    weights: train.LossWeights,
+) -> tuple[Any, dict[str, jax.Array]]:
+    """One epoch for every configuration of a stack.
+
+    Args:
+      strategy: one of :data:`STRATEGIES`.
+      states: stacked :class:`~gatejax.train.TrainState` (leading axis K); donated.
+      data: the training set as device arrays (shared by all configurations).
+      orders: ``(K, steps, B)`` batch indices per configuration (seeds may differ).
+      weights: stacked lambdas, each ``(K,)``.
+
+    Returns:
+      ``(states, metrics)``, metrics ``(K, steps)`` per name.
+    """
+    if strategy == "vmap":
+        return _epoch_vmap(states, data, orders, weights)
+    if strategy == "map":
+        return _epoch_map(states, data, orders, weights)
+    if strategy == "sequential":
+        k = orders.shape[0]
+        outs = [
+            _epoch_one(s, data, orders[i], jax.tree_util.tree_map(lambda w, i=i: w[i], weights))
+            for i, s in enumerate(unstack(states, k))
+        ]
+        return stack([o[0] for o in outs]), stack([o[1] for o in outs])
+    raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
+
+
+def config_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh named ``"config"`` over ``devices`` (default: all local devices)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return Mesh(np.asarray(devices), ("config",))
+
+
+def shard(tree: Any, mesh: Mesh) -> Any:
+    """Place a stacked pytree with its leading (config) axis split over ``mesh``.
+
+    The number of configurations must be a multiple of the mesh size (pad the stack).
+    """
+    spec = NamedSharding(mesh, PartitionSpec("config"))
+    return jax.device_put(tree, spec)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """Place a pytree (e.g. the shared training data) whole on every device of ``mesh``."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
