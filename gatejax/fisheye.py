@@ -228,32 +228,38 @@ def theta_d_of_theta(theta, k):
     return theta * _poly(theta * theta, k)
 
 
-_THETA_GRID = 1024
+def _ddpoly(theta, k):
+    """g''(theta)."""
+    t2 = theta * theta
+    return theta * (6 * k[0] + t2 * (20 * k[1] + t2 * (42 * k[2] + t2 * 72 * k[3])))
+
+
+_THETA_GRID = 2048
+_THETA_NEWTON_STEPS = 6
 
 
 @_jit
 def theta_max(k) -> Array:
     """Largest ray angle the lens maps one-to-one: min(pi/2, first root of g').
 
-    The first root is bracketed on a 1024-point grid over (0, pi/2] and refined by
-    bisection; it is a constant of the camera (no gradient flows through it).
+    The first theta where g' <= 0 is bracketed on a 2048-point grid over [0, pi/2] (an
+    excursion of g' below zero narrower than 0.8 mrad could be missed) and refined by 6
+    Newton steps on g' kept inside the bracket. No sequential loop: microseconds per
+    call. A constant of the camera: no gradient flows through it.
     """
     k = jax.lax.stop_gradient(jnp.asarray(k))
     dtype = _float_dtype(k)
     half_pi = jnp.asarray(math.pi / 2, dtype)
     grid = jnp.linspace(0, half_pi, _THETA_GRID + 1, dtype=dtype)
     bad = _dpoly(grid * grid, k) <= 0
-    any_bad = jnp.any(bad)
-    first = jnp.argmax(bad)  # grid[0] = 0 has g' = 1 > 0, so first >= 1 when any_bad
-
-    def bisect(_, bracket):
-        lo, hi = bracket
-        mid = 0.5 * (lo + hi)
-        mid_bad = _dpoly(mid * mid, k) <= 0
-        return jnp.where(mid_bad, lo, mid), jnp.where(mid_bad, mid, hi)
-
-    lo, _ = jax.lax.fori_loop(0, 60, bisect, (grid[first - 1], grid[first]))
-    return jnp.where(any_bad, lo, half_pi)
+    first = jnp.maximum(jnp.argmax(bad), 1)  # g'(0) = 1 > 0: the first bad index is >= 1
+    lo, hi = grid[first - 1], grid[first]
+    theta = hi
+    for _ in range(_THETA_NEWTON_STEPS):
+        slope = _ddpoly(theta, k)
+        step = _dpoly(theta * theta, k) / jnp.where(slope == 0, -1, slope)
+        theta = jnp.clip(theta - step, lo, hi)
+    return jnp.where(jnp.any(bad), theta, half_pi)
 
 
 # ----------------------------------------------------------------------- projection
@@ -355,6 +361,27 @@ def _newton_theta(theta_d, k, theta_hi):
     return theta
 
 
+@jax.custom_batching.custom_vmap
+def _newton_theta_batchable(theta_d, k, theta_hi):
+    return _newton_theta(theta_d, k, theta_hi)
+
+
+@_newton_theta_batchable.def_vmap
+def _newton_theta_vmap_rule(axis_size, in_batched, theta_d, k, theta_hi):
+    """Under vmap with one camera, solve the whole batch as one array.
+
+    The solve is elementwise, so this is exact. JAX's generic while_loop rule would
+    instead batch the loop counter and select every carry each iteration (about 2x the
+    work at 1e6 points). With batched cameras the generic rule is used.
+    """
+    theta_d_batched, k_batched, hi_batched = in_batched
+    if k_batched or hi_batched:
+        axes = tuple(0 if b else None for b in in_batched)
+        return jax.vmap(_newton_theta, in_axes=axes, axis_size=axis_size)(
+            theta_d, k, theta_hi), True
+    return _newton_theta_batchable(theta_d, k, theta_hi), theta_d_batched
+
+
 @jax.custom_jvp
 def _solve_theta(theta_d, k, theta_hi):
     """theta with g(theta; k) = theta_d (Eq. 4), exactly differentiable.
@@ -363,7 +390,7 @@ def _solve_theta(theta_d, k, theta_hi):
     d theta = (d theta_d - sum_i theta^(2i+1) d k_i) / g'(theta), not that of the
     truncated iteration. ``theta_hi`` (the lens limit) gets no derivative.
     """
-    return _newton_theta(theta_d, k, theta_hi)
+    return _newton_theta_batchable(theta_d, k, theta_hi)
 
 
 @_solve_theta.defjvp

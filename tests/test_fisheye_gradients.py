@@ -255,3 +255,20 @@ def test_vmap_jit_and_batch_shapes():
     g = jax.grad(lambda d: jnp.sum(jax.vmap(fe.backproject, in_axes=(None, 0, 0))(
         camera, pixels.reshape(-1, 2), d)[0] ** 2))(distance.reshape(-1))
     np.testing.assert_allclose(g, 2 * distance.reshape(-1), rtol=1e-5)
+
+
+def test_vmap_rule_composes_with_autodiff_and_nesting():
+    camera = fe.authors_camera()
+    rng = np.random.default_rng(13)
+    pixels = jnp.asarray(rng.uniform([0, 0], [160, 120], (3, 4, 2)), jnp.float32)
+    rays, _ = fe.pixel_rays(camera, pixels)
+    nested = jax.vmap(jax.vmap(lambda p: fe.pixel_rays(camera, p)[0]))(pixels)
+    np.testing.assert_allclose(nested, rays, atol=1e-6)
+    jac = jax.vmap(jax.jacfwd(lambda p: fe.pixel_rays(camera, p)[0]))(pixels[0])
+    jac_rev = jax.vmap(jax.jacrev(lambda p: fe.pixel_rays(camera, p)[0]))(pixels[0])
+    np.testing.assert_allclose(jac, jac_rev, rtol=1e-5, atol=1e-7)
+    # per-example camera gradients: vmap over (camera, pixel) pairs of grad
+    cams = jax.tree.map(lambda v: jnp.stack([jnp.asarray(v)] * 4), camera)
+    grads = jax.vmap(jax.grad(lambda c, p: fe.pixel_rays(c, p)[0][0]))(cams, pixels[0])
+    single = jax.grad(lambda c, p: fe.pixel_rays(c, p)[0][0])(camera, pixels[0, 1])
+    np.testing.assert_allclose(grads.k[1], single.k, rtol=1e-5, atol=1e-7)
