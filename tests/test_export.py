@@ -102,7 +102,11 @@ def test_graph_is_clean_and_documented(exported, grid, fold_bn):
     # Static shapes only: no run-time shape arithmetic left from the dynamic batch.
     assert not ops & {"Shape", "Gather", "Concat", "Squeeze", "Unsqueeze"}
     assert ("BatchNormalization" in ops) == (not fold_bn)
-    assert sum(n.op_type == "Conv" for n in m.graph.node) == 6
+    convs = [n for n in m.graph.node if n.op_type == "Conv"]
+    assert len(convs) == 6
+    for conv in convs:  # explicit padding, no auto_pad
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in conv.attribute}
+        assert "auto_pad" not in attrs and attrs["pads"] == [1, 1, 1, 1]
 
 
 def test_onnxruntime_logs_no_warnings_and_the_check_can_fail(exported):
