@@ -36,6 +36,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 STUDIES = ("intrinsics", "mount", "sensitivity", "pipeline")
+POSE_NOISE_M = 0.001  # mount study: mocap-like pose error, per axis
+POSE_NOISE_DEG = 0.1
 
 
 @dataclass(frozen=True)
@@ -156,15 +158,85 @@ def _progress(iterable, total, desc, quiet):
     return tqdm(iterable, total=total, desc=desc, leave=False, file=sys.stderr)
 
 
+# ---------------------------------------------------------- shared synthetic problems
+
+
+def _planar_problem(cfg: Config):
+    """(truth (8,), board (N, 3), noise-free pixels (V, N, 2), rng) of study 1."""
+    from gatejax import calibration as cal
+    from gatejax import fisheye as fe
+
+    camera = fe.authors_camera(tuple(cfg.image_size))
+    board = cal.checkerboard_points(*cfg.board)
+    rng = np.random.default_rng(cfg.seed)
+    _, _, clean = cal.synthetic_board_views(camera, board, cfg.views, rng)
+    return np.asarray(cal.camera_to_vector(camera)), board, clean, rng
+
+
+def _flight_problem(cfg: Config):
+    """(truth (12,), gate points (P, 3), poses (F,), pixels (F, P, 2), mask (F, P), start
+    (12,), rng) of study 2."""
+    import jax
+    import jax.numpy as jnp
+
+    from gatejax import calibration as cal
+    from gatejax import fisheye as fe
+
+    size = tuple(cfg.image_size)
+    truth = np.concatenate([np.asarray(cal.camera_to_vector(fe.authors_camera(size))),
+                            np.asarray(cal.mount_to_vector(fe.Mount()))])
+    centres, yaws, coef = cal.circle_track()
+    points = cal.gate_points(centres, yaws)
+    rng = np.random.default_rng(cfg.seed + 1)
+    poses = jax.tree.map(jnp.asarray, cal.circle_flight(cfg.frames, rng, height_coef=coef))
+    clean, mask = cal.flight_pixels(jnp.asarray(truth), jnp.asarray(points), poses, size)
+    # no calibration known: generic lens, camera assumed level and at the body origin
+    start = np.concatenate([np.asarray(cal.camera_to_vector(cal.initial_camera(size))),
+                            [0.0, 0.0, 0.0, 0.0]])
+    return truth, points, poses, np.asarray(clean), np.asarray(mask), start, rng
+
+
+def _scale_covariance(cov: np.ndarray, from_size, to_size) -> np.ndarray:
+    """A covariance of intrinsics (+ mount) re-expressed for images resized to to_size."""
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    d = np.ones(cov.shape[0])
+    d[:4] = [sx, sy, sx, sy]
+    return cov * d[:, None] * d[None, :]
+
+
+def _posteriors(cfg: Config, to_size) -> dict:
+    """Posterior covariances (12, 12) at ``to_size`` of one noisy study-1 calibration
+    (intrinsics; the mount exact) and one noisy study-2 calibration (all 12)."""
+    import jax.numpy as jnp
+
+    from gatejax import calibration as cal
+
+    size = tuple(cfg.image_size)
+    _, board, clean, rng = _planar_problem(cfg)
+    planar = cal.calibrate_planar(
+        jnp.asarray(clean + cfg.noise_px * rng.normal(size=clean.shape)), jnp.asarray(board),
+        size)
+    cov_planar = np.zeros((12, 12))
+    cov_planar[:8, :8] = np.asarray(planar.covariance)
+    _, points, poses, fclean, mask, start, frng = _flight_problem(cfg)
+    flight = cal.calibrate_flight(
+        jnp.asarray(fclean + cfg.noise_px * frng.normal(size=fclean.shape)), jnp.asarray(mask),
+        jnp.asarray(points), poses, size, jnp.asarray(start))
+    return {"checkerboard": _scale_covariance(cov_planar, size, to_size),
+            "flight": _scale_covariance(np.asarray(flight.covariance), size, to_size)}
+
+
 # ------------------------------------------------------------------ study 1: intrinsics
 
 
-def _cv2_calibrate(board, pixels, size):
+CV2_DEFAULT_EPS = float(np.finfo(np.float64).eps)  # cv2.fisheye.calibrate's default criteria
+
+
+def _cv2_calibrate(board, pixels, size, eps=CV2_DEFAULT_EPS):
     import cv2
 
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100,
-                float(np.finfo(np.float64).eps))  # OpenCV's default criteria
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, eps)
     rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
         [board[None].astype(np.float64)] * len(pixels),
         [p[None].astype(np.float64) for p in pixels], tuple(size), np.zeros((3, 3)),
@@ -186,35 +258,35 @@ def _cv2_rms(board, pixels, K, D, rvecs, tvecs):
 
 
 def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
+    import jax
     import jax.numpy as jnp
 
     from gatejax import calibration as cal
     from gatejax import fisheye as fe
 
     size = tuple(cfg.image_size)
-    camera = fe.authors_camera(size)
-    truth = np.asarray(cal.camera_to_vector(camera))
-    board = cal.checkerboard_points(*cfg.board)
-    rng = np.random.default_rng(cfg.seed)
-    _, _, clean = cal.synthetic_board_views(camera, board, cfg.views, rng)
+    truth, board, clean, rng = _planar_problem(cfg)
     start = np.asarray(cal.camera_to_vector(cal.initial_camera(size)))
 
     def ours(pixels):
         return cal.calibrate_planar(jnp.asarray(pixels), jnp.asarray(board), size)
 
-    def theirs(pixels):
-        rms, K, D, rv, tv = _cv2_calibrate(board, pixels, size)
+    def theirs(pixels, eps=CV2_DEFAULT_EPS):
+        rms, K, D, rv, tv = _cv2_calibrate(board, pixels, size, eps)
         return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D.ravel()]), rms, (K, D, rv, tv)
 
+    # one noisy data set: the side-by-side table and the timings (the first call compiles)
+    noisy = clean + cfg.noise_px * rng.normal(size=clean.shape)
+    res, t_ours = timed(lambda: ours(noisy), cfg.repeats)
+    (cv_params, cv_rms_reported, cv_sol), t_cv = timed(lambda: theirs(noisy), cfg.repeats)
+    # OpenCV's default stops only at 100 iterations here; a practical tolerance:
+    (cv_fast, _, cv_fast_sol), t_cv_fast = timed(lambda: theirs(noisy, 1e-10), cfg.repeats)
+    cv_fast_rms = _cv2_rms(board, noisy, *cv_fast_sol)
+    cv_fast_diff = float(np.max(np.abs(cv_fast - cv_params) / np.asarray(res.std)))
     # noise-free: both should return the truth
     exact_ours = ours(clean)
     exact_cv = theirs(clean)[0]
     rel = lambda v: np.abs(np.asarray(v) - truth) / np.abs(truth)
-
-    # one noisy data set: the side-by-side table and the timings
-    noisy = clean + cfg.noise_px * rng.normal(size=clean.shape)
-    res, t_ours = timed(lambda: ours(noisy), cfg.repeats)
-    (cv_params, cv_rms_reported, cv_sol), t_cv = timed(lambda: theirs(noisy), cfg.repeats)
     cv_rms = _cv2_rms(board, noisy, *cv_sol)
     est, std = np.asarray(res.intrinsics), np.asarray(res.std)
     map_ours = [float(v) for v in cal.mapping_error_px(jnp.asarray(est), jnp.asarray(truth), size)]
@@ -222,16 +294,26 @@ def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
                                                      size)]
 
     # Monte-Carlo: new noise on the same views; estimator spread vs posterior std
+    obs_all = clean + cfg.noise_px * rng.normal(size=(cfg.trials,) + clean.shape)
     mc_ours, mc_cv, mc_std, mc_map = [], [], [], []
-    for _ in _progress(range(cfg.trials), cfg.trials, "intrinsics trials", quiet):
-        obs = clean + cfg.noise_px * rng.normal(size=clean.shape)
-        r = ours(obs)
+    loop_wall = loop_cv_wall = 0.0
+    for obs in _progress(obs_all, cfg.trials, "intrinsics trials", quiet):
+        w = time.perf_counter()
+        r = jax.block_until_ready(ours(obs))
+        loop_wall += time.perf_counter() - w
         mc_ours.append(np.asarray(r.intrinsics))
         mc_std.append(np.asarray(r.std))
+        w = time.perf_counter()
         mc_cv.append(theirs(obs)[0])
+        loop_cv_wall += time.perf_counter() - w
         mc_map.append([float(cal.mapping_error_px(jnp.asarray(p), jnp.asarray(truth),
                                                   size)[0]) for p in (mc_ours[-1], mc_cv[-1])])
     mc_ours, mc_cv, mc_std, mc_map = map(np.asarray, (mc_ours, mc_cv, mc_std, mc_map))
+    # the same draws as one vmapped program (PureJaxRL-style sweep)
+    board_j = jnp.asarray(board)
+    batched = jax.jit(jax.vmap(lambda p: cal.calibrate_planar(p, board_j, size)))
+    res_b, t_batch = timed(lambda: batched(jnp.asarray(obs_all)), 1)
+    batch_diff = float(np.max(np.abs(np.asarray(res_b.intrinsics) - mc_ours) / mc_std))
 
     names = cal.INTRINSIC_NAMES
     rows = []
@@ -253,6 +335,8 @@ def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
         ["cv2.fisheye.calibrate", cv_rms, map_cv[0], map_cv[1], float(np.mean(mc_map[:, 1])),
          "-", t_cv["first_wall_s"], t_cv["median_wall_s"], t_cv["median_cpu_s"],
          float(np.max(rel(exact_cv)))],
+        ["cv2 (eps 1e-10)", cv_fast_rms, "-", "-", "-", "-", t_cv_fast["first_wall_s"],
+         t_cv_fast["median_wall_s"], t_cv_fast["median_cpu_s"], "-"],
     ]
     summary = format_table(
         ["method", "RMS px", "map RMS px", "map max px", "MC map RMS px", "iters",
@@ -260,7 +344,13 @@ def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
         summary_rows, title="reprojection RMS, lens-mapping error vs truth, run time")
     text = table + "\n\n" + summary + (
         f"\n(OpenCV's own returned RMS: {cv_rms_reported:.6g} px; 'map' = pixel distance "
-        "between where the estimate and the truth put the same rays, over the whole image)")
+        "between where the estimate and the truth put the same rays, over the whole image)"
+        f"\ncv2 with eps 1e-10 instead of its default DBL_EPSILON: max |difference| "
+        f"{cv_fast_diff:.1e} std from its default result"
+        f"\nMC, {cfg.trials} calibrations: ours in a loop {loop_wall:.2f} s wall, "
+        f"OpenCV in a loop {loop_cv_wall:.2f} s, ours as one jax.vmap program "
+        f"{t_batch['median_wall_s']:.2f} s ({t_batch['first_wall_s']:.2f} s with jit; "
+        f"max |vmap - loop| = {batch_diff:.1e} std)")
 
     plt = _plt()
     fig, ax = plt.subplots(1, 2, figsize=(13, 4.8))
@@ -290,7 +380,11 @@ def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
         "mapping_error_px": {"ours": map_ours, "opencv": map_cv},
         "noise_free_max_rel_error": {"ours": float(np.max(rel(exact_ours.intrinsics))),
                                      "opencv": float(np.max(rel(exact_cv)))},
-        "timing": {"ours": t_ours, "opencv": t_cv},
+        "opencv_eps_1e-10": {"params": dict(zip(names, cv_fast)), "rms_px": cv_fast_rms,
+                             "max_diff_from_default_std": cv_fast_diff},
+        "timing": {"ours": t_ours, "opencv": t_cv, "opencv_eps_1e-10": t_cv_fast,
+                   "monte_carlo_loop_wall_s": {"ours": loop_wall, "opencv": loop_cv_wall},
+                   "monte_carlo_vmap": t_batch, "vmap_vs_loop_max_diff_std": batch_diff},
         "monte_carlo": {"ours": mc_ours, "opencv": mc_cv, "posterior_std": mc_std,
                         "mapping_rms_px": mc_map},
         "table": text,
@@ -309,36 +403,40 @@ def study_mount(cfg: Config, out: Path, quiet: bool) -> dict:
     from gatejax import fisheye as fe
 
     size = tuple(cfg.image_size)
-    truth = np.concatenate([np.asarray(cal.camera_to_vector(fe.authors_camera(size))),
-                            np.asarray(cal.mount_to_vector(fe.Mount()))])
-    centres, yaws, coef = cal.circle_track()
-    points = cal.gate_points(centres, yaws)
-    rng = np.random.default_rng(cfg.seed + 1)
-    poses = jax.tree.map(jnp.asarray, cal.circle_flight(cfg.frames, rng, height_coef=coef))
-    clean, mask = cal.flight_pixels(jnp.asarray(truth), jnp.asarray(points), poses, size)
-    clean, mask = np.asarray(clean), np.asarray(mask)
-    # no calibration known: generic lens, camera assumed level and at the body origin
-    start = np.concatenate([np.asarray(cal.camera_to_vector(cal.initial_camera(size))),
-                            [0.0, 0.0, 0.0, 0.0]])
+    truth, points, poses, clean, mask, start, rng = _flight_problem(cfg)
 
-    def solve(pixels):
+    def solve(pixels, believed_poses=poses):
         return cal.calibrate_flight(jnp.asarray(pixels), jnp.asarray(mask),
-                                    jnp.asarray(points), poses, size, jnp.asarray(start))
+                                    jnp.asarray(points), believed_poses, size,
+                                    jnp.asarray(start))
 
-    exact = solve(clean)
+    def noisy_poses():
+        """The poses as a motion-capture system reports them: 1 mm, 0.1 deg noise."""
+        n = len(poses.yaw_rad)
+        a = math.radians(POSE_NOISE_DEG)
+        return fe.Pose(position_m=poses.position_m + POSE_NOISE_M * rng.normal(size=(n, 3)),
+                       yaw_rad=poses.yaw_rad + a * rng.normal(size=n),
+                       pitch_rad=poses.pitch_rad + a * rng.normal(size=n),
+                       roll_rad=poses.roll_rad + a * rng.normal(size=n))
+
     noisy = clean + cfg.noise_px * rng.normal(size=clean.shape)
-    res, t_ours = timed(lambda: solve(noisy), cfg.repeats)
+    res, t_ours = timed(lambda: solve(noisy), cfg.repeats)  # the first call compiles
+    exact = solve(clean)
     est, std = np.asarray(res.calibration), np.asarray(res.std)
     cov = res.covariance
     cond_mount = np.asarray(cal.conditional_std(cov, jnp.arange(8, 12)))
     cond_intr = np.asarray(cal.conditional_std(cov, jnp.arange(0, 8)))
     cond = np.concatenate([cond_intr, cond_mount])
 
-    mc = []
+    mc, mc_pose = [], []
     for _ in _progress(range(cfg.trials), cfg.trials, "mount trials", quiet):
         mc.append(np.asarray(solve(clean + cfg.noise_px * rng.normal(size=clean.shape))
                              .calibration))
-    mc = np.asarray(mc)
+        mc_pose.append(np.asarray(solve(clean + cfg.noise_px * rng.normal(size=clean.shape),
+                                        noisy_poses()).calibration))
+    mc, mc_pose = np.asarray(mc), np.asarray(mc_pose)
+    # RMS error over the draws: spread and bias together
+    rms_pose = np.sqrt(np.mean((mc_pose - truth) ** 2, axis=0))
 
     names = cal.CALIBRATION_NAMES
     scale = np.array([1, 1, 1, 1, 1, 1, 1, 1, 180 / math.pi, 1000, 1000, 1000])
@@ -349,14 +447,17 @@ def study_mount(cfg: Config, out: Path, quiet: bool) -> dict:
                      (est[i] - truth[i]) * scale[i], std[i] * scale[i],
                      (est[i] - truth[i]) / std[i], cond[i] * scale[i],
                      float(np.std(mc[:, i], ddof=1)) * scale[i],
-                     std[i] / abs(truth[i]) if truth[i] else float("nan")])
+                     std[i] / abs(truth[i]) if truth[i] else float("nan"),
+                     rms_pose[i] * scale[i]])
     header = ["param", "unit", "truth", "start", "estimate", "error", "post. std",
-              "error/std", "std, other group known", "MC std", "std/|truth|"]
+              "error/std", "std, other group known", "MC std", "std/|truth|",
+              "MC RMS err, pose noise"]
     n_obs = int(mask.sum())
     table = format_table(header, rows, title=(
         f"mount + intrinsics from a flight: {cfg.frames} frames (2 laps, 4 gates, "
         f"{n_obs} gate-point observations), {size[0]}x{size[1]}, noise {cfg.noise_px} px, "
-        f"poses known; MC = {cfg.trials} noise draws"))
+        f"poses known; MC = {cfg.trials} noise draws; last column: the same with the poses "
+        f"off by {POSE_NOISE_M * 1000:g} mm / {POSE_NOISE_DEG:g} deg (mocap-like) per axis"))
     corr = np.asarray(res.correlation)
     strongest = sorted(((abs(corr[i, j]), names[i], names[j], corr[i, j])
                         for i in range(12) for j in range(i + 1, 12)), reverse=True)[:5]
@@ -394,7 +495,9 @@ def study_mount(cfg: Config, out: Path, quiet: bool) -> dict:
 
     payload = {"names": names, "truth": truth, "start": start, "estimate": est,
                "posterior_std": std, "std_if_others_known": cond, "correlation": corr,
-               "monte_carlo": mc, "rms_px": float(res.rms_px), "observations": n_obs,
+               "monte_carlo": mc, "monte_carlo_pose_noise": mc_pose,
+               "pose_noise": {"position_m": POSE_NOISE_M, "angle_deg": POSE_NOISE_DEG},
+               "rms_px": float(res.rms_px), "observations": n_obs,
                "iterations": int(res.iterations), "converged": bool(res.converged),
                "noise_free_estimate": np.asarray(exact.calibration), "timing": t_ours,
                "table": text}
@@ -455,12 +558,26 @@ def study_sensitivity(cfg: Config, out: Path, quiet: bool) -> dict:
         row.append(float(np.max(np.abs(exact[j10][valid][:, i] - linear[j10][valid][:, i]))
                          / max(np.max(linear[j10][valid][:, i]), 1e-300)))
         rows.append(row)
+    # the realistic case: the whole posterior of a study-1 / study-2 calibration
+    posteriors = _posteriors(cfg, size)
+    post_rows = {}
+    for post, cov in posteriors.items():
+        row = [f"{post} posterior", "1 sigma, all"]
+        for d in cfg.distances_m:
+            wc = cal.world_covariance(calib, jnp.asarray(cov), pixels, jnp.asarray(d), pose,
+                                      size)
+            e = np.sqrt(np.asarray(jnp.trace(wc, axis1=-2, axis2=-1)))[valid] * 100
+            row += [float(np.median(e)), float(np.max(e))]
+        rows.append(row + ["-"])
+        post_rows[post] = row
     header = ["param", "error"] + [f"{s} {d:g} m" for d in cfg.distances_m
                                    for s in ("median cm", "max cm")] + ["nonlin."]
     text = format_table(header, rows, title=(
         f"world error of the back-projected gate centre (cm) from one calibration error, "
         f"over all {int(valid.sum())} pixels of the {size[0]}x{size[1]} image "
-        f"(authors' camera, Mount()); nonlin. = max |exact - linear| / max linear at 10 m"))
+        f"(authors' camera, Mount()); nonlin. = max |exact - linear| / max linear at 10 m; "
+        f"posterior rows: RMS 3-D error sqrt(tr(J C J^T)) of a noisy ({cfg.noise_px} px) "
+        f"study-1 (intrinsics) / study-2 (intrinsics + mount) calibration"))
     text += (f"\njacfwd vs central differences (200 random pixels, 1-10 m): max rel. "
              f"difference {fd_rel:.2e}; time {t_run['median_wall_s']:.3f} s wall for "
              f"{len(distances)} distances x {int(valid.size)} pixels x 12 params "
@@ -504,6 +621,7 @@ def study_sensitivity(cfg: Config, out: Path, quiet: bool) -> dict:
                "median_cm": np.median(linear[:, valid, :], axis=1) * 100,
                "max_cm": np.max(linear[:, valid, :], axis=1) * 100,
                "exact_max_cm": np.max(exact[:, valid, :], axis=1) * 100,
+               "posterior_rows": post_rows, "posterior_covariances_160": posteriors,
                "fd_max_rel_difference": fd_rel, "fd_rel_per_param": fd_rel_per,
                "timing": t_run, "table": text}
     return {"text": text, "json": payload, "plots": ["sensitivity_heatmaps.png"]}
@@ -524,10 +642,10 @@ def pipeline_missing() -> str | None:
     return None
 
 
-def _pipeline_perturbations(calib: np.ndarray, planar_cov_160: np.ndarray | None,
+def _pipeline_perturbations(calib: np.ndarray, posteriors: dict,
                             rng: np.random.Generator, draws: int):
     """(name, calibration (12,)) pairs: the truth, one-parameter errors, and draws from
-    the posterior of the study-1 checkerboard calibration (scaled to 160x120)."""
+    the posteriors (12, 12) of the study-1 and study-2 calibrations (:func:`_posteriors`)."""
     out = [("truth", calib.copy())]
 
     def shifted(i, delta):
@@ -546,11 +664,9 @@ def _pipeline_perturbations(calib: np.ndarray, planar_cov_160: np.ndarray | None
         out.append((f"pitch {deg:+g} deg", shifted(8, math.radians(deg))))
     out.append(("offset x +1 cm", shifted(9, 0.01)))
     out.append(("offset z +1 cm", shifted(11, 0.01)))
-    if planar_cov_160 is not None:
-        for j, d in enumerate(rng.multivariate_normal(np.zeros(8), planar_cov_160, draws)):
-            c = calib.copy()
-            c[:8] += d
-            out.append((f"checkerboard draw {j}", c))
+    for name, cov in posteriors.items():
+        for j, d in enumerate(rng.multivariate_normal(np.zeros(12), cov, draws)):
+            out.append((f"{name} draw {j}", calib + d))
     return out
 
 
@@ -581,25 +697,16 @@ def study_pipeline(cfg: Config, out: Path, quiet: bool) -> dict:
                              + (["--no-progress"] if quiet else []))
     targs.map_noise_std = max(targs.map_noise, 0.05)  # as experiments.track.main
     targs.map_yaw_std = 0.15
-
-    # the checkerboard posterior of study 1, scaled from 1440x1080 to 160x120
-    size_full = tuple(cfg.image_size)
-    board = cal.checkerboard_points(*cfg.board)
-    rng = np.random.default_rng(cfg.seed)
-    camera_full = fe.authors_camera(size_full)
-    _, _, clean = cal.synthetic_board_views(camera_full, board, cfg.views, rng)
-    planar = cal.calibrate_planar(jnp.asarray(clean + cfg.noise_px * rng.normal(size=clean.shape)),
-                                  jnp.asarray(board), size_full)
+    rng = np.random.default_rng(cfg.seed + 3)
 
     with jax.enable_x64(False):  # experiments.track runs the filter in float32
         detector = track.Detector(targs)
         size = tuple(detector.camera.size)
-        scale = np.diag([size[0] / size_full[0], size[1] / size_full[1],
-                         size[0] / size_full[0], size[1] / size_full[1], 1, 1, 1, 1])
-        cov_160 = scale @ np.asarray(planar.covariance) @ scale
+        with jax.enable_x64(True):
+            posteriors = _posteriors(cfg, size)
         calib = np.concatenate([np.asarray(cal.camera_to_vector(detector.camera), np.float64),
                                 np.asarray(cal.mount_to_vector(fe.Mount()), np.float64)])
-        perturbations = _pipeline_perturbations(calib, cov_160, rng, draws)
+        perturbations = _pipeline_perturbations(calib, posteriors, rng, draws)
         names = [p[0] for p in perturbations]
         calibs = jnp.asarray(np.stack([p[1] for p in perturbations]), jnp.float32)
 
@@ -652,12 +759,12 @@ def study_pipeline(cfg: Config, out: Path, quiet: bool) -> dict:
     base = rows[0][1]
     for r in rows:
         r[2] = r[1] - base
-    draw_rows = [r for r in rows if r[0].startswith("checkerboard draw")]
-    table_rows = [r for r in rows if not r[0].startswith("checkerboard draw")]
-    if draw_rows:
-        table_rows.append([f"checkerboard posterior ({len(draw_rows)} draws, mean)",
+    table_rows = [r for r in rows if " draw " not in r[0]]
+    for post in posteriors:
+        draw_rows = [r for r in rows if r[0].startswith(f"{post} draw ")]
+        table_rows.append([f"{post} posterior ({len(draw_rows)} draws, mean)",
                            *[float(np.mean([r[i] for r in draw_rows])) for i in range(1, 6)]])
-        table_rows.append([f"checkerboard posterior (worst draw)",
+        table_rows.append([f"{post} posterior (worst draw)",
                            *max(draw_rows, key=lambda r: r[1])[1:]])
     source = (f"GateNet checkpoint {checkpoint}" if checkpoint else
               "oracle detections (truth + 1 px / 2% / 0.03 rad noise, 5% misses; no trained "

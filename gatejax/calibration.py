@@ -473,6 +473,16 @@ def mapping_error_px(intrinsics: Array, reference: Array, size: tuple[int, int],
     return jnp.sqrt(jnp.sum(d * d) / jnp.sum(valid)), jnp.max(d)
 
 
+
+@partial(jax.jit, static_argnames=("size",))
+def world_covariance(calibration: Array, covariance: Array, pixels: Array,
+                     distance_m: Array, pose: fe.Pose, size: tuple[int, int]) -> Array:
+    """Covariance (..., 3, 3) of the back-projected world position, J C J^T, caused by a
+    calibration known only up to ``covariance`` (12, 12) (first order)."""
+    jac, _ = world_jacobian(calibration, pixels, distance_m, pose, size)
+    return jac @ covariance @ jnp.swapaxes(jac, -1, -2)
+
+
 # ------------------------------------------------------------- synthetic problems
 
 

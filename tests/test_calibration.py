@@ -218,3 +218,16 @@ def test_cli_help_and_unknown_study(capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
         calibrate.main(["--study", "nope", "--out", str(tmp_path)])
     assert e.value.code == 2 and "unknown study 'nope'" in capsys.readouterr().err
+
+
+def test_world_covariance_is_jacobian_sandwich():
+    with jax.enable_x64(True):
+        size = (160, 120)
+        calib = jnp.concatenate([cal.camera_to_vector(fe.authors_camera(size)),
+                                 cal.mount_to_vector(fe.Mount())])
+        cov = jnp.diag(jnp.zeros(12).at[8].set(1e-4))  # pitch only, 0.01 rad std
+        centre = jnp.array([calib[2], calib[3]])
+        world_cov = cal.world_covariance(calib, cov, centre, jnp.asarray(5.0),
+                                         fe.Pose(position_m=jnp.zeros(3)), size)
+        # on the optical axis a pitch error moves the point by d * dpitch, perpendicular
+        assert float(jnp.trace(world_cov)) == pytest.approx((5.0 * 0.01) ** 2, rel=1e-9)
