@@ -28,10 +28,12 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-# The solves are small (<= 200 x 200); multi-threaded OpenBLAS spins its threads on them and,
-# on a shared 2-core machine, made each 152 x 152 solve 50-100x slower (measured). Must be
-# set before numpy (and jax's LAPACK, which is scipy's OpenBLAS) is loaded.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if __name__ == "__main__":
+    # The solves are small (<= 200 x 200); multi-threaded OpenBLAS spins its threads on
+    # them and, on a shared 2-core machine, made each 152 x 152 solve 50-100x slower
+    # (measured). Must be set before numpy (and jax's LAPACK, scipy's OpenBLAS) loads;
+    # only when run as the script, so importing this module changes nothing.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 

@@ -101,8 +101,8 @@ class LMResult(NamedTuple):
     """Result of :func:`levenberg_marquardt`.
 
     params (n,); cost = 0.5 |r|^2 at params; normal (n, n) = J^T J at params;
-    iterations (Jacobian evaluations); converged (bool): a stopping test other than the
-    iteration cap fired.
+    iterations (LM steps tried, accepted or not); converged (bool): a stopping test
+    other than the iteration cap fired.
     """
 
     params: Array
