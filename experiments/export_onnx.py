@@ -373,11 +373,10 @@ def compare(pred_onnx: np.ndarray, pred_jax: np.ndarray, threshold: float, image
     da, db = decode(pred_onnx), decode(pred_jax)
     mask_a, mask_b = np.asarray(da.mask), np.asarray(db.mask)
     both = mask_a & mask_b
-    value_diff = 0.0
-    for f in ("center_px", "distance_m", "yaw_rad", "confidence"):
-        a, b = np.asarray(getattr(da, f)), np.asarray(getattr(db, f))
-        if both.any():
-            value_diff = max(value_diff, float(np.abs(a[both] - b[both]).max()))
+    detected_diff = {
+        f: float(np.abs(np.asarray(getattr(da, f))[both] - np.asarray(getattr(db, f))[both]).max()) if both.any() else 0.0
+        for f in ("center_px", "distance_m", "yaw_rad", "confidence")
+    }
     conf = pred_jax[..., encoding.CONF]
     diff = np.abs(pred_onnx.astype(np.float64) - pred_jax.astype(np.float64))
     return {
@@ -390,7 +389,7 @@ def compare(pred_onnx: np.ndarray, pred_jax: np.ndarray, threshold: float, image
         "detections_onnx": int(mask_a.sum()),
         "images_with_detection": int(mask_b.any(axis=1).sum()),
         "detection_masks_identical": bool(np.array_equal(mask_a, mask_b)),
-        "detected_values_max_abs_diff": value_diff,
+        "detected_max_abs_diff": detected_diff,  # over cells both detect; center_px in pixels
         "min_conf_margin_to_threshold": float(np.abs(conf - threshold).min()),
     }
 

@@ -1,0 +1,129 @@
+"""Inference latency of the exported ONNX graph in onnxruntime against JAX ``jit``, in one run.
+
+    python -m benchmarks.export [--json OUT] [--grid 3x4] [--repeats 300] [--checkpoint CKPT] [--unoptimized]
+
+Four variants at batch 1 and 32: JAX ``jit(model.apply_eval)``, JAX ``jit`` of the
+BatchNorm-folded function, onnxruntime (CPU provider, default graph optimisations) on the
+plain and on the folded export. Each call starts from a host float32 NHWC array and ends
+with the host ``(B, R, C, 5)`` array (JAX: ``np.asarray`` of the result, which waits for it).
+Calls are interleaved in rounds (every variant runs a few calls per round) so that load from
+other processes hits all variants alike; the table shows medians over all calls and the
+ratio of each variant's median to plain JAX ``jit`` (< 1: faster than JAX).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import numpy as np
+
+from benchmarks._machine import describe
+from experiments import export_onnx as ex
+from experiments._common import parse_grid
+from gatejax import export as gx
+from gatejax import model
+from gatejax.train import TrainConfig
+
+
+def _variants(variables, config, threads, unoptimized):
+    grid = config.grid
+    jax_plain = jax.jit(functools.partial(model.apply_eval, grid=grid))
+    jax_folded = jax.jit(functools.partial(gx.apply_folded, grid=grid))
+    folded = gx.fold_batchnorm(variables)
+    m_plain, m_folded = ex.convert(variables, config), ex.convert(variables, config, fold_bn=True)
+    run = lambda m, opt=True: functools.partial(  # noqa: E731
+        lambda s, x: s.run([gx.OUTPUT_NAME], {gx.INPUT_NAME: x})[0], ex.session(m, threads=threads, optimize=opt))
+    out = {
+        "jax": lambda x: np.asarray(jax_plain(variables, x)),
+        "jax_folded": lambda x: np.asarray(jax_folded(folded, x)),
+        "onnxruntime": run(m_plain),
+        "onnxruntime_folded": run(m_folded),
+    }
+    if unoptimized:  # onnxruntime without its graph optimisations (no Conv+BatchNorm fusion of its own)
+        out["onnxruntime_noopt"] = run(m_plain, False)
+        out["onnxruntime_folded_noopt"] = run(m_folded, False)
+    return out
+
+
+def measure(variants, x, repeats, per_round=2, warmup=5):
+    """Median seconds per call of every variant on input ``x``, interleaved in rounds."""
+    outs = {}
+    for name, fn in variants.items():
+        for _ in range(warmup):
+            outs[name] = fn(x)
+    ref = outs["jax"]
+    diffs = {name: float(np.abs(out - ref).max()) for name, out in outs.items()}
+    times = {name: [] for name in variants}
+    for _ in range(max(1, repeats // per_round)):
+        for name, fn in variants.items():
+            for _ in range(per_round):
+                t0 = time.perf_counter()
+                fn(x)
+                times[name].append(time.perf_counter() - t0)
+    return {
+        name: {"median_ms": 1e3 * statistics.median(t), "p10_ms": 1e3 * float(np.percentile(t, 10)),
+               "p90_ms": 1e3 * float(np.percentile(t, 90)), "calls": len(t), "max_abs_diff_vs_jax": diffs[name]}
+        for name, t in times.items()
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.export", description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=str, default=None, help="write the results here")
+    ap.add_argument("--grid", type=parse_grid, default=(3, 4), help="grid RxC (default 3x4; ignored with --checkpoint)")
+    ap.add_argument("--checkpoint", default=None, help="export this checkpoint (default: random weights; "
+                    "latency does not depend on the weights' values)")
+    ap.add_argument("--batches", default="1,32", help="batch sizes (default 1,32)")
+    ap.add_argument("--repeats", type=int, default=300, help="timed calls per variant and batch at batch 1 "
+                    "(scaled down for larger batches, at least 40)")
+    ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its own)")
+    ap.add_argument("--unoptimized", action="store_true",
+                    help="also time onnxruntime with graph optimisations off (the effect of folding there)")
+    args = ap.parse_args(argv)
+
+    if args.checkpoint:
+        variables, config, _, _ = ex.load_checkpoint(args.checkpoint)
+    else:
+        config = TrainConfig(grid=args.grid)
+        variables = jax.jit(model.init_variables, static_argnums=(1, 2))(
+            jax.random.PRNGKey(0), config.grid, config.image_size)
+    load_start = list(os.getloadavg())
+    variants = _variants(variables, config, args.threads, args.unoptimized)
+    w, h = config.image_size
+    rng = np.random.default_rng(0)
+    results = {}
+    for b in (int(v) for v in args.batches.split(",")):
+        x = rng.uniform(0, 1, (b, h, w, 3)).astype(np.float32)
+        repeats = max(40, args.repeats // max(1, b // 4))
+        results[str(b)] = measure(variants, x, repeats)
+    import onnxruntime as ort
+
+    machine = {**describe(), "load_average_at_start": load_start, "onnxruntime": ort.__version__, "onnxruntime_threads": args.threads or "default",
+               "load_average_at_end": list(os.getloadavg())}
+    rows, cols = config.grid
+    print(f"GateNet {rows}x{cols} at {w}x{h}; {machine['cpu']}, {machine['cores']} cores, "
+          f"load {machine['load_average_at_end'][0]:.1f}")
+    print(f"{'batch':>5} {'variant':>24} {'median ms':>10} {'p10':>8} {'p90':>8} {'ms/img':>8} {'/ jax':>8}")
+    for b, res in results.items():
+        for name, r in res.items():
+            r["ratio_vs_jax"] = r["median_ms"] / res["jax"]["median_ms"]
+            ratio = f"{r['ratio_vs_jax']:.2f}"
+            print(f"{b:>5} {name:>24} {r['median_ms']:>10.3f} {r['p10_ms']:>8.3f} {r['p90_ms']:>8.3f} "
+                  f"{r['median_ms'] / int(b):>8.3f} {ratio:>8}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"benchmark": "export", "grid": [rows, cols], "image_size": [w, h],
+                       "machine": machine, "results": results}, f, indent=2)
+            f.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
