@@ -70,18 +70,21 @@ def authors_backproject_point(u, v, distance_m, fx, fy, cx, cy, k1, k2, k3, k4):
     return rx * s, ry * s, s
 
 
-def _median_seconds_round_robin(fns: dict, repeats: int) -> dict:
-    """Median wall seconds of each fn; one warm-up (compile) call each, then the fns take
-    turns, so a busy machine slows all of them alike."""
+def _median_seconds_round_robin(fns: dict, repeats: int) -> tuple[dict, dict]:
+    """Median wall and process-CPU seconds of each fn; one warm-up (compile) call each,
+    then the fns take turns, so a busy machine slows all of them alike."""
     for fn in fns.values():
         fn()
-    times = {name: [] for name in fns}
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(ts) for name, ts in times.items()}
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+    return ({name: statistics.median(ts) for name, ts in wall.items()},
+            {name: statistics.median(ts) for name, ts in cpu.items()})
 
 
 def _inputs(camera, n, seed=0):
@@ -110,15 +113,16 @@ def run(sizes, repeats, python_max):
             fns[name] = lambda p=p, d=d: jax.block_until_ready(vmapped(camera, p, d))
         cv_pixels = pixels[:, None, :].copy()
         fns["cv2"] = lambda: cv2.fisheye.undistortPoints(cv_pixels, K, D)
-        secs = _median_seconds_round_robin(fns, reps)
-        row = {"n": n, **{name: n / secs[name] for name in fns}}
+        secs, cpu_secs = _median_seconds_round_robin(fns, reps)
+        row = {"n": n, **{name: n / secs[name] for name in fns},
+               **{name + "-per-cpu-s": n / max(cpu_secs[name], 1e-9) for name in fns}}
         # Timed on its own: 40 ms of pure Python between calls lets XLA's worker threads
         # fall asleep, and on a busy machine waking them costs milliseconds.
         m = min(n, python_max)
         extrapolated = n > m
         if not extrapolated or python_rate is None:
             py_points = list(zip(pixels[:m].tolist(), distance[:m].tolist()))
-            py_secs = _median_seconds_round_robin(
+            py_secs, _ = _median_seconds_round_robin(
                 {"python-loop": lambda: [authors_backproject_point(u, v, dd, *params)
                                          for (u, v), dd in py_points]}, reps)
             python_rate = m / py_secs["python-loop"]
@@ -143,6 +147,12 @@ def table(rows) -> str:
         lines.append(f"{r['n']:>9} | " + " | ".join(rates) + " | " + " | ".join(ratios))
     lines.append("* python-loop rate measured on fewer points and extrapolated "
                  "(per-point cost is constant).")
+    lines.append("")
+    lines.append("points per CPU-second (process time, all threads; robust to a busy "
+                 "machine):")
+    for r in rows:
+        lines.append(f"{r['n']:>9} | " + " | ".join(
+            f"{c}: {r[c + '-per-cpu-s']:.3e}" for c in ("jnp-f32", "jnp-f64", "cv2")))
     return "\n".join(lines)
 
 
