@@ -777,7 +777,8 @@ def study_pipeline(cfg: Config, out: Path, quiet: bool) -> dict:
         table_rows, title=(
             f"pipeline: {source} -> decode -> back-project -> associate -> EKF "
             f"({targs.model} model), {laps} laps, {len(flight.time_s)} frames at "
-            f"{targs.rate:g} Hz, mean over {seeds} seeds (detection noise + coarse map); "
+            f"{targs.rate:g} Hz, mean over {seeds} seeds ("
+            f"{'coarse map; the network output is deterministic' if checkpoint else 'detection noise + coarse map'}); "
             "the detections are made with the true calibration"))
     text += (f"\ntime: detections {t_detect:.1f} s; {len(names)} calibrations x {seeds} seeds "
              f"of EKF in one vmapped program: {t_ekf['first_wall_s']:.1f} s with jit, "
