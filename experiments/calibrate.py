@@ -1,10 +1,10 @@
 """Differentiable calibration studies through the fisheye model (issue 8).
 
-    python -m experiments.calibrate --study intrinsics  --out results/calibrate
-    python -m experiments.calibrate --study mount       --out results/calibrate
-    python -m experiments.calibrate --study sensitivity --out results/calibrate
-    python -m experiments.calibrate --study pipeline    --out results/calibrate
-    python -m experiments.calibrate --study all         --out results/calibrate
+    python -m experiments.calibrate --study intrinsics  --out runs/calibrate
+    python -m experiments.calibrate --study mount       --out runs/calibrate
+    python -m experiments.calibrate --study sensitivity --out runs/calibrate
+    python -m experiments.calibrate --study pipeline    --out runs/calibrate
+    python -m experiments.calibrate --study all         --out runs/calibrate
 
 Each study prints its table and writes ``<study>.json`` and ``<study>_*.png`` into --out.
 intrinsics: fx, fy, cx, cy, k1..k4 from noisy views of a checkerboard, our Levenberg-
@@ -264,7 +264,6 @@ def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
     import jax.numpy as jnp
 
     from gatejax import calibration as cal
-    from gatejax import fisheye as fe
 
     size = tuple(cfg.image_size)
     truth, board, clean, rng = _planar_problem(cfg)
@@ -398,7 +397,6 @@ def study_intrinsics(cfg: Config, out: Path, quiet: bool) -> dict:
 
 
 def study_mount(cfg: Config, out: Path, quiet: bool) -> dict:
-    import jax
     import jax.numpy as jnp
 
     from gatejax import calibration as cal
