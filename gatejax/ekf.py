@@ -91,9 +91,109 @@ def predict(state: GaussState, Q: Array) -> GaussState:
 
 
 def innovation(z: Array, hx: Array, yaw_period_rad: Array) -> Array:
-    """``z - h(x)`` (4,) with its yaw entry wrapped to ``(-period/2, period/2]``."""
+    """``z - h(x)`` (..., 4) with its yaw entry wrapped to ``(-period/2, period/2]``."""
     y = z - hx
-    return y.at[YAW].set(wrap_angle(y[YAW], yaw_period_rad))
+    return y.at[..., YAW].set(wrap_angle(y[..., YAW], yaw_period_rad))
+
+
+# Batched small-matrix algebra. A matrix is held "entries first": (n, m, *batch), so each
+# entry A[i, j] is one contiguous array over the batch, and the update below is written
+# entry by entry with Python lists. XLA fuses it into a few loops over the batch that
+# vectorise well on CPU; batched 4x4 ``dot_general`` / LAPACK calls run one small matrix
+# after another and were 5-10x slower for 1000+ filters.
+
+
+def _rows(A):
+    return [[A[i][j] for j in range(len(A[0]))] for i in range(len(A))]
+
+
+def _mm(A, B):
+    return [[sum(A[i][k] * B[k][j] for k in range(len(B))) for j in range(len(B[0]))]
+            for i in range(len(A))]
+
+
+def _tr(A):
+    return [list(r) for r in zip(*A)]
+
+
+def _add(A, B):
+    return [[a + b for a, b in zip(ra, rb)] for ra, rb in zip(A, B)]
+
+
+def _spd_solve(S, B):
+    """``S^-1 B`` for symmetric positive definite ``S`` (lists of entries), by Cholesky."""
+    n, m = len(S), len(B[0])
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        L[j][j] = jnp.sqrt(S[j][j] - sum(L[j][k] * L[j][k] for k in range(j)))
+        for i in range(j + 1, n):
+            L[i][j] = (S[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    Y = []
+    for i in range(n):
+        Y.append([(B[i][c] - sum(L[i][k] * Y[k][c] for k in range(i))) / L[i][i]
+                  for c in range(m)])
+    X = [None] * n
+    for i in reversed(range(n)):
+        X[i] = [(Y[i][c] - sum(L[k][i] * X[k][c] for k in range(i + 1, n))) / L[i][i]
+                for c in range(m)]
+    return X
+
+
+def _entries(x):
+    """(..., n) -> (n, ...)."""
+    return jnp.moveaxis(x, -1, 0)
+
+
+def _entries2(A):
+    """(..., n, m) -> (n, m, ...)."""
+    return jnp.moveaxis(A, (-2, -1), (0, 1))
+
+
+def _joseph_update(m, P, y, H, R, mask):
+    """Eq. 8 update, Joseph form, on entries-first arrays.
+
+    ``m (n, *b)``, ``y (n, *b)`` (array or list of entries), ``P, R (n, n, *b)``,
+    ``H (n, n, *b)`` or None for ``H = I``,
+    ``mask (*b)``. Returns the posterior ``(m, P)`` entries first (the prior where not
+    ``mask``). K = P H^T S^-1 is computed as (S^-1 H P)^T (P and S symmetric).
+    """
+    n = m.shape[0]
+    Pl, Rl = _rows(P), _rows(R)
+    eye = [[1.0 if i == j else 0.0 for j in range(n)] for i in range(n)]
+    if H is None:
+        HP = Pl
+        S = _add(Pl, Rl)
+        K = _tr(_spd_solve(S, HP))
+        I_KH = [[eye[i][j] - K[i][j] for j in range(n)] for i in range(n)]
+    else:
+        Hl = _rows(H)
+        HP = _mm(Hl, Pl)
+        S = _add(_mm(HP, _tr(Hl)), Rl)
+        K = _tr(_spd_solve(S, HP))
+        KH = _mm(K, Hl)
+        I_KH = [[eye[i][j] - KH[i][j] for j in range(n)] for i in range(n)]
+    P_post = _add(_mm(_mm(I_KH, Pl), _tr(I_KH)), _mm(_mm(K, Rl), _tr(K)))
+    P_post = [[0.5 * (P_post[i][j] + P_post[j][i]) for j in range(n)] for i in range(n)]
+    m_post = [m[i] + sum(K[i][j] * y[j] for j in range(n)) for i in range(n)]
+    m_out = jnp.stack([jnp.where(mask, m_post[i], m[i]) for i in range(n)])
+    P_out = jnp.stack([jnp.stack([jnp.where(mask, P_post[i][j], P[i, j]) for j in range(n)])
+                       for i in range(n)])
+    return m_out, P_out
+
+
+def jacobian(h: Callable[..., Array], mean: Array, h_args: tuple = ()) -> Array:
+    """``H = jax.jacfwd(h)`` at ``mean (..., 4)`` -> ``(..., 4, 4)``.
+
+    For leading batch axes (``h`` maps each row on its own) the same forward-mode columns
+    are taken for all rows at once: one ``jvp`` per basis vector, as ``jacfwd`` does.
+    """
+    if mean.ndim == 1:
+        return jax.jacfwd(h)(mean, *h_args)
+    n = mean.shape[-1]
+    eye = jnp.eye(n, dtype=mean.dtype).reshape((n,) + (1,) * (mean.ndim - 1) + (n,))
+    basis = jnp.broadcast_to(eye, (n,) + mean.shape)
+    cols = jax.vmap(lambda t: jax.jvp(lambda x: h(x, *h_args), (mean,), (t,))[1])(basis)
+    return jnp.moveaxis(cols, 0, -1)
 
 
 def update(
@@ -105,32 +205,30 @@ def update(
     mask: Array = True,
     yaw_period_rad: Array = math.pi,
 ) -> GaussState:
-    """Eq. 8 measurement update of one gate, Joseph form, ``H = jacfwd(h)``.
+    """Eq. 8 measurement update, Joseph form, ``H = jacfwd(h)``.
 
     Args:
-      state: prior ``mean (4,)``, ``cov (4, 4)``.
-      z: measurement ``(4,)``.
-      R: measurement noise ``(4, 4)``.
-      h: measurement function ``h(mean, *h_args) -> (4,)``.
+      state: prior ``mean (..., 4)``, ``cov (..., 4, 4)``: one gate, or any leading batch
+        axes (each row is an independent filter; ``vmap`` works too).
+      z: measurement ``(..., 4)``.
+      R: measurement noise ``(..., 4, 4)``.
+      h: measurement function ``h(mean, *h_args) -> (..., 4)``, row by row.
+        :func:`world_measurement` is recognised as linear with ``H = I``.
       h_args: extra arguments of ``h`` (e.g. camera, pose, mount).
-      mask: bool scalar; where False the prior is returned unchanged (no measurement).
+      mask: bool ``(...)``; where False the prior is returned unchanged (no measurement).
       yaw_period_rad: period of the yaw innovation (pi for symmetric gates).
 
     Returns:
       The posterior (or the prior where ``mask`` is False).
     """
     mean, P = state
-    hx = h(mean, *h_args)
-    H = jax.jacfwd(h)(mean, *h_args)
-    y = innovation(z, hx, yaw_period_rad)
-    S = H @ P @ H.T + R
-    K = jnp.linalg.solve(S, H @ P).T  # = P H^T S^-1 (P and S symmetric)
-    I_KH = jnp.eye(mean.shape[-1], dtype=P.dtype) - K @ H
-    P_post = I_KH @ P @ I_KH.T + K @ R @ K.T
-    P_post = 0.5 * (P_post + P_post.T)
-    mean_post = mean + K @ y
-    mask = jnp.asarray(mask, bool)
-    return GaussState(jnp.where(mask, mean_post, mean), jnp.where(mask, P_post, P))
+    batch = mean.shape[:-1]
+    y = innovation(z, h(mean, *h_args), yaw_period_rad)
+    H = None if h is world_measurement else _entries2(jacobian(h, mean, h_args))
+    R = jnp.broadcast_to(R, P.shape)
+    mask = jnp.broadcast_to(jnp.asarray(mask, bool), batch)
+    m, P_new = _joseph_update(_entries(mean), _entries2(P), _entries(y), H, _entries2(R), mask)
+    return GaussState(jnp.moveaxis(m, 0, -1), jnp.moveaxis(P_new, (0, 1), (-2, -1)))
 
 
 # ---------------------------------------------------------------- measurement models
@@ -143,16 +241,16 @@ def world_measurement(mean: Array) -> Array:
 
 def camera_measurement(mean: Array, camera: fisheye.Camera, pose: fisheye.Pose,
                        mount: fisheye.Mount | None = None) -> Array:
-    """Model (b): gate state -> raw network output ``[cx_px, cy_px, distance_m, yaw_rad]``.
+    """Model (b): gate state ``(..., 4)`` -> network output ``[cx_px, cy_px, distance_m, yaw_rad]``.
 
     World -> optical frame (Eq. 7 inverted) -> Kannala-Brandt pixels; distance = norm of the
     optical-frame point; yaw = gate yaw minus drone yaw (wrapped by the innovation).
     """
-    p_cam = fisheye.world_to_camera(mean[:3], pose, _mount(mount))
+    p_cam = fisheye.world_to_camera(mean[..., :3], pose, _mount(mount))
     px = fisheye.project(camera, p_cam)
-    distance_m = jnp.sqrt(jnp.sum(p_cam * p_cam))
-    yaw_rel = mean[YAW] - jnp.asarray(pose.yaw_rad, mean.dtype)
-    return jnp.concatenate([px, distance_m[None], yaw_rel[None]])
+    distance_m = jnp.sqrt(jnp.sum(p_cam * p_cam, axis=-1))
+    yaw_rel = mean[..., YAW] - jnp.asarray(pose.yaw_rad, mean.dtype)
+    return jnp.concatenate([px, distance_m[..., None], yaw_rel[..., None]], axis=-1)
 
 
 def _mount(mount: fisheye.Mount | None) -> fisheye.Mount:
@@ -227,33 +325,59 @@ def filter_sequence(
     h_args: tuple = (),
     yaw_period_rad: Array = math.pi,
 ) -> GaussState:
-    """One gate over time: predict then (masked) update at every step, ``lax.scan``.
+    """Gates over time: predict then (masked) update at every step, ``lax.scan``.
 
     Args:
-      init: ``mean (4,)``, ``cov (4, 4)`` before the first step.
-      z: ``(T, 4)`` measurements; R: ``(T, 4, 4)``; mask: ``(T,)`` bool.
+      init: ``mean (..., 4)``, ``cov (..., 4, 4)`` before the first step: one gate, or
+        any leading batch axes ``...`` (gates, flights), filtered independently.
+      z: ``(T, ..., 4)`` measurements; R: ``(T, ..., 4, 4)``; mask: ``(T, ...)`` bool.
       Q: ``(4, 4)`` process noise per step.
       model: ``"world"`` or ``"camera"`` (static).
       h_args: for ``"camera"``, ``(camera, poses, mount)`` with ``poses`` a ``Pose`` whose
-        leaves have a leading ``T`` axis (the camera and mount are shared).
+        leaves have a leading ``T`` axis (shared by the batch; the mount may be None).
 
     Returns:
-      The posterior after every step, ``mean (T, 4)``, ``cov (T, 4, 4)``.
+      The posterior after every step, ``mean (T, ..., 4)``, ``cov (T, ..., 4, 4)``.
+
+    The scan carries the batch "entries first" (``(4, ...)``, ``(4, 4, ...)``), so a large
+    batch runs as one vectorised loop per step (see ``benchmarks/ekf.py``).
     """
     h = _model_fn(model)
     if model == CAMERA:
         camera, poses, mount = h_args
     else:
         camera = poses = mount = None
+    # the batch is flattened to one axis, the last one: long contiguous vector loops
+    batch = init.mean.shape[:-1]
+    size = math.prod(batch)
+    steps = z.shape[0]
+    Q_e = _entries2(jnp.asarray(Q, init.cov.dtype))[..., None]
+    z_e = jnp.moveaxis(z, -1, 1).reshape(steps, 4, size)
+    R_e = jnp.moveaxis(jnp.broadcast_to(R, z.shape + (4,)), (-2, -1), (1, 2)).reshape(
+        steps, 4, 4, size)
+    mask = jnp.broadcast_to(jnp.asarray(mask, bool), z.shape[:-1]).reshape(steps, size)
 
-    def step(state, inputs):
-        z_t, R_t, m_t, pose_t = inputs
-        args = (camera, pose_t, mount) if model == CAMERA else ()
-        state = update(predict(state, Q), z_t, R_t, h, args, m_t, yaw_period_rad)
-        return state, state
+    def step(carry, inputs):
+        m, P = carry
+        z_t, R_t, mask_t, pose_t = inputs
+        P = P + Q_e  # Eq. 8 predict
+        if model == CAMERA:
+            mean = jnp.moveaxis(m, 0, -1)
+            args = (camera, pose_t, mount)
+            hx = _entries(h(mean, *args))
+            H = _entries2(jacobian(h, mean, args))
+        else:
+            hx, H = m, None
+        y = [z_t[i] - hx[i] for i in range(4)]
+        y[YAW] = wrap_angle(y[YAW], yaw_period_rad)
+        carry = _joseph_update(m, P, y, H, R_t, mask_t)
+        return carry, carry
 
-    _, out = jax.lax.scan(step, init, (z, R, mask, poses))
-    return out
+    init_e = (_entries(init.mean).reshape(4, size), _entries2(init.cov).reshape(4, 4, size))
+    _, (m, P) = jax.lax.scan(step, init_e, (z_e, R_e, mask, poses))
+    m = jnp.moveaxis(m, 1, -1).reshape((steps,) + batch + (4,))
+    P = jnp.moveaxis(P, (1, 2), (-2, -1)).reshape((steps,) + batch + (4, 4))
+    return GaussState(m, P)
 
 
 # ---------------------------------------------------------------- detections, map
@@ -371,14 +495,8 @@ def map_step(gates: GaussState, frame: FrameDetections, camera: fisheye.Camera,
     z_all = det_world if model == WORLD else frame.raw
     z = z_all[assoc.det_of_gate]
     R = R_all[assoc.det_of_gate]
-    h = _model_fn(model)
-    if model == CAMERA:
-        upd = jax.vmap(lambda s, z_g, R_g, m_g: update(
-            s, z_g, R_g, h, (camera, frame.pose, mount), m_g, config.yaw_period_rad))
-    else:
-        upd = jax.vmap(lambda s, z_g, R_g, m_g: update(
-            s, z_g, R_g, h, (), m_g, config.yaw_period_rad))
-    post = upd(prior, z, R, assoc.gate_mask)
+    h_args = (camera, frame.pose, mount) if model == CAMERA else ()
+    post = update(prior, z, R, _model_fn(model), h_args, assoc.gate_mask, config.yaw_period_rad)
     return post, StepOutput(post, det_world, det_valid, assoc)
 
 

@@ -184,10 +184,12 @@ def test_masked_update_is_predict_only():
     state = ekf.GaussState(jnp.ones(4), jnp.eye(4))
     Q = 0.01 * jnp.eye(4)
     prior = ekf.predict(state, Q)
-    post = ekf.update(prior, jnp.zeros(4), jnp.eye(4), ekf.world_measurement, (), False)
+    upd = jax.jit(lambda s, m: ekf.update(s, jnp.zeros(4), jnp.eye(4), ekf.world_measurement,
+                                          (), m))
+    post = upd(prior, False)
     np.testing.assert_array_equal(post.mean, prior.mean)
     np.testing.assert_array_equal(post.cov, prior.cov)
-    post = ekf.update(prior, jnp.zeros(4), jnp.eye(4), ekf.world_measurement, (), True)
+    post = upd(prior, True)
     assert float(jnp.max(jnp.abs(post.mean))) < 0.6
 
 
@@ -195,9 +197,11 @@ def test_yaw_symmetry_of_gates():
     """A measurement pi away from the state is the same gate yaw (period pi), not a flip."""
     state = ekf.GaussState(jnp.array([0.0, 0.0, 1.0, 0.1]), jnp.eye(4))
     z = jnp.array([0.0, 0.0, 1.0, 0.1 + math.pi])
-    post = ekf.update(state, z, jnp.eye(4), ekf.world_measurement, (), True, math.pi)
+    upd = jax.jit(lambda period: ekf.update(state, z, jnp.eye(4), ekf.world_measurement, (),
+                                            True, period))
+    post = upd(math.pi)
     assert float(post.mean[3]) == pytest.approx(0.1, abs=1e-6)
-    post = ekf.update(state, z, jnp.eye(4), ekf.world_measurement, (), True, 2 * math.pi)
+    post = upd(2 * math.pi)
     assert abs(float(post.mean[3]) - 0.1) > 1.0
 
 
@@ -251,8 +255,8 @@ def _world_frames(rng, truth, n_frames, k=3, dtype=jnp.float32):
                                        jnp.asarray(np.array(masks)), poses)
 
 
-@pytest.mark.parametrize("model", ["world", "camera"])
-def test_run_map_converges_and_vmaps_over_flights(model):
+def test_run_map_converges_and_vmaps_over_flights(model="camera"):
+    """(The world model's run_map is exercised end to end by tests/test_track.py.)"""
     rng = np.random.default_rng(3)
     truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
     camera, frames = _world_frames(rng, truth, 60)
@@ -264,15 +268,14 @@ def test_run_map_converges_and_vmaps_over_flights(model):
     err = np.abs(np.asarray(out.posterior.mean[-1]) - truth)
     assert err[:, :3].max() < 0.25 and err[:, 3].max() < 0.05
     assert np.asarray(out.association.gate_mask).sum() > 60
-    # two flights at once equal two separate runs
+    # two flights at once (the first one the flight above) equal separate runs
     frames2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a[::-1]]), frames)
     init2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a + 0.1]), init)
     both = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)),
                    static_argnums=4)(init2, frames2, camera, config, model)
-    second = run(jax.tree_util.tree_map(lambda a: a[1], init2),
-                 jax.tree_util.tree_map(lambda a: a[1], frames2), camera, config, model=model)
-    np.testing.assert_allclose(both.posterior.mean[1], second.posterior.mean, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(both.posterior.cov[1], second.posterior.cov, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(both.posterior.mean[0], out.posterior.mean, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(both.posterior.cov[0], out.posterior.cov, rtol=1e-5, atol=1e-8)
+    assert np.abs(np.asarray(both.posterior.mean[1] - both.posterior.mean[0])).max() > 1e-3
 
 
 def test_map_step_equals_single_gate_filter():
@@ -297,3 +300,42 @@ def test_map_step_equals_single_gate_filter():
         np.testing.assert_allclose(out.posterior.cov, np.swapaxes(single.cov, 0, 1),
                                    rtol=1e-12, atol=1e-15)
         assert 10 < int(a.gate_mask.sum()) < 50
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+def test_batched_filter_equals_per_gate_and_vmap(model):
+    """Leading batch axes (F, G) give each filter's own result, like vmap and single runs."""
+    rng = np.random.default_rng(11)
+    F, G, n = 2, 3, 12
+    with jax.enable_x64(True):
+        camera = fe.authors_camera()
+        truth, poses = camera_problem(rng)
+        poses = jax.tree_util.tree_map(lambda a: a[:n], poses)
+        mean0 = truth + rng.normal(size=(F, G, 4)) * 0.3
+        cov0 = np.stack([[random_spd(rng, 4, 0.2) for _ in range(G)] for _ in range(F)])
+        if model == "camera":
+            rows = jnp.asarray(np.broadcast_to(truth, (F, G, 4)))
+            z = np.stack([np.asarray(ekf.camera_measurement(rows, camera, pose_at(poses, t)))
+                          for t in range(n)])
+            z = z + rng.normal(size=z.shape) * [2, 2, 0.1, 0.1]
+            h_args = (camera, poses, None)
+        else:
+            z = truth + rng.normal(size=(n, F, G, 4)) * 0.2
+            h_args = ()
+        R = np.stack([[[random_spd(rng, 4, 0.05) for _ in range(G)] for _ in range(F)]
+                      for _ in range(n)])
+        mask = rng.uniform(size=(n, F, G)) < 0.6
+        Q = random_spd(rng, 4, 1e-3)
+        run = jax.jit(ekf.filter_sequence, static_argnames="model")
+        out = run(ekf.GaussState(jnp.asarray(mean0), jnp.asarray(cov0)), jnp.asarray(z),
+                  jnp.asarray(R), jnp.asarray(mask), jnp.asarray(Q), model=model, h_args=h_args)
+        assert out.mean.shape == (n, F, G, 4) and out.cov.shape == (n, F, G, 4, 4)
+        f, g = 1, 2
+        # the same filter under vmap over gates (time axis first inside)
+        vm = jax.vmap(lambda m, P, zz, RR, mm: ekf.filter_sequence(
+            ekf.GaussState(m, P), zz, RR, mm, jnp.asarray(Q), model, h_args),
+            in_axes=(0, 0, 1, 1, 1), out_axes=1)(
+            jnp.asarray(mean0[f]), jnp.asarray(cov0[f]), jnp.asarray(z[:, f]),
+            jnp.asarray(R[:, f]), jnp.asarray(mask[:, f]))
+        np.testing.assert_allclose(out.mean[:, f], vm.mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out.cov[:, f], vm.cov, rtol=1e-12, atol=1e-14)
