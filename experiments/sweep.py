@@ -350,7 +350,9 @@ def train_group(runs: Sequence[Run], spec, data, strategy: str, out: Path, ckpt_
         _log_hparams(writers[i], run, result)
         writers[i].close()
         (out / "runs" / run.name).mkdir(parents=True, exist_ok=True)
-        (out / "runs" / run.name / "result.json").write_text(json.dumps(TL._clean(result), indent=1) + "\n")
+        text = json.dumps(TL._clean(result), indent=1)  # NaN -> null, as a resumed run reads it back
+        (out / "runs" / run.name / "result.json").write_text(text + "\n")
+        result = json.loads(text)
         results.append(result)
         log(f"  {run.name}: E_c {found['overall']['e_c']:.3f} E_d {found['overall']['e_d']:.3f} "
             f"E_theta {found['overall']['e_theta']:.3f} P {found['overall']['precision']:.2f} "
