@@ -7,8 +7,10 @@ BatchNorm-folded function, onnxruntime (CPU provider, default graph optimisation
 plain and on the folded export. Each call starts from a host float32 NHWC array and ends
 with the host ``(B, R, C, 5)`` array (JAX: ``np.asarray`` of the result, which waits for it).
 Calls are interleaved in rounds (every variant runs a few calls per round) so that load from
-other processes hits all variants alike; the table shows medians over all calls and the
-ratio of each variant's median to plain JAX ``jit`` (< 1: faster than JAX).
+other processes hits all variants alike. The table shows, per variant, the median and the
+minimum over all calls, each with its ratio to plain JAX ``jit`` (< 1: faster than JAX). On
+a machine shared with other jobs the median mixes in time the process spent preempted; the
+minimum is the closest to the uncontended latency.
 """
 
 from __future__ import annotations
@@ -68,7 +70,8 @@ def measure(variants, x, repeats, per_round=2, warmup=5):
                 fn(x)
                 times[name].append(time.perf_counter() - t0)
     return {
-        name: {"median_ms": 1e3 * statistics.median(t), "p10_ms": 1e3 * float(np.percentile(t, 10)),
+        name: {"median_ms": 1e3 * statistics.median(t), "min_ms": 1e3 * min(t),
+               "p10_ms": 1e3 * float(np.percentile(t, 10)),
                "p90_ms": 1e3 * float(np.percentile(t, 90)), "calls": len(t), "max_abs_diff_vs_jax": diffs[name]}
         for name, t in times.items()
     }
@@ -110,13 +113,13 @@ def main(argv=None) -> int:
     rows, cols = config.grid
     print(f"GateNet {rows}x{cols} at {w}x{h}; {machine['cpu']}, {machine['cores']} cores, "
           f"load {machine['load_average_at_end'][0]:.1f}")
-    print(f"{'batch':>5} {'variant':>24} {'median ms':>10} {'p10':>8} {'p90':>8} {'ms/img':>8} {'/ jax':>8}")
+    print(f"{'batch':>5} {'variant':>24} {'median ms':>10} {'/ jax':>6} {'min ms':>8} {'/ jax':>6} {'p10':>8} {'p90':>8}")
     for b, res in results.items():
         for name, r in res.items():
             r["ratio_vs_jax"] = r["median_ms"] / res["jax"]["median_ms"]
-            ratio = f"{r['ratio_vs_jax']:.2f}"
-            print(f"{b:>5} {name:>24} {r['median_ms']:>10.3f} {r['p10_ms']:>8.3f} {r['p90_ms']:>8.3f} "
-                  f"{r['median_ms'] / int(b):>8.3f} {ratio:>8}")
+            r["min_ratio_vs_jax"] = r["min_ms"] / res["jax"]["min_ms"]
+            print(f"{b:>5} {name:>24} {r['median_ms']:>10.3f} {r['ratio_vs_jax']:>6.2f} {r['min_ms']:>8.3f} "
+                  f"{r['min_ratio_vs_jax']:>6.2f} {r['p10_ms']:>8.3f} {r['p90_ms']:>8.3f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"benchmark": "export", "grid": [rows, cols], "image_size": [w, h],
