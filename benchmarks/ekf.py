@@ -6,7 +6,8 @@ with a measurement. jnp: ``jit(ekf.filter_sequence)`` on ``(F, G)`` leading batc
 (one warm-up run), best of ``--repeats``. filterpy: ``predict`` + ``update`` per filter and
 step, float64, run on ``min(G*F, --filterpy-filters)`` of the filters (its cost per
 filter-step does not depend on how many filters there are). Throughput is filter-steps
-per second (one gate, one time step); the ratio is jnp / filterpy.
+(one gate, one time step) per wall-clock second and per CPU-second of this process (all
+threads; the fairer figure on a shared machine); the ratio is jnp / filterpy.
 
 Extra rows (jnp only): the camera measurement model (``H = jacfwd`` of world -> pixels) and
 the whole per-frame map (``ekf.run_map``: back-projection, association and update of every
@@ -39,15 +40,15 @@ CONFIGS = [  # (G, F, T)
 QUICK = [(4, 1, 100), (4, 256, 100)]
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+def timed(fn, repeats):
+    """Best wall-clock time of ``repeats`` calls and the process CPU time of that call."""
+    best = (math.inf, math.inf)
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        w, c = time.perf_counter() - w, time.process_time() - c
+        best = min(best, (w, c))
+    return best
 
 
 def problem(G, F, T, seed=0):
@@ -94,12 +95,8 @@ def bench_jnp(G, F, T, repeats, model="world"):
     t0 = time.perf_counter()
     jax.block_until_ready(run(*args))
     compile_s = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(*args))
-        best = min(best, time.perf_counter() - t0)
-    return G * F * T / best, best, compile_s
+    wall, cpu = timed(lambda: jax.block_until_ready(run(*args)), repeats)
+    return G * F * T / wall, G * F * T / cpu, compile_s
 
 
 def bench_map(G, F, T, repeats):
@@ -124,12 +121,9 @@ def bench_map(G, F, T, repeats):
     run = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
     config = ekf.default_config()
     jax.block_until_ready(run(init, frames, camera, config, "world"))
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(init, frames, camera, config, "world"))
-        best = min(best, time.perf_counter() - t0)
-    return G * F * T / best, best
+    wall, _ = timed(lambda: jax.block_until_ready(run(init, frames, camera, config, "world")),
+                    repeats)
+    return G * F * T / wall
 
 
 def bench_filterpy(G, F, T, max_filters):
@@ -146,19 +140,21 @@ def bench_filterpy(G, F, T, max_filters):
 
     hjac = lambda x: eye
     hx = lambda x: x
-    t0 = time.perf_counter()
-    for i in range(n):
-        f, g = divmod(i, G)
-        kf = ExtendedKalmanFilter(dim_x=4, dim_z=4)
-        kf.x = mean0[f, g].reshape(4, 1).copy()
-        kf.P = cov0[f, g].copy()
-        kf.Q = Q
-        for t in range(T):
-            kf.predict()
-            if mask[f, g, t]:
-                kf.update(z[f, g, t].reshape(4, 1), hjac, hx, R=R[f, g, t], residual=residual)
-    wall = time.perf_counter() - t0
-    return n * T / wall, wall, n
+    def loop():
+        for i in range(n):
+            f, g = divmod(i, G)
+            kf = ExtendedKalmanFilter(dim_x=4, dim_z=4)
+            kf.x = mean0[f, g].reshape(4, 1).copy()
+            kf.P = cov0[f, g].copy()
+            kf.Q = Q
+            for t in range(T):
+                kf.predict()
+                if mask[f, g, t]:
+                    kf.update(z[f, g, t].reshape(4, 1), hjac, hx, R=R[f, g, t],
+                              residual=residual)
+
+    wall, cpu = timed(loop, 1)
+    return n * T / wall, n * T / cpu, n
 
 
 def main(argv=None) -> int:
@@ -176,33 +172,42 @@ def main(argv=None) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
-    machine = {"cpu": cpu_model(), "cores": os.cpu_count(), "backend": jax.default_backend(),
-               "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
-               "dtype": "float64" if args.x64 else "float32", "python": platform.python_version()}
+    from benchmarks import _machine
+
+    machine = _machine.describe()
+    machine.update(dtype="float64" if args.x64 else "float32", python=platform.python_version(),
+                   load_average_1min_at_start=os.getloadavg()[0])
     print(f"machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']} "
           f"({machine['backend']}), jnp {machine['dtype']}, filterpy float64", flush=True)
     rows = []
     configs = QUICK if args.quick else CONFIGS
-    head = (f"{'G':>3} {'F':>5} {'T':>4} {'GxF':>6} | {'jnp steps/s':>12} {'filterpy steps/s':>16} "
-            f"{'ratio':>8} | {'camera jnp':>11} {'map jnp':>11}")
+    head = (f"{'G':>3} {'F':>5} {'T':>4} {'GxF':>6} | {'jnp':>9} {'filterpy':>9} {'ratio':>6} | "
+            f"{'jnp/cpu-s':>9} {'fp/cpu-s':>9} {'ratio':>6} | {'camera':>8} {'map':>8}")
+    print("filter-steps per second (wall) and per CPU-second; camera / map: jnp, wall")
     print(head)
     print("-" * len(head))
     for G, F, T in configs:
-        jnp_rate, jnp_s, compile_s = bench_jnp(G, F, T, args.repeats)
-        fp_rate, fp_s, n_fp = bench_filterpy(G, F, T, args.filterpy_filters)
-        cam_rate, _, _ = bench_jnp(G, F, T, args.repeats, model="camera")
-        map_rate, _ = bench_map(G, F, T, args.repeats)
+        jnp_rate, jnp_cpu, compile_s = bench_jnp(G, F, T, args.repeats)
+        fp_rate, fp_cpu, n_fp = bench_filterpy(G, F, T, args.filterpy_filters)
+        cam_rate, _, _ = bench_jnp(G, F, T, 1, model="camera")
+        map_rate = bench_map(G, F, T, 1)
         row = {"G": G, "F": F, "T": T, "GxF": G * F, "jnp_steps_per_s": jnp_rate,
-               "jnp_wall_s": jnp_s, "jnp_compile_s": compile_s,
-               "filterpy_steps_per_s": fp_rate, "filterpy_wall_s": fp_s,
+               "jnp_steps_per_cpu_s": jnp_cpu, "jnp_compile_s": compile_s,
+               "filterpy_steps_per_s": fp_rate, "filterpy_steps_per_cpu_s": fp_cpu,
                "filterpy_filters_run": n_fp, "ratio": jnp_rate / fp_rate,
-               "camera_model_jnp_steps_per_s": cam_rate, "map_jnp_gate_steps_per_s": map_rate}
+               "ratio_cpu": jnp_cpu / fp_cpu,
+               "camera_model_jnp_steps_per_s": cam_rate, "map_jnp_gate_steps_per_s": map_rate,
+               "load_average_1min": os.getloadavg()[0]}
         rows.append(row)
-        print(f"{G:>3} {F:>5} {T:>4} {G * F:>6} | {jnp_rate:>12.3g} {fp_rate:>16.3g} "
-              f"{row['ratio']:>7.0f}x | {cam_rate:>11.3g} {map_rate:>11.3g}", flush=True)
-    big = [r["ratio"] for r in rows if r["GxF"] >= 1000]
+        print(f"{G:>3} {F:>5} {T:>4} {G * F:>6} | {jnp_rate:>9.3g} {fp_rate:>9.3g} "
+              f"{row['ratio']:>5.0f}x | {jnp_cpu:>9.3g} {fp_cpu:>9.3g} {row['ratio_cpu']:>5.0f}x | "
+              f"{cam_rate:>8.3g} {map_rate:>8.3g}", flush=True)
+    big = [r for r in rows if r["GxF"] >= 1000]
     if big:
-        print(f"G x F >= 1000: jnp is {min(big):.0f}x-{max(big):.0f}x filterpy (goal >= 100x)")
+        lo, hi = min(r["ratio"] for r in big), max(r["ratio"] for r in big)
+        lo_c, hi_c = min(r["ratio_cpu"] for r in big), max(r["ratio_cpu"] for r in big)
+        print(f"G x F >= 1000: jnp / filterpy = {lo:.0f}x-{hi:.0f}x wall, {lo_c:.0f}x-{hi_c:.0f}x "
+              f"per CPU-second (goal >= 100x)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"machine": machine, "rows": rows}, f, indent=1)

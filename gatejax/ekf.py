@@ -20,8 +20,8 @@ Update (Eq. 8 with Joseph's form, as ``filterpy.kalman.ExtendedKalmanFilter.upda
     S  = H P- H^T + R,   K = P- H^T S^-1
     x+ = x- + K y,       P+ = (I - K H) P- (I - K H)^T + K R K^T
 
-``P+`` is then symmetrised, ``(P+ + P+^T) / 2``, so it stays exactly symmetric (Joseph's
-form keeps it positive definite for any gain).
+Only the upper triangle of ``P+`` is computed and mirrored, so it is exactly symmetric
+(Joseph's form keeps it positive definite for any gain).
 
 Yaw and the symmetry of gates. A gate looks the same from both sides, so the network's
 ``yaw_relative`` (``gatejax.data.synthetic``: gate normal yaw minus drone yaw, wrapped to
@@ -172,8 +172,13 @@ def _joseph_update(m, P, y, H, R, mask):
         K = _tr(_spd_solve(S, HP))
         KH = _mm(K, Hl)
         I_KH = [[eye[i][j] - KH[i][j] for j in range(n)] for i in range(n)]
-    P_post = _add(_mm(_mm(I_KH, Pl), _tr(I_KH)), _mm(_mm(K, Rl), _tr(K)))
-    P_post = [[0.5 * (P_post[i][j] + P_post[j][i]) for j in range(n)] for i in range(n)]
+    # Joseph form; only the upper triangle is computed and mirrored (exactly symmetric)
+    A, B = _mm(I_KH, Pl), _mm(K, Rl)
+    P_post = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):
+            P_post[i][j] = P_post[j][i] = (sum(A[i][k] * I_KH[j][k] for k in range(n))
+                                           + sum(B[i][k] * K[j][k] for k in range(n)))
     m_post = [m[i] + sum(K[i][j] * y[j] for j in range(n)) for i in range(n)]
     m_out = jnp.stack([jnp.where(mask, m_post[i], m[i]) for i in range(n)])
     P_out = jnp.stack([jnp.stack([jnp.where(mask, P_post[i][j], P[i, j]) for j in range(n)])
