@@ -421,7 +421,7 @@ def load_checkpoint(path: str | os.PathLike, grid: tuple[int, int] | None = None
         raise ExportError(f"checkpoint {path} does not exist")
     try:
         from experiments import _trainloop as tl
-    except ImportError as e:
+    except (ImportError, OSError) as e:  # OSError: a broken native dependency of its imports
         raise ExportError(f"checkpoint restore (experiments._trainloop) is not importable: {e}") from None
     try:
         config = TrainConfig.from_dict(tl.read_meta(path)["config"])
