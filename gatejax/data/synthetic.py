@@ -470,6 +470,18 @@ def _sample_gate(rng, pl: _Placement, size, dist_range, where: str, yaw_max=1.1)
     return None
 
 
+def _hides(origin, center, radius, target, target_radius) -> bool:
+    """Whether a sphere (center, radius) in front of ``target`` may cover part of it."""
+    a, b = center - origin, target - origin
+    da, db = np.linalg.norm(a), np.linalg.norm(b)
+    if da - radius > db:
+        return False
+    ang = math.acos(float(np.clip(a @ b / (da * db + 1e-9), -1, 1)))
+    ra = math.asin(min(1.0, radius / max(da, 1e-6)))
+    rb = math.asin(min(1.0, target_radius / max(db, 1e-6)))
+    return ang < ra + rb
+
+
 def sample_scene(rng: np.random.Generator, label: str, geo: _Geometry):
     """Sample a scene with the given label; returns (scene, placement) or None to retry."""
     size = geo.camera.size
@@ -505,7 +517,8 @@ def sample_scene(rng: np.random.Generator, label: str, geo: _Geometry):
         if g is None:
             return None
         px, valid = pl.outline_px(*g)
-        if valid.all() and _inside(px, size).all():
+        seen = valid & _inside(px, size)
+        if seen.all() or seen.sum() < 3:  # must leave the image, and still show some frame
             return None
         gates.append(g)
     elif label == "far":
@@ -538,7 +551,7 @@ def sample_scene(rng: np.random.Generator, label: str, geo: _Geometry):
         side = np.cross(to_g, [0, 0, 1.0])
         side /= np.linalg.norm(side) + 1e-9
         scale = frac  # the panel's apparent size shrinks toward the camera
-        shift = rng.uniform(-0.9, 0.9) * GATE_OUTER_M * scale
+        shift = rng.uniform(-0.75, 0.75) * GATE_OUTER_M * scale
         center = origin + frac * to_g + side * shift + np.array([0, 0, rng.uniform(-0.6, 0.6) * scale])
         width = rng.uniform(0.5, 1.3) * GATE_OUTER_M * scale
         height = rng.uniform(0.5, 1.5) * GATE_OUTER_M * scale
@@ -568,6 +581,8 @@ def sample_scene(rng: np.random.Generator, label: str, geo: _Geometry):
         else:
             w, h = rng.uniform(0.5, 1.5), rng.uniform(0.4, 1.2)
         center[2] = h / 2 if kind != "piece" else rng.uniform(0.2, 2.5)
+        if _hides(origin, center, math.hypot(w, h) / 2, gates[0][0], GATE_OUTER_M * 0.75):
+            continue  # it would hide the main gate: only the occlusion label's occluder may
         panels.append(
             Panel(
                 center=center,
