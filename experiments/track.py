@@ -17,11 +17,14 @@ coordinates: raw detections as dots, the EKF mean with its 2-sigma band, the tru
 the moments it is passed; like the paper's Fig. 10), ``top_view.png`` (map vs true gates,
 like Fig. 7) and, with ``--table2``, ``table2.md`` / ``table2.json``.
 
-Table II study (``--table2``): after lap 1 one gate (drawn from gates 1-3) is moved by
-0.5-2 m in a random horizontal direction and rotated by 0-60 deg; the drone flies lap 2
-through the moved gate. Success: at the moment the drone is ``--check-before-m`` (1 m)
-before the moved gate, the estimate is within ``--tol-m`` (0.25 m) and ``--tol-deg``
-(10 deg, modulo 180) of it. ``--trials`` (8) trials per cell.
+Table II study (``--table2``): a 2-lap flight per trial. At the lap boundary (the moment
+the drone passes gate 0 after lap 1) one gate, drawn from gates 1-3, is moved by 0.5-2 m
+in a random horizontal direction and rotated by 0-60 deg (random sign); the drone flies
+lap 2 through the moved gate (the planner is assumed to know where it is). Success: at
+the moment the drone is ``--check-before-m`` (1 m) before the moved gate, the estimate is
+within ``--tol-m`` (0.25 m) and ``--tol-deg`` (10 deg, modulo 180) of it. ``--trials``
+(8) trials per cell; all trials run as one batched EKF (``vmap`` over flights). A moved
+gate 1 leaves the least time (1-3 s between the move and the check), gates 2 and 3 most.
 
 Examples::
 
