@@ -15,7 +15,8 @@ the data folder and the camera (if the dataset has one).
 Resume: checkpoints are written at the end of every epoch (orbax finalises a checkpoint by
 an atomic rename, so a SIGKILL leaves either the previous or the new one). A killed run
 restarts the interrupted epoch from its beginning; since the batch order depends only on
-``(seed, epoch)`` and the augmentation key only on ``(seed, step)``, the resumed run
+``(seed, epoch)``, the augmentation key only on ``(seed, step)`` and the BatchNorm
+recalibration batches on ``(seed, epoch)``, the resumed run
 recomputes exactly what the uninterrupted run computes: identical losses, parameters and
 history on the same machine.
 """
@@ -29,10 +30,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
 
+from gatejax import fisheye
 from gatejax import metrics as gm
 from gatejax import train as T
+from gatejax.data import audr, batching
+from gatejax.encoding import decode
+from gatejax.loss import loss
 
 LATEST, BEST, TB = "latest", "best", "tb"
 FORMAT = "gatejax-train-v1"
@@ -64,8 +75,6 @@ def load_data(root: str | Path, config: T.TrainConfig) -> Data:
     The authors' format has only train and test indices; then the last 10% of a seeded
     permutation of the training indices becomes the validation split.
     """
-    from gatejax.data import audr
-
     ds = audr.read_dataset(root, size=tuple(config.image_size))
     train = np.asarray(ds.splits.get("train", np.arange(len(ds))), np.int64)
     val = np.asarray(ds.splits.get("val", np.zeros(0, np.int64)), np.int64)
@@ -84,18 +93,15 @@ def load_data(root: str | Path, config: T.TrainConfig) -> Data:
     return Data(ds=ds, arrays=arrays, train=train, val=val, test=test, root=str(root))
 
 
-def predict(state_or_variables, data: Data, indices: np.ndarray, config: T.TrainConfig, weights=None):
+_jit_loss = jax.jit(loss)
+
+
+def predict(state: T.TrainState, data: Data, indices: np.ndarray, config: T.TrainConfig, weights=None):
     """Eval-mode predictions and targets ``(N, R, C, 5)`` for ``indices``, in fixed-size batches.
 
     The last batch is padded (and the padding dropped) so that one compiled step serves all.
     Returns ``(pred, target, loss_parts)``; ``loss_parts`` are per-sample means of Eq. 1.
     """
-    import jax
-    import jax.numpy as jnp
-
-    from gatejax.loss import loss
-
-    state = state_or_variables
     weights = config.lambdas if weights is None else weights
     preds, targets = [], []
     bs = config.batch_size
@@ -107,7 +113,7 @@ def predict(state_or_variables, data: Data, indices: np.ndarray, config: T.Train
         targets.append(np.asarray(target)[: len(idx)])
     pred = np.concatenate(preds) if preds else np.zeros((0, *config.grid, 5), np.float32)
     target = np.concatenate(targets) if targets else np.zeros_like(pred)
-    total, parts = jax.jit(loss)(jnp.asarray(pred), jnp.asarray(target), weights)
+    total, parts = _jit_loss(jnp.asarray(pred), jnp.asarray(target), weights)
     return pred, target, {"loss": float(total), **{k: float(v) for k, v in parts.items()}}
 
 
@@ -115,8 +121,6 @@ def predict(state_or_variables, data: Data, indices: np.ndarray, config: T.Train
 
 
 def _manager(directory: Path, create: bool):
-    import orbax.checkpoint as ocp
-
     options = ocp.CheckpointManagerOptions(max_to_keep=1, create=create, enable_async_checkpointing=False)
     return ocp.CheckpointManager(directory.absolute(), options=options)
 
@@ -146,8 +150,6 @@ def _clean(obj):
 
 def save_checkpoint(directory: Path, state: T.TrainState, meta: dict[str, Any]) -> None:
     """Write ``state`` and ``meta`` as the only checkpoint under ``directory`` (step = state.step)."""
-    import orbax.checkpoint as ocp
-
     mngr = _manager(Path(directory), create=True)
     step = int(state.step)
     args = ocp.args.Composite(
@@ -194,9 +196,6 @@ def read_meta(path: str | Path) -> dict[str, Any]:
 
 def restore_checkpoint(path: str | Path) -> tuple[T.TrainState, dict[str, Any]]:
     """``(state, meta)`` of a checkpoint; :class:`CheckpointError` when missing or corrupted."""
-    import jax
-    import orbax.checkpoint as ocp
-
     directory, step = _resolve(Path(path))
     meta = read_meta(directory / str(step))
     try:
@@ -215,9 +214,7 @@ def restore_checkpoint(path: str | Path) -> tuple[T.TrainState, dict[str, Any]]:
         raise CheckpointError(
             f"checkpoint {directory / str(step)} could not be restored ({type(e).__name__}: {str(e)[:300]})"
         ) from None
-    fresh = T.create_train_state(jax.random.PRNGKey(0), config, steps_per_epoch)
-    state = fresh.replace(**tree)
-    return state, meta
+    return T.TrainState(**tree, config=config, steps_per_epoch=steps_per_epoch), meta
 
 
 def restore_for_inference(path: str | Path) -> tuple[dict[str, Any], T.TrainConfig, int]:
@@ -231,10 +228,6 @@ def restore_for_inference(path: str | Path) -> tuple[dict[str, Any], T.TrainConf
 
 def draw_centres(images: np.ndarray, pred: np.ndarray, target: np.ndarray, threshold: float, scale: int = 3) -> np.ndarray:
     """A row of images (HWC uint8) with true centres (green circles) and detections (red crosses)."""
-    import cv2
-
-    from gatejax.encoding import decode
-
     h, w = images.shape[1:3]
     tiles = []
     for img, p, t in zip(images, pred, target):
@@ -252,6 +245,18 @@ def draw_centres(images: np.ndarray, pred: np.ndarray, target: np.ndarray, thres
 
 
 # ----------------------------------------------------------------------------- loop
+
+
+def recalibrate(state: T.TrainState, data: Data, epoch: int) -> T.TrainState:
+    """Precise-BN statistics from ``bn_recalibration_batches`` seeded training batches (no-op at 0)."""
+    config = state.config
+    k = min(config.bn_recalibration_batches, len(data.train) // config.batch_size)
+    if k <= 0:
+        return state
+    rng = np.random.default_rng([config.seed, epoch, 1])
+    idx = rng.choice(data.train, k * config.batch_size, replace=False)
+    images = data.arrays["images"][idx].reshape(k, config.batch_size, *data.arrays["images"].shape[1:])
+    return T.recalibrate_batch_stats(state, images)
 
 
 def _epoch_summary(parts: dict[str, float], found: dict[str, Any]) -> dict[str, float]:
@@ -283,12 +288,6 @@ def train_and_evaluate(
       on_step: ``on_step(epoch, global_step)`` after every step (tests kill the process here).
       log: where one-line messages go.
     """
-    import jax
-    from tensorboardX import SummaryWriter
-    from tqdm import tqdm
-
-    from gatejax.data import batching
-
     out = Path(out_dir)
     data = load_data(data_root, config)
     n_train = len(data.train)
@@ -296,11 +295,7 @@ def train_and_evaluate(
     if steps_per_epoch == 0:
         raise ValueError(f"{n_train} training samples are fewer than one batch of {config.batch_size}")
 
-    camera = None
-    if data.ds.camera is not None:
-        from gatejax import fisheye
-
-        camera = fisheye.camera_to_dict(data.ds.camera)
+    camera = None if data.ds.camera is None else fisheye.camera_to_dict(data.ds.camera)
     meta = {
         "format": FORMAT,
         "config": config.to_dict(),
@@ -368,6 +363,7 @@ def train_and_evaluate(
                     on_step(epoch, step)
             bar.close()
             train_mean = T.mean_metrics(history)
+            state = recalibrate(state, data, epoch)
 
             pred, target, parts = predict(state, data, data.val, config, weights)
             found = gm.evaluate(pred, target, data.ds.scene[data.val], config.threshold)

@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--flip-prob", type=float, default=d.flip_prob, help="horizontal-flip probability (default 0.5)")
     ap.add_argument("--patience", type=int, default=d.patience, help="early-stopping patience in epochs")
     ap.add_argument("--threshold", type=float, default=d.threshold, help="confidence threshold of validation metrics")
+    ap.add_argument("--bn-recalibration", type=int, default=d.bn_recalibration_batches,
+                    help="batches that re-estimate BatchNorm statistics each epoch (0: the authors' running averages only)")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--max-minutes", type=float, default=None, help="training-time budget: stop before an epoch that would exceed it")
     ap.add_argument("--samples", type=int, default=None, help="size of the default synthetic set (without --data)")
@@ -72,6 +74,7 @@ def config_from_args(args) -> "TrainConfig":  # noqa: F821
         seed=args.seed,
         patience=args.patience,
         threshold=args.threshold,
+        bn_recalibration_batches=args.bn_recalibration,
     )
 
 

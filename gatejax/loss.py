@@ -1,13 +1,13 @@
 """GateNet loss (paper Eq. 1) with the five lambdas as a pytree argument.
 
 Reduction: each term is **summed over the R x C cells** of a sample (and over the two
-offsets for the coordinate term) and **averaged over the batch**. The authors' Keras loss
-sums the squared errors over the last (5-channel) axis and lets Keras average the remaining
-per-cell values, i.e. it divides by the batch size *and* the number of cells averaged by
-Keras (``R*C`` when Keras averages over rows and columns). Our value is therefore the
-authors' value times that number of cells. Under Adam this constant only matters relative
-to the L2 penalty (``gatejax.train``): against our sum-over-cells data term the authors'
-``2e-4 * sum(w^2)`` is relatively ``R*C`` times weaker than in their code.
+offsets for the coordinate term) and **averaged over the batch**, i.e. the per-image
+Eq. 1 averaged over images. The authors' Keras loss sums the squared errors over the
+channels and the last grid axis (columns) and leaves a (batch, rows) tensor that Keras
+averages, i.e. it also divides by R. Our value is therefore R times theirs (3x for the
+3x4 grid). Under Adam a constant factor on the loss changes nothing by itself; it only
+shifts the balance against the L2 penalty (``gatejax.train``): with the same
+``2e-4 * sum(w**2)`` our data term weighs R times more than in the authors' training.
 """
 
 from __future__ import annotations

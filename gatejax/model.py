@@ -7,7 +7,9 @@ The network is a Flax ``linen`` module used only through pure functions of
 * :func:`apply_train` -- BatchNorm in train mode (batch statistics), returns the updated
   ``batch_stats``;
 * :func:`apply_eval` -- BatchNorm in eval mode (running statistics); the inference function
-  that the ONNX exporter and the evaluator use.
+  that the ONNX exporter and the evaluator use;
+* :func:`batch_moments` -- the BatchNorm moments of one batch (for re-estimating the
+  running statistics).
 
 Images are NHWC float32 in [0, 1]; the output channel order is
 ``[confidence, x_offset, y_offset, distance_m, yaw_rad]`` (``gatejax.encoding``).
@@ -49,10 +51,12 @@ class GateNet(nn.Module):
       grid: ``(R, C)`` rows and columns of the output grid.
       filters: output channels of the six conv blocks; the first ``len(filters) - 1``
         blocks are followed by 2x2 max-pooling (stride 2, 'valid' like Keras).
+      bn_momentum: running-average momentum of BatchNorm (the authors' 0.997).
     """
 
     grid: tuple[int, int] = (3, 4)
     filters: Sequence[int] = FILTERS
+    bn_momentum: float = BN_MOMENTUM  # 0.0 makes train mode return the batch's own moments
 
     @nn.compact
     def __call__(self, images: jax.Array, train: bool) -> jax.Array:
@@ -63,7 +67,7 @@ class GateNet(nn.Module):
             x = nn.Conv(features, (3, 3), padding="SAME", kernel_init=init, name=f"conv{i}")(x)
             x = nn.BatchNorm(
                 use_running_average=not train,
-                momentum=BN_MOMENTUM,
+                momentum=self.bn_momentum,
                 epsilon=BN_EPSILON,
                 name=f"bn{i}",
             )(x)
@@ -109,6 +113,18 @@ def apply_train(
         variables, images, train=True, mutable=["batch_stats"]
     )
     return pred, updates["batch_stats"]
+
+
+def batch_moments(variables: Variables, images: jax.Array, grid: tuple[int, int]) -> Any:
+    """The per-layer BatchNorm mean and (biased) variance of one batch, in train mode.
+
+    Same tree as ``variables["batch_stats"]``; averaging it over many batches gives the
+    population statistics of "precise BatchNorm" (``gatejax.train.recalibrate_batch_stats``).
+    """
+    _, updates = GateNet(grid=tuple(grid), bn_momentum=0.0).apply(
+        variables, images, train=True, mutable=["batch_stats"]
+    )
+    return updates["batch_stats"]
 
 
 def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int, int]) -> jax.Array:

@@ -10,6 +10,8 @@ Everything here is a pure function of pytrees:
 * :func:`train_step` / :func:`eval_step` -- one batch; the loss weights (the lambdas of
   Eq. 1) are an argument, so a sweep can ``vmap`` over them or over states of many seeds.
 * :func:`train_epoch` -- a whole epoch as one ``lax.scan`` over batches of device arrays.
+* :func:`recalibrate_batch_stats` -- re-estimate the BatchNorm running statistics from
+  training batches before evaluating (see its docstring for why).
 
 A *batch* is a dict of the raw labels, not of the grid targets, so that augmentations that
 move the image move the labels before they are encoded::
@@ -67,6 +69,7 @@ class TrainConfig:
     seed: int = 0
     patience: int = 10  # early stopping: epochs without a better validation loss
     threshold: float = 0.7  # confidence threshold of the validation detection metrics
+    bn_recalibration_batches: int = 50  # re-estimate BN statistics on this many batches per epoch; 0 = off
 
     def __post_init__(self):
         object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))
@@ -269,6 +272,31 @@ def eval_step(state: TrainState, batch: Batch, weights: LossWeights):
     return {"loss": total, **parts}, pred, target
 
 
+@jax.jit
+def recalibrate_batch_stats(state: TrainState, images: jax.Array) -> TrainState:
+    """Replace the BatchNorm running statistics by their average over K batches ("precise BN").
+
+    The authors' running averages (momentum 0.997, time constant ~330 steps, initialised at
+    mean 0 / variance 1) lag the weights for the first thousands of steps, and eval-mode
+    predictions inherit that lag. Training itself never reads them (train mode normalises
+    with batch moments), so re-estimating them changes evaluation only. Each layer's mean
+    and variance become the averages of the per-batch moments that train mode used.
+
+    Args:
+      state: the train state (not donated).
+      images: (K, B, H, W, 3) uint8 or float [0, 1] training images, without augmentation.
+    """
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+
+    def add(total, batch):
+        moments = model.batch_moments(variables, to_float01(batch), state.config.grid)
+        return jax.tree_util.tree_map(jnp.add, total, moments), None
+
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, state.batch_stats)
+    total, _ = jax.lax.scan(add, zeros, images)
+    return state.replace(batch_stats=jax.tree_util.tree_map(lambda t: t / images.shape[0], total))
+
+
 def train_epoch(state: TrainState, data: Batch, order: jax.Array, weights: LossWeights):
     """One epoch as a ``lax.scan``: ``order`` (steps, B) int indices into the arrays of ``data``.
 
@@ -310,6 +338,7 @@ __all__ = [
     "learning_rate_schedule",
     "make_optimizer",
     "mean_metrics",
+    "recalibrate_batch_stats",
     "select",
     "to_float01",
     "train_epoch",

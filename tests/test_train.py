@@ -149,3 +149,23 @@ def test_eval_step_uses_running_statistics_and_no_augmentation(five_batches):
     enc = jax.vmap(lambda c, d, y, m: encoding.encode(c, d, y, m, CONFIG.grid, SIZE))
     np.testing.assert_array_equal(target, enc(batch["center_px"], batch["distance_m"], batch["yaw_rad"], batch["mask"]))
     assert set(metrics) == {"loss", *T.TERMS}
+
+
+def test_recalibrated_batchnorm_statistics_are_the_training_batch_moments(five_batches):
+    state = T.create_train_state(jax.random.PRNGKey(0), CONFIG, steps_per_epoch=5)
+    state, _ = T.train_step(state, five_batches[0], CONFIG.lambdas)
+    b1, b2 = five_batches[1]["images"], five_batches[2]["images"]
+    one = T.recalibrate_batch_stats(state, b1[None])
+    # With the statistics of exactly this batch, eval mode reproduces train mode on it.
+    x = jnp.asarray(b1, jnp.float32) / 255.0
+    train_pred, _ = jax.jit(model.apply_train, static_argnums=2)(state.variables, x, CONFIG.grid)
+    eval_pred = jax.jit(model.apply_eval, static_argnums=2)(one.variables, x, CONFIG.grid)
+    np.testing.assert_allclose(eval_pred, train_pred, rtol=1e-3, atol=1e-3)
+    assert not np.allclose(one.batch_stats["bn0"]["mean"], state.batch_stats["bn0"]["mean"])
+    # K batches: the average of the per-batch moments; the parameters are untouched.
+    two = T.recalibrate_batch_stats(state, np.stack([b1, b2]))
+    other = T.recalibrate_batch_stats(state, b2[None])
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(s.batch_stats) for s in (two, one, other))):
+        np.testing.assert_allclose(a, (b + c) / 2, rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(two.params), jax.tree_util.tree_leaves(state.params)):
+        np.testing.assert_array_equal(a, b)
