@@ -1,0 +1,371 @@
+"""Train-step throughput and inference latency of gatejax vs PyTorch and Keras/TensorFlow.
+
+    python -m benchmarks.train_speed [--json OUT] [--steps 10] [--rounds 2] [--batch 32]
+                                     [--only gatejax,pytorch,keras,...]
+
+Every framework runs in its own subprocess (``--worker NAME``), one after the other, and
+the rounds interleave them (round 1: all frameworks, round 2: all again, ...), so a burst of
+load from other processes on a shared machine hits them alike. Per worker:
+
+* **train**: ``--steps`` timed Adam steps on a batch of ``--batch`` uint8 160x120 images
+  (after 2 warm-up steps that include compilation); wall time and process CPU time per step.
+  Same network, Eq. 1 loss (sum over cells, batch mean), coupled L2 2e-4 and Adam(1e-3)
+  everywhere. gatejax's step is ``gatejax.train.train_step`` as training uses it: it also
+  flips and encodes the raw labels inside the step; the peers get ready grid targets.
+* **infer b1**: one 720x540 uint8 camera frame -> cv2 nearest resize to 160x120 ->
+  framework (uint8 -> /255 -> eval-mode network) -> numpy -> decode (cells with
+  confidence > 0.7 to pixel centres, the same numpy code for all frameworks).
+* **infer b32**: eval-mode forward of 32 uint8 images (normalisation included).
+* **data wait** (gatejax only): an epoch of the host loop of ``experiments/_trainloop.py``
+  (index batches from in-memory arrays, ``train_step``) against the same number of steps on
+  one batch already on the device; the share of epoch time spent on the input path is
+  ``1 - t_no_input / t_epoch``.
+
+Medians over steps and rounds; ratios are to ``keras`` (TensorFlow's graph executor with
+oneDNN, ``jit_compile=False``), measured in the same run. Variants of gatejax differ by
+``XLA_FLAGS`` or formulation (``gatejax.fastconv``); see the "Training speed" section of
+``benchmarks/README.md``. Peers are skipped with a message when their package is missing
+(``pip install -e .[bench]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+GRID = (3, 4)
+IMAGE_SIZE = (160, 120)  # (W, H)
+CAMERA = (720, 540)
+THRESHOLD = 0.7
+
+# name -> (kind, extra environment)
+WORKERS = {
+    "gatejax": ("jax", {}),
+    "gatejax-eigen1": ("jax", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
+    "gatejax-fastconv": ("jax-fastconv", {}),
+    "pytorch": ("torch", {}),
+    "keras": ("keras", {}),
+    "keras-xla": ("keras-xla", {}),
+}
+DEFAULT = ("gatejax", "gatejax-fastconv", "pytorch", "keras")
+
+
+# ----------------------------------------------------------------------------- shared data
+
+
+def make_batch(batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A random raw-label batch (``gatejax.train`` layout) with up to 4 gates per image."""
+    rng = np.random.default_rng(seed)
+    w, h = IMAGE_SIZE
+    g = 4
+    return {
+        "images": rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8),
+        "center_px": np.stack([rng.uniform(0, w, (batch, g)), rng.uniform(0, h, (batch, g))], -1).astype(np.float32),
+        "distance_m": rng.uniform(1, 6, (batch, g)).astype(np.float32),
+        "yaw_rad": rng.uniform(-1, 1, (batch, g)).astype(np.float32),
+        "mask": rng.random((batch, g)) < 0.6,
+    }
+
+
+def grid_targets(batch: dict[str, np.ndarray]) -> np.ndarray:
+    """(B, R, C, 5) float32 targets of a batch (numpy, for the peers), later gates overwrite."""
+    rows, cols = GRID
+    w, h = IMAGE_SIZE
+    cw, ch = w / cols, h / rows
+    out = np.zeros((len(batch["images"]), rows, cols, 5), np.float32)
+    for b in range(len(out)):
+        for k in np.flatnonzero(batch["mask"][b]):
+            cx, cy = batch["center_px"][b, k]
+            c = int(np.clip(cx // cw, 0, cols - 1))
+            r = int(np.clip(cy // ch, 0, rows - 1))
+            out[b, r, c] = (1.0, cx / cw - c, cy / ch - r, batch["distance_m"][b, k], batch["yaw_rad"][b, k])
+    return out
+
+
+def decode_np(pred: np.ndarray) -> list[np.ndarray]:
+    """Per image: (n, 4) [cx_px, cy_px, distance, yaw] of the cells with confidence > threshold."""
+    rows, cols = GRID
+    w, h = IMAGE_SIZE
+    cw, ch = w / cols, h / rows
+    out = []
+    for p in pred:
+        r, c = np.nonzero(p[..., 0] > THRESHOLD)
+        cell = p[r, c]
+        out.append(np.stack([(c + cell[:, 1]) * cw, (r + cell[:, 2]) * ch, cell[:, 3], cell[:, 4]], -1))
+    return out
+
+
+def camera_frame(seed: int = 1) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (CAMERA[1], CAMERA[0], 3), dtype=np.uint8)
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+def _timed(fn, n: int) -> tuple[list[float], list[float]]:
+    walls, cpus = [], []
+    for _ in range(n):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return walls, cpus
+
+
+class _JaxRunner:
+    """gatejax through its public functions (``train_step``, ``apply_eval``)."""
+
+    def __init__(self, batch: dict[str, np.ndarray], fastconv: bool):
+
+        import jax
+        import jax.numpy as jnp
+
+        from gatejax import model
+        from gatejax import train as T
+
+        self.jax, self.T = jax, T
+        self.name = "gatejax-fastconv" if fastconv else "gatejax"
+        self.version = f"jax {jax.__version__} XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+        config = T.TrainConfig(batch_size=len(batch["images"]))
+        if fastconv:
+            from gatejax import fastconv as F
+
+            self.state = F.create_train_state(jax.random.PRNGKey(0), config, 100)
+            self.step = F.train_step
+            apply_eval = F.apply_eval
+        else:
+            self.state = T.create_train_state(jax.random.PRNGKey(0), config, 100)
+            self.step = T.train_step
+            apply_eval = model.apply_eval
+        self.weights = T.LossWeights()
+
+        @jax.jit
+        def infer(variables, images_u8):
+            return apply_eval(variables, images_u8.astype(jnp.float32) / 255.0, GRID)
+
+        self._infer = infer
+
+    def train_step(self, batch, target=None):
+        self.state, m = self.step(self.state, batch, self.weights)
+        return float(m["loss"])  # blocks until the step is done
+
+    def infer(self, images):
+        return np.asarray(self._infer(self.state.variables, images))
+
+    def data_wait(self, batch: dict[str, np.ndarray], steps: int) -> dict[str, float]:
+        """Share of an epoch's wall time spent on the input path of ``_trainloop``."""
+        from gatejax.data import batching
+
+        n = steps * len(batch["images"])
+        reps = -(-n // len(batch["images"]))
+        arrays = {k: np.concatenate([v] * reps)[:n] for k, v in batch.items()}
+        dev = {k: self.jax.device_put(v) for k, v in batch.items()}
+        select_s = 0.0
+
+        def loop_epoch():
+            nonlocal select_s
+            for idx in batching.batches(n, len(batch["images"]), 0, 0):
+                t = time.perf_counter()
+                b = self.T.select(arrays, idx)
+                select_s += time.perf_counter() - t
+                self.state, m = self.step(self.state, b, self.weights)
+            self.jax.block_until_ready(self.state.params)
+
+        def device_epoch():
+            for _ in range(steps):
+                self.state, m = self.step(self.state, dev, self.weights)
+            self.jax.block_until_ready(self.state.params)
+
+        t_loop, t_dev = [], []
+        for _ in range(2):
+            t = time.perf_counter()
+            loop_epoch()
+            t_loop.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            device_epoch()
+            t_dev.append(time.perf_counter() - t)
+        tl, td = float(np.median(t_loop)), float(np.median(t_dev))
+        return {"epoch_s": tl, "no_input_s": td, "wait_share": max(0.0, 1 - td / tl),
+                "select_share": select_s / 2 / tl, "steps": steps}
+
+
+def _runner(kind: str, batch):
+    if kind in ("jax", "jax-fastconv"):
+        return _JaxRunner(batch, fastconv=kind == "jax-fastconv")
+    if kind == "torch":
+        from benchmarks import _peers_torch
+
+        return _peers_torch.Runner(GRID, IMAGE_SIZE)
+    if kind in ("keras", "keras-xla"):
+        from benchmarks import _peers_keras
+
+        return _peers_keras.Runner(GRID, IMAGE_SIZE, jit_compile=kind == "keras-xla")
+    raise ValueError(kind)
+
+
+def worker(kind: str, steps: int, batch_size: int, data_wait: bool) -> dict:
+    import cv2
+
+    batch = make_batch(batch_size)
+    target = grid_targets(batch)
+    t0 = time.perf_counter()
+    run = _runner(kind, batch)
+    for _ in range(2):
+        loss0 = run.train_step(batch, target)
+    warm_s = time.perf_counter() - t0
+    train_w, train_c = _timed(lambda: run.train_step(batch, target), steps)
+    loss = run.train_step(batch, target)
+
+    frame = camera_frame()
+
+    def infer1():
+        small = cv2.resize(frame, IMAGE_SIZE, interpolation=cv2.INTER_NEAREST)
+        return decode_np(run.infer(small[None]))
+
+    infer1()
+    i1_w, i1_c = _timed(infer1, 5 * steps)
+    images = batch["images"]
+    run.infer(images)
+    i32_w, i32_c = _timed(lambda: run.infer(images), steps)
+    out = {
+        "name": run.name, "version": run.version, "batch": batch_size, "warmup_s": warm_s,
+        "loss_first": loss0, "loss_last": loss,
+        "train_wall_s": train_w, "train_cpu_s": train_c,
+        "infer1_wall_s": i1_w, "infer1_cpu_s": i1_c,
+        "infer32_wall_s": i32_w, "infer32_cpu_s": i32_c,
+    }
+    if data_wait and hasattr(run, "data_wait"):
+        out["data_wait"] = run.data_wait(batch, steps=max(steps, 10))
+    return out
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def _spawn(name: str, args) -> dict | None:
+    kind, env_extra = WORKERS[name]
+    env = {**os.environ, **env_extra}
+    cmd = [sys.executable, "-m", "benchmarks.train_speed", "--worker", kind,
+           "--steps", str(args.steps), "--batch", str(args.batch)]
+    if args.data_wait and kind.startswith("jax"):
+        cmd.append("--data-wait")
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        err = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        print(f"  {name}: skipped ({err})", flush=True)
+        return None
+    res = json.loads(lines[-1])
+    res["name"] = name
+    return res
+
+
+def _median_ms(runs: list[dict], key: str) -> float:
+    return 1e3 * float(np.median(np.concatenate([r[key] for r in runs])))
+
+
+def summarise(results: dict[str, list[dict]], batch: int) -> dict[str, dict]:
+    rows = {}
+    for name, runs in results.items():
+        if not runs:
+            continue
+        step_ms = _median_ms(runs, "train_wall_s")
+        step_cpu = _median_ms(runs, "train_cpu_s")
+        rows[name] = {
+            "train_img_s": batch / step_ms * 1e3,
+            "train_img_per_cpu_s": batch / step_cpu * 1e3,
+            "step_ms": step_ms, "step_cpu_ms": step_cpu,
+            "infer1_ms": _median_ms(runs, "infer1_wall_s"), "infer1_cpu_ms": _median_ms(runs, "infer1_cpu_s"),
+            "infer32_ms": _median_ms(runs, "infer32_wall_s"), "infer32_cpu_ms": _median_ms(runs, "infer32_cpu_s"),
+            "version": runs[0]["version"],
+            "loss_last": runs[-1]["loss_last"],
+        }
+        waits = [r["data_wait"] for r in runs if "data_wait" in r]
+        if waits:
+            rows[name]["data_wait_share"] = float(np.median([w["wait_share"] for w in waits]))
+            rows[name]["select_share"] = float(np.median([w["select_share"] for w in waits]))
+    ref = rows.get("keras")
+    for row in rows.values():
+        if ref:
+            row["train_x_keras"] = row["train_img_s"] / ref["train_img_s"]
+            row["train_cpu_x_keras"] = row["train_img_per_cpu_s"] / ref["train_img_per_cpu_s"]
+            row["infer1_x_keras"] = row["infer1_ms"] / ref["infer1_ms"]
+            row["infer32_x_keras"] = row["infer32_ms"] / ref["infer32_ms"]
+    return rows
+
+
+def print_table(rows: dict[str, dict], batch: int) -> None:
+    def r(row, k):
+        return f"{row[k]:.2f}" if k in row else "-"
+
+    print(f"\n| framework | train img/s (wall) | train img/CPU-s | infer b1 ms | infer b{batch} ms "
+          "| train / keras | train CPU / keras | b1 / keras | b32 / keras |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for name, row in rows.items():
+        print(f"| {name} | {row['train_img_s']:.0f} | {row['train_img_per_cpu_s']:.0f} | {row['infer1_ms']:.2f} "
+              f"| {row['infer32_ms']:.1f} | {r(row, 'train_x_keras')} | {r(row, 'train_cpu_x_keras')} "
+              f"| {r(row, 'infer1_x_keras')} | {r(row, 'infer32_x_keras')} |")
+    for name, row in rows.items():
+        if "data_wait_share" in row:
+            print(f"{name}: input path {100 * row['data_wait_share']:.1f}% of epoch wall time "
+                  f"(host batch selection {100 * row['select_share']:.1f}%)")
+    for name, row in rows.items():
+        print(f"{name}: {row['version']}")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--json", help="write the numbers to this file")
+    p.add_argument("--steps", type=int, default=10, help="timed steps per worker")
+    p.add_argument("--rounds", type=int, default=2, help="interleaved rounds over the frameworks")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--only", default=",".join(DEFAULT), help=f"comma list of {', '.join(WORKERS)}")
+    p.add_argument("--no-data-wait", dest="data_wait", action="store_false")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--data-wait", dest="worker_data_wait", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+
+    if args.worker:
+        print(json.dumps(worker(args.worker, args.steps, args.batch, args.worker_data_wait)), flush=True)
+        return
+
+    from benchmarks import _machine
+
+    names = [n for n in args.only.split(",") if n]
+    for n in names:
+        if n not in WORKERS:
+            p.error(f"unknown framework {n!r}")
+    machine = _machine.describe()
+    load_before = os.getloadavg()
+    print(f"machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']}; "
+          f"load average {load_before[0]:.1f}", flush=True)
+    results: dict[str, list[dict]] = {n: [] for n in names}
+    for rnd in range(args.rounds):
+        for n in names:
+            t = time.perf_counter()
+            res = _spawn(n, args)
+            if res:
+                results[n].append(res)
+                print(f"  round {rnd + 1} {n}: step {1e3 * np.median(res['train_wall_s']):.0f} ms "
+                      f"(cpu {1e3 * np.median(res['train_cpu_s']):.0f} ms), {time.perf_counter() - t:.0f} s",
+                      flush=True)
+    load_after = os.getloadavg()
+    rows = summarise(results, args.batch)
+    print_table(rows, args.batch)
+    print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after "
+          f"(1-min; {machine['cores']} cores)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"machine": machine, "load_before": load_before, "load_after": load_after,
+                       "args": vars(args), "rows": rows, "raw": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
