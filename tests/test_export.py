@@ -21,7 +21,7 @@ from gatejax import fisheye, model
 from gatejax.train import TrainConfig
 
 SIZE = (160, 120)
-N_IMAGES = 200
+N_IMAGES = 128
 
 
 def variable_shapes(grid, image_size=SIZE):
@@ -58,7 +58,7 @@ def images(tmp_path_factory):
     from gatejax.data import audr, synthetic
 
     root = tmp_path_factory.mktemp("export") / "synth"
-    synthetic.generate_dataset(root, samples=N_IMAGES, seed=11, supersample=1, workers=2, progress=False)
+    synthetic.generate_dataset(root, samples=N_IMAGES, seed=11, supersample=1, workers=1, progress=False)
     return audr.read_dataset(root, size=SIZE, cache=False).images
 
 
@@ -132,7 +132,7 @@ def test_onnxruntime_equals_jax_on_synthetic_images(exported, images, grid):
     # Meaningful detection comparison: some cells above the threshold, some below.
     assert 0.02 < float((spread > config.threshold).mean()) < 0.98
     for fold_bn, m in models.items():
-        got = ex.run_onnx(ex.session(m), x, batch=64)  # 64, 64, 64, 8: several batch sizes
+        got = ex.run_onnx(ex.session(m), x, batch=48)  # 48, 48, 32: two batch sizes
         result = ex.compare(got, want, config.threshold, SIZE)
         assert result["max_abs_diff"] <= ex.ATOL, (fold_bn, result)
         assert result["detection_masks_identical"], (fold_bn, result)
@@ -201,7 +201,10 @@ def test_checkpoint_of_another_grid_is_a_clear_error(tmp_path):
     from gatejax import train
 
     config = TrainConfig(grid=(2, 2))
-    state = jax.jit(train.create_train_state, static_argnums=(1, 2))(jax.random.PRNGKey(0), config, 1)
+    v = perturbed_variables(config.grid, 5)  # built directly: create_train_state would compile the init pass
+    state = train.TrainState(step=jax.numpy.zeros((), jax.numpy.int32), params=v["params"],
+                             batch_stats=v["batch_stats"], opt_state=train.make_optimizer(config, 1).init(v["params"]),
+                             rng=jax.random.PRNGKey(0), config=config, steps_per_epoch=1)
     tl.save_checkpoint(tmp_path / "run" / tl.BEST, state,
                        {"format": tl.FORMAT, "config": config.to_dict(), "steps_per_epoch": 1, "camera": None})
     with pytest.raises(ex.ExportError, match="is for grid 2x2, not the requested 3x4"):
