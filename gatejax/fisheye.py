@@ -540,8 +540,9 @@ def _mount_rotation(mount: Mount, dtype):
 
 
 @_jit
-def camera_to_body(points_cam: Array, mount: Mount = Mount()) -> Array:
+def camera_to_body(points_cam: Array, mount: Mount | None = None) -> Array:
     """Eq. 7: p_body = Ry(pitch) OPTICAL_TO_BODY p_cam + offset. (..., 3) -> (..., 3)."""
+    mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     points_cam = jnp.asarray(points_cam)
     dtype = _float_dtype(points_cam)
     R = _mount_rotation(mount, dtype)
@@ -549,8 +550,9 @@ def camera_to_body(points_cam: Array, mount: Mount = Mount()) -> Array:
 
 
 @_jit
-def body_to_camera(points_body: Array, mount: Mount = Mount()) -> Array:
+def body_to_camera(points_body: Array, mount: Mount | None = None) -> Array:
     """Inverse of :func:`camera_to_body`."""
+    mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     points_body = jnp.asarray(points_body)
     dtype = _float_dtype(points_body)
     R = _mount_rotation(mount, dtype)
@@ -584,26 +586,30 @@ def world_to_body(points_world: Array, pose: Pose) -> Array:
 
 
 @_jit
-def camera_to_world(points_cam: Array, pose: Pose, mount: Mount = Mount()) -> Array:
+def camera_to_world(points_cam: Array, pose: Pose, mount: Mount | None = None) -> Array:
     """Optical frame -> body (mount) -> world (pose), Eq. 7."""
+    mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     return body_to_world(camera_to_body(points_cam, mount), pose)
 
 
 @_jit
-def world_to_camera(points_world: Array, pose: Pose, mount: Mount = Mount()) -> Array:
+def world_to_camera(points_world: Array, pose: Pose, mount: Mount | None = None) -> Array:
     """World -> body -> optical frame (inverse of Eq. 7)."""
+    mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     return body_to_camera(world_to_body(points_world, pose), mount)
 
 
 @_jit
 def world_to_pixels(camera: Camera, points_world: Array, pose: Pose,
-                    mount: Mount = Mount()) -> Array:
+                    mount: Mount | None = None) -> Array:
     """World points (..., 3) to pixels (..., 2); validity: ``world_to_pixels_valid``."""
+    mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     return project(camera, world_to_camera(points_world, pose, mount))
 
 
 @_jit
 def world_to_pixels_valid(camera: Camera, points_world: Array, pose: Pose,
-                          mount: Mount = Mount()) -> Array:
+                          mount: Mount | None = None) -> Array:
     """Mask (...): the world point projects inside the lens's valid range."""
+    mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     return project_valid(camera, world_to_camera(points_world, pose, mount))

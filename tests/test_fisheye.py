@@ -229,3 +229,14 @@ def test_closed_over_camera_under_both_x64_settings(x64_first):
             assert bool(jnp.all(valid))
             moved = jax.jit(lambda p: fe.camera_to_world(p, fe.Pose(jnp.zeros(3))))(rays)
             assert moved.shape == (2, 3)
+
+
+def test_default_mount_works_in_float32_and_then_under_x64():
+    """The default mount (built fresh per call) in float32, then in float64 in one process."""
+    pose = fe.Pose(position_m=np.array([1.0, 2.0, 1.5]), yaw_rad=0.3)
+    p = np.array([[4.0, 1.0, 2.0]])
+    a = np.asarray(fe.world_to_camera(p.astype(np.float32), pose))
+    with jax.enable_x64(True):
+        b = np.asarray(fe.world_to_camera(p, pose))
+        assert b.dtype == np.float64
+    np.testing.assert_allclose(a, b, rtol=1e-5)
