@@ -606,18 +606,29 @@ def sample_scene(rng: np.random.Generator, label: str, geo: _Geometry):
     return scene, pl
 
 
-def _finish(img_lin: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Camera effects on a linear (H, W, 3) image: exposure, colour, vignette, blur, noise."""
+def _response(rng: np.random.Generator) -> dict:
+    """Camera response of one shot (or one flight): exposure, white balance, vignette, tone."""
+    return {
+        "gain": rng.uniform(0.55, 1.35),
+        "wb": rng.uniform(0.85, 1.15, 3).astype(np.float32),
+        "vignette": rng.uniform(0.0, 0.35),
+        "gamma": rng.uniform(1.6, 2.6),
+        "contrast": rng.uniform(0.75, 1.25),
+        "offset": rng.uniform(-0.08, 0.08),
+    }
+
+
+def _finish(img_lin: np.ndarray, rng: np.random.Generator, response: dict | None = None) -> np.ndarray:
+    """Camera effects on a linear (H, W, 3) image: the response (drawn from ``rng`` unless
+    given), then this frame's motion blur and sensor noise (always from ``rng``)."""
     h, w, _ = img_lin.shape
-    gain = rng.uniform(0.55, 1.35)
-    wb = rng.uniform(0.85, 1.15, 3).astype(np.float32)
-    img = img_lin * (gain * wb)
+    r = _response(rng) if response is None else response
+    img = img_lin * (r["gain"] * r["wb"])
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-    img *= (1.0 - rng.uniform(0.0, 0.35) * r2 / 2)[..., None]
-    img = np.clip(img, 0, 1) ** np.float32(1 / rng.uniform(1.6, 2.6))  # gamma / contrast
-    contrast = rng.uniform(0.75, 1.25)
-    img = (img - 0.5) * contrast + 0.5 + rng.uniform(-0.08, 0.08)
+    img *= (1.0 - r["vignette"] * r2 / 2)[..., None]
+    img = np.clip(img, 0, 1) ** np.float32(1 / r["gamma"])
+    img = (img - 0.5) * r["contrast"] + 0.5 + r["offset"]
     if rng.random() < 0.3:  # motion blur along a random direction
         length = int(rng.integers(1, 4))
         k = np.zeros((length * 2 + 1, length * 2 + 1), np.float32)
@@ -799,5 +810,6 @@ class ViewRenderer:
         width, height = self.geo.camera.size
         s = self.supersample
         img = cv2.resize(col.reshape(height * s, width * s, 3), (width, height), interpolation=cv2.INTER_AREA)
-        fx_rng = np.random.default_rng([seed, 2, frame])
-        return _finish(img, fx_rng)
+        # one camera response for the whole flight; blur and noise per frame
+        response = _response(np.random.default_rng([seed, 2]))
+        return _finish(img, np.random.default_rng([seed, 3, frame]), response)
