@@ -1,0 +1,171 @@
+"""Opt-in faster formulation of GateNet's train and eval passes on XLA:CPU (same math).
+
+Drop-in for :func:`gatejax.model.apply_train` / :func:`gatejax.model.apply_eval` on the
+same ``variables`` tree (Flax names ``conv{i}``, ``bn{i}``, ``head``), plus a
+:func:`train_step` with the exact contract of :func:`gatejax.train.train_step`. What differs
+is only how XLA is asked to compute it (``benchmarks/README.md``, "Training speed"):
+
+* **BatchNorm + ReLU in train mode** is one ``jax.custom_vjp`` with the analytic backward
+  ``dx = gamma * rstd / N * (N * dz - sum(dz) - xhat * sum(dz * xhat))``, ``dz = dy * [z > 0]``:
+  one fused reduction pass and one elementwise pass over the activation instead of the
+  chain that autodiff of Flax's BatchNorm produces. The forward uses Flax's moments
+  (``E[x]``, ``E[x^2] - E[x]^2``, in float32) and its running-average update.
+* **Eval mode** folds BatchNorm into the conv (``w * gamma * rstd``, bias likewise), so each
+  block is conv + bias + ReLU.
+
+Outputs and gradients equal the Flax module's within float32 round-off
+(``tests/test_speed_equivalence.py``). Not used by default; ``benchmarks/train_speed.py``
+measures it as ``gatejax-fastconv``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from gatejax import model
+from gatejax import train as T
+from gatejax.loss import loss
+
+Variables = dict[str, Any]
+
+
+def _conv(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    return jax.lax.conv_general_dilated(
+        x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+def _moments(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    # Flax BatchNorm (use_fast_variance): mean and E[x^2] - mean^2 over all but channels.
+    axes = tuple(range(x.ndim - 1))
+    mean = jnp.mean(x, axes)
+    var = jnp.maximum(0.0, jnp.mean(jnp.square(x), axes) - jnp.square(mean))
+    return mean, var
+
+
+@jax.custom_vjp
+def bn_relu_train(x, scale, bias, mean, var):
+    """relu((x - mean) * rsqrt(var + eps) * scale + bias), ``mean``/``var`` of ``x`` itself."""
+    return jax.nn.relu((x - mean) * (jax.lax.rsqrt(var + model.BN_EPSILON) * scale) + bias)
+
+
+def _bn_relu_fwd(x, scale, bias, mean, var):
+    rstd = jax.lax.rsqrt(var + model.BN_EPSILON)
+    y = jax.nn.relu((x - mean) * (rstd * scale) + bias)
+    return y, (x, scale, bias, mean, rstd)
+
+
+def _bn_relu_bwd(res, dy):
+    # mean and var are functions of x; their cotangents are folded into dx below, so the
+    # custom rule returns zeros for them (callers must pass the moments of x itself).
+    x, scale, bias, mean, rstd = res
+    axes = tuple(range(x.ndim - 1))
+    n = x.size // x.shape[-1]
+    xhat = (x - mean) * rstd
+    dz = jnp.where(xhat * scale + bias > 0, dy, 0.0)
+    dbias = jnp.sum(dz, axes)
+    dscale = jnp.sum(dz * xhat, axes)
+    dx = (scale * rstd / n) * (n * dz - dbias - xhat * dscale)
+    return dx, dscale, dbias, jnp.zeros_like(mean), jnp.zeros_like(rstd)
+
+
+bn_relu_train.defvjp(_bn_relu_fwd, _bn_relu_bwd)
+
+
+def _head(params, x, grid):
+    x = x.reshape(x.shape[0], -1)
+    rows, cols = grid
+    x = x @ params["head"]["kernel"] + params["head"]["bias"]
+    return x.reshape(x.shape[0], rows, cols, model.CHANNELS)
+
+
+def _n_blocks(params) -> int:
+    return sum(1 for k in params if k.startswith("conv"))
+
+
+def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int]) -> tuple[jax.Array, Any]:
+    """As :func:`gatejax.model.apply_train`: ((B, R, C, 5), new batch_stats)."""
+    params, stats = variables["params"], variables["batch_stats"]
+    m = model.BN_MOMENTUM
+    x = images
+    new_stats = {}
+    blocks = _n_blocks(params)
+    for i in range(blocks):
+        conv, bn = params[f"conv{i}"], params[f"bn{i}"]
+        x = _conv(x, conv["kernel"]) + conv["bias"]
+        mean, var = _moments(x)
+        x = bn_relu_train(x, bn["scale"], bn["bias"], mean, var)
+        old = stats[f"bn{i}"]
+        new_stats[f"bn{i}"] = {
+            "mean": m * old["mean"] + (1 - m) * jax.lax.stop_gradient(mean),
+            "var": m * old["var"] + (1 - m) * jax.lax.stop_gradient(var),
+        }
+        if i < blocks - 1:
+            x = model.max_pool_2x2(x)
+    return _head(params, x, grid), new_stats
+
+
+def fold_batchnorm(variables: Variables) -> list[tuple[jax.Array, jax.Array]]:
+    """Per conv block, (kernel, bias) with eval-mode BatchNorm folded in."""
+    params, stats = variables["params"], variables["batch_stats"]
+    out = []
+    for i in range(_n_blocks(params)):
+        conv, bn, st = params[f"conv{i}"], params[f"bn{i}"], stats[f"bn{i}"]
+        g = bn["scale"] * jax.lax.rsqrt(st["var"] + model.BN_EPSILON)
+        out.append((conv["kernel"] * g, (conv["bias"] - st["mean"]) * g + bn["bias"]))
+    return out
+
+
+def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int, int]) -> jax.Array:
+    """As :func:`gatejax.model.apply_eval`, with BatchNorm folded into the convs."""
+    x = images_float01
+    folded = fold_batchnorm(variables)
+    for i, (kernel, bias) in enumerate(folded):
+        x = jax.nn.relu(_conv(x, kernel) + bias)
+        if i < len(folded) - 1:
+            x = model.max_pool_2x2(x)
+    return _head(variables["params"], x, grid)
+
+
+def _train_step(state: T.TrainState, batch: T.Batch, weights: T.LossWeights):
+    # Same as gatejax.train._train_step with apply_train swapped.
+    config = state.config
+    rng = jax.random.fold_in(state.rng, state.step)
+    if config.flip_prob > 0:
+        batch = T.augment(batch, rng, config)
+    images = T.to_float01(batch["images"])
+    target = T.encode_batch(batch, config)
+
+    def objective(params):
+        variables = {"params": params, "batch_stats": state.batch_stats}
+        pred, batch_stats = apply_train(variables, images, config.grid)
+        data_loss, parts = loss(pred, target, weights)
+        l2 = config.weight_decay * T.l2_penalty(params)
+        return data_loss + l2, (data_loss, parts, l2, batch_stats)
+
+    grads, (data_loss, parts, l2, batch_stats) = jax.grad(objective, has_aux=True)(state.params)
+    tx = T.make_optimizer(config, state.steps_per_epoch)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {
+        "loss": data_loss,
+        **parts,
+        "l2": l2,
+        "learning_rate": T.learning_rate_schedule(config, state.steps_per_epoch)(state.step),
+    }
+    new_state = state.replace(
+        step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state
+    )
+    return new_state, metrics
+
+
+train_step = functools.partial(jax.jit, donate_argnums=(0,))(_train_step)
+train_step.__doc__ = "As :func:`gatejax.train.train_step`, with :func:`apply_train` of this module."
+create_train_state = T.create_train_state
+
+__all__ = ["apply_eval", "apply_train", "bn_relu_train", "create_train_state", "fold_batchnorm", "train_step"]

@@ -1,0 +1,90 @@
+"""gatejax.fastconv computes the same outputs, BatchNorm statistics and gradients as gatejax.model."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gatejax import fastconv as F
+from gatejax import model
+from gatejax import train as T
+
+GRID = (3, 4)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    # A small input keeps the test fast; 5 poolings need at least 32x32.
+    v = model.init_variables(jax.random.PRNGKey(0), GRID, (64, 48))
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(1), 3)
+    x = jax.random.uniform(k1, (8, 48, 64, 3))
+    target = jax.random.normal(k2, (8, *GRID, 5))
+    # non-trivial running statistics and BN affine parameters
+    stats = jax.tree_util.tree_map(lambda s: s + 0.1 * jax.random.uniform(k3, s.shape), v["batch_stats"])
+    params = jax.tree_util.tree_map(lambda p: p * 1.3 + 0.05, v["params"])
+    return {"params": params, "batch_stats": stats}, x, target
+
+
+def _grad(apply, variables, x, target):
+    def f(params):
+        pred, stats = apply({"params": params, "batch_stats": variables["batch_stats"]}, x, GRID)
+        return jnp.sum(jnp.square(pred - target)), (pred, stats)
+
+    return jax.jit(jax.grad(f, has_aux=True))(variables["params"])
+
+
+def test_train_forward_stats_and_gradients_match(setup):
+    variables, x, target = setup
+    g_ref, (p_ref, s_ref) = _grad(model.apply_train, variables, x, target)
+    g_new, (p_new, s_new) = _grad(F.apply_train, variables, x, target)
+    np.testing.assert_allclose(p_new, p_ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(s_new), jax.tree_util.tree_leaves(s_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert jax.tree_util.tree_structure(g_new) == jax.tree_util.tree_structure(g_ref)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_new)[0], jax.tree_util.tree_leaves(g_ref)):
+        name = jax.tree_util.keystr(path[:1])[2:-2]
+        if name.startswith("conv") and path[-1].key == "bias":
+            # Zero in exact arithmetic (a train-mode BatchNorm follows): both versions give
+            # round-off of the layer's gradient scale there.
+            atol = 1e-5 * float(jnp.max(jnp.abs(g_ref[name]["kernel"])))
+            np.testing.assert_allclose(a, b, rtol=0, atol=atol, err_msg=jax.tree_util.keystr(path))
+        else:
+            atol = 1e-5 * float(jnp.max(jnp.abs(b)))
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=atol, err_msg=jax.tree_util.keystr(path))
+
+
+def test_eval_matches_with_folded_batchnorm(setup):
+    variables, x, _ = setup
+    ref = jax.jit(lambda v, x: model.apply_eval(v, x, GRID))(variables, x)
+    new = jax.jit(lambda v, x: F.apply_eval(v, x, GRID))(variables, x)
+    np.testing.assert_allclose(new, ref, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(ref))))
+
+
+def test_train_step_matches_reference_step():
+    config = T.TrainConfig(image_size=(64, 48), batch_size=4)
+    rng = np.random.default_rng(0)
+    batch = {
+        "images": rng.integers(0, 256, (4, 48, 64, 3), dtype=np.uint8),
+        "center_px": rng.uniform(0, 64, (4, 2, 2)).astype(np.float32),
+        "distance_m": rng.uniform(1, 5, (4, 2)).astype(np.float32),
+        "yaw_rad": rng.uniform(-1, 1, (4, 2)).astype(np.float32),
+        "mask": np.array([[True, False], [True, True], [False, False], [True, False]]),
+    }
+    w = T.LossWeights()
+    s_ref = T.create_train_state(jax.random.PRNGKey(3), config, 10)
+    s_new = F.create_train_state(jax.random.PRNGKey(3), config, 10)
+    for _ in range(3):
+        s_ref, m_ref = T.train_step(s_ref, batch, w)
+        s_new, m_new = F.train_step(s_new, batch, w)
+        np.testing.assert_allclose(float(m_new["loss"]), float(m_ref["loss"]), rtol=1e-4)
+    for name in s_ref.params:
+        for key in s_ref.params[name]:
+            if name.startswith("conv") and key == "bias":
+                continue  # zero-gradient direction: Adam amplifies round-off there (see above)
+            # Adam moves every weight by ~lr = 1e-3 per step whatever the gradient's size, so
+            # round-off in small gradients shows up as up to a few 1e-5 after 3 steps.
+            np.testing.assert_allclose(s_new.params[name][key], s_ref.params[name][key], rtol=0, atol=1e-4,
+                                       err_msg=f"{name}/{key}")
+    # The running means include the conv biases, which differ by that round-off.
+    for a, b in zip(jax.tree_util.tree_leaves(s_new.batch_stats), jax.tree_util.tree_leaves(s_ref.batch_stats)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
