@@ -145,7 +145,8 @@ def test_eval_step_uses_running_statistics_and_no_augmentation(five_batches):
     batch = five_batches[3]
     metrics, pred, target = T.eval_step(state, batch, CONFIG.lambdas)
     images = jnp.asarray(batch["images"], jnp.float32) / 255.0
-    np.testing.assert_allclose(pred, model.apply_eval(state.variables, images, CONFIG.grid), rtol=1e-4, atol=1e-5)
+    direct = jax.jit(model.apply_eval, static_argnums=2)(state.variables, images, CONFIG.grid)
+    np.testing.assert_allclose(pred, direct, rtol=1e-4, atol=1e-5)
     enc = jax.vmap(lambda c, d, y, m: encoding.encode(c, d, y, m, CONFIG.grid, SIZE))
     np.testing.assert_array_equal(target, enc(batch["center_px"], batch["distance_m"], batch["yaw_rad"], batch["mask"]))
     assert set(metrics) == {"loss", *T.TERMS}
