@@ -49,6 +49,7 @@ WORKERS = {
     "gatejax": ("jax", {}),
     "gatejax-eigen1": ("jax", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
     "gatejax-fastconv": ("jax-fastconv", {}),
+    "gatejax-fastconv-eigen1": ("jax-fastconv", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
     "pytorch": ("torch", {}),
     "keras": ("keras", {}),
     "keras-xla": ("keras-xla", {}),
@@ -253,7 +254,7 @@ def _spawn(name: str, args) -> dict | None:
     env = {**os.environ, **env_extra}
     cmd = [sys.executable, "-m", "benchmarks.train_speed", "--worker", kind,
            "--steps", str(args.steps), "--batch", str(args.batch)]
-    if args.data_wait and kind.startswith("jax"):
+    if args.data_wait and name == "gatejax":
         cmd.append("--data-wait")
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
