@@ -31,14 +31,28 @@ from gatejax import train
 STRATEGIES = ("sequential", "vmap", "map")
 
 
-def stack(trees: Sequence[Any]) -> Any:
-    """Stack pytrees of equal structure along a new leading axis (static fields must agree)."""
+@jax.jit
+def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def stack(trees: Sequence[Any]) -> Any:
+    """Stack pytrees of equal structure along a new leading axis (static fields must agree).
+
+    Jitted: one compiled program per structure instead of one eager op per leaf, which
+    cost seconds per call on a loaded CPU.
+    """
+    return _stack(list(trees))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _unstack(tree, k):
+    return [jax.tree_util.tree_map(lambda x, i=i: x[i], tree) for i in range(k)]
 
 
 def unstack(tree: Any, k: int) -> list[Any]:
     """The ``k`` pytrees of a stacked pytree."""
-    return [jax.tree_util.tree_map(lambda x, i=i: x[i], tree) for i in range(k)]
+    return _unstack(tree, int(k))
 
 
 def stack_weights(weights: Sequence[train.LossWeights]) -> train.LossWeights:
@@ -46,19 +60,28 @@ def stack_weights(weights: Sequence[train.LossWeights]) -> train.LossWeights:
     return train.LossWeights(*(jnp.asarray([float(w[i]) for w in weights], jnp.float32) for i in range(5)))
 
 
-@functools.partial(jax.jit, donate_argnums=(0,))
-def _epoch_one(state, data, order, weights):
-    return train.train_epoch(state, data, order, weights)
+@jax.jit
+def _stack_steps(history):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
+
+
+def _step_body(state, data, idx, weights):
+    return train._train_step(state, {k: data[k][idx] for k in train.BATCH_KEYS}, weights)
 
 
 @functools.partial(jax.jit, donate_argnums=(0,))
-def _epoch_vmap(states, data, orders, weights):
-    return jax.vmap(train.train_epoch, in_axes=(0, None, 0, 0))(states, data, orders, weights)
+def _step_one(state, data, idx, weights):
+    return _step_body(state, data, idx, weights)
 
 
 @functools.partial(jax.jit, donate_argnums=(0,))
-def _epoch_map(states, data, orders, weights):
-    return jax.lax.map(lambda xs: train.train_epoch(xs[0], data, xs[1], xs[2]), (states, orders, weights))
+def _step_vmap(states, data, idx, weights):
+    return jax.vmap(_step_body, in_axes=(0, None, 0, 0))(states, data, idx, weights)
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _step_map(states, data, idx, weights):
+    return jax.lax.map(lambda xs: _step_body(xs[0], data, xs[1], xs[2]), (states, idx, weights))
 
 
 def train_epochs(
@@ -70,6 +93,10 @@ def train_epochs(
 ) -> tuple[Any, dict[str, jax.Array]]:
     """One epoch for every configuration of a stack.
 
+    The epoch is a host loop over jitted steps, not a ``lax.scan``: on XLA:CPU the
+    convolutions inside a compiled loop ran about 17x slower than the same step called from
+    the host (measured here: 8 s against 0.47 s per batch of 32 at 160x120).
+
     Args:
       strategy: one of :data:`STRATEGIES`.
       states: stacked :class:`~gatejax.train.TrainState` (leading axis K); donated.
@@ -80,18 +107,26 @@ def train_epochs(
     Returns:
       ``(states, metrics)``, metrics ``(K, steps)`` per name.
     """
-    if strategy == "vmap":
-        return _epoch_vmap(states, data, orders, weights)
-    if strategy == "map":
-        return _epoch_map(states, data, orders, weights)
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
+    k, steps = orders.shape[0], orders.shape[1]
+    history = []
     if strategy == "sequential":
-        k = orders.shape[0]
-        outs = [
-            _epoch_one(s, data, orders[i], jax.tree_util.tree_map(lambda w, i=i: w[i], weights))
-            for i, s in enumerate(unstack(states, k))
-        ]
+        per = unstack(states, k)
+        ws = unstack(weights, k)
+        outs = []
+        for i in range(k):
+            state, ms = per[i], []
+            for s in range(steps):
+                state, m = _step_one(state, data, orders[i, s], ws[i])
+                ms.append(m)
+            outs.append((state, stack(ms)))
         return stack([o[0] for o in outs]), stack([o[1] for o in outs])
-    raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
+    step = _step_vmap if strategy == "vmap" else _step_map
+    for s in range(steps):
+        states, m = step(states, data, orders[:, s], weights)
+        history.append(m)
+    return states, _stack_steps(history)
 
 
 def config_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
