@@ -10,6 +10,13 @@ is only how XLA is asked to compute it (``benchmarks/README.md``, "Training spee
   one fused reduction pass and one elementwise pass over the activation instead of the
   chain that autodiff of Flax's BatchNorm produces. The forward uses Flax's moments
   (``E[x]``, ``E[x^2] - E[x]^2``, in float32) and its running-average update.
+* **2x2 max-pooling** is two pairwise ``jnp.maximum`` steps (rows, then columns) instead of
+  ``gatejax.model.max_pool_2x2``'s reshape + ``max(axis=(2, 4))``: XLA:CPU fuses it with
+  the neighbouring elementwise ops (eval at batch 32 about 2x faster, the train step about
+  15%). Forward values are identical. Gradients are identical except at exact ties of a
+  positive activation inside a window: both share the cotangent equally between two or
+  four tied maxima, but three tied maxima get 1/4, 1/4, 1/2 here instead of 1/3 each
+  (ties at zero, the common case after ReLU, get no gradient in either).
 * **Eval mode** folds BatchNorm into the conv (``w * gamma * rstd``, bias likewise), so each
   block is conv + bias + ReLU.
 
@@ -77,6 +84,16 @@ def _bn_relu_bwd(res, dy):
 bn_relu_train.defvjp(_bn_relu_fwd, _bn_relu_bwd)
 
 
+def max_pool_2x2(x: jax.Array) -> jax.Array:
+    """2x2 max-pooling, stride 2, 'valid', as two pairwise maxima (see the module docstring)."""
+    b, h, w, c = x.shape
+    h2, w2 = h // 2, w // 2
+    x = x[:, : 2 * h2, : 2 * w2].reshape(b, h2, 2, 2 * w2, c)
+    x = jnp.maximum(x[:, :, 0], x[:, :, 1])
+    x = x.reshape(b, h2, w2, 2, c)
+    return jnp.maximum(x[:, :, :, 0], x[:, :, :, 1])
+
+
 def _head(params, x, grid):
     x = x.reshape(x.shape[0], -1)
     rows, cols = grid
@@ -106,7 +123,7 @@ def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int]) 
             "var": m * old["var"] + (1 - m) * jax.lax.stop_gradient(var),
         }
         if i < blocks - 1:
-            x = model.max_pool_2x2(x)
+            x = max_pool_2x2(x)
     return _head(params, x, grid), new_stats
 
 
@@ -128,7 +145,7 @@ def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int,
     for i, (kernel, bias) in enumerate(folded):
         x = jax.nn.relu(_conv(x, kernel) + bias)
         if i < len(folded) - 1:
-            x = model.max_pool_2x2(x)
+            x = max_pool_2x2(x)
     return _head(variables["params"], x, grid)
 
 
@@ -168,4 +185,12 @@ train_step = functools.partial(jax.jit, donate_argnums=(0,))(_train_step)
 train_step.__doc__ = "As :func:`gatejax.train.train_step`, with :func:`apply_train` of this module."
 create_train_state = T.create_train_state
 
-__all__ = ["apply_eval", "apply_train", "bn_relu_train", "create_train_state", "fold_batchnorm", "train_step"]
+__all__ = [
+    "apply_eval",
+    "apply_train",
+    "bn_relu_train",
+    "create_train_state",
+    "fold_batchnorm",
+    "max_pool_2x2",
+    "train_step",
+]

@@ -88,3 +88,16 @@ def test_train_step_matches_reference_step():
     # The running means include the conv biases, which differ by that round-off.
     for a, b in zip(jax.tree_util.tree_leaves(s_new.batch_stats), jax.tree_util.tree_leaves(s_ref.batch_stats)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
+
+
+def test_pairwise_max_pool_matches_model_pool_and_its_gradient():
+    x = jax.random.normal(jax.random.PRNGKey(5), (2, 7, 10, 3))  # odd height: last row dropped
+    np.testing.assert_array_equal(F.max_pool_2x2(x), model.max_pool_2x2(x))
+    g = jax.random.normal(jax.random.PRNGKey(6), (2, 3, 5, 3))
+    for xs in (x, jnp.round(x), jnp.maximum(x, 0.0)):  # no ties; many ties; ties at zero
+        ref = jax.vjp(model.max_pool_2x2, xs)[1](g)[0]
+        new = jax.vjp(F.max_pool_2x2, xs)[1](g)[0]
+        if xs is x or xs.min() >= 0:
+            np.testing.assert_allclose(new, ref, rtol=1e-6)
+        # with integer values, 3-way ties may share differently; the total is conserved
+        np.testing.assert_allclose(new.sum((1, 2)), ref.sum((1, 2)), rtol=1e-5, atol=1e-5)
