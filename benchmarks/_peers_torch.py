@@ -9,6 +9,8 @@ Adam(1e-3, 0.9, 0.999, 1e-8). Images enter as uint8 NHWC and are normalised in t
 
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import nn
 
@@ -62,6 +64,10 @@ class Runner:
 
     def __init__(self, grid=(3, 4), image_size=(160, 120)):
         torch.manual_seed(0)
+        if os.environ.get("GATEJAX_BENCH_TORCH_THREADS"):
+            # OpenMP's 2 threads on a shared, loaded 2-core machine wait on each other at every
+            # parallel region (train 4x, batch-1 inference 100x slower than 1 thread here).
+            torch.set_num_threads(int(os.environ["GATEJAX_BENCH_TORCH_THREADS"]))
         self.model = GateNet(grid, image_size)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-3, betas=(0.9, 0.999), eps=1e-8)
         self.reg = [p for m in self.model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))
@@ -77,7 +83,7 @@ class Runner:
         loss = loss_fn(self.model(x), t) + 2e-4 * sum((p**2).sum() for p in self.reg)
         loss.backward()
         self.opt.step()
-        return float(loss)
+        return float(loss.detach())
 
     @torch.inference_mode()
     def infer(self, images):

@@ -51,10 +51,11 @@ WORKERS = {
     "gatejax-fastconv": ("jax-fastconv", {}),
     "gatejax-fastconv-eigen1": ("jax-fastconv", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
     "pytorch": ("torch", {}),
+    "pytorch-1thread": ("torch", {"GATEJAX_BENCH_TORCH_THREADS": "1"}),
     "keras": ("keras", {}),
     "keras-xla": ("keras-xla", {}),
 }
-DEFAULT = ("gatejax", "gatejax-fastconv", "pytorch", "keras")
+DEFAULT = ("gatejax", "gatejax-fastconv", "pytorch-1thread", "keras")
 
 
 # ----------------------------------------------------------------------------- shared data
