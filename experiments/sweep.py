@@ -52,7 +52,7 @@ DEFAULTS = {
     "lambda_noobj": [0.5],
     "grid": [(2, 3), (3, 4), (6, 8)],
     "seeds": [0],
-    "epochs": 4,
+    "epochs": 3,
     "samples": 1500,
     "batch_size": 32,
     "patience": 3,
