@@ -90,12 +90,19 @@ def test_train_step_matches_reference_step():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
 
 
-def test_pairwise_max_pool_matches_model_pool_and_its_gradient():
+def _reshape_max_pool(x):  # the earlier formulation of gatejax.model.max_pool_2x2
+    b, h, w, c = x.shape
+    x = x[:, : h // 2 * 2, : w // 2 * 2]
+    return x.reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
+
+
+def test_pairwise_max_pool_matches_reshape_max_and_its_gradient():
     x = jax.random.normal(jax.random.PRNGKey(5), (2, 7, 10, 3))  # odd height: last row dropped
-    np.testing.assert_array_equal(F.max_pool_2x2(x), model.max_pool_2x2(x))
+    np.testing.assert_array_equal(F.max_pool_2x2(x), _reshape_max_pool(x))
+    np.testing.assert_array_equal(model.max_pool_2x2(x), _reshape_max_pool(x))
     g = jax.random.normal(jax.random.PRNGKey(6), (2, 3, 5, 3))
     for xs in (x, jnp.round(x), jnp.maximum(x, 0.0)):  # no ties; many ties; ties at zero
-        ref = jax.vjp(model.max_pool_2x2, xs)[1](g)[0]
+        ref = jax.vjp(_reshape_max_pool, xs)[1](g)[0]
         new = jax.vjp(F.max_pool_2x2, xs)[1](g)[0]
         if xs is x or xs.min() >= 0:
             np.testing.assert_allclose(new, ref, rtol=1e-6)
