@@ -262,7 +262,8 @@ def _spawn(name: str, args) -> dict | None:
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if proc.returncode != 0 or not lines:
         err = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        print(f"  {name}: skipped ({err})", flush=True)
+        hint = "; install the bench extra: pip install -e .[bench]" if "ModuleNotFoundError" in err else ""
+        print(f"  {name}: skipped ({err}{hint})", flush=True)
         return None
     res = json.loads(lines[-1])
     res["name"] = name
