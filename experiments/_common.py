@@ -11,26 +11,24 @@ DEFAULT_SEED = 0
 DEFAULT_SIZE = (160, 120)
 
 
+def _parse_pair(text: str, what: str, example: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what} such as {example}, got {text!r}") from None
+    if a <= 0 or b <= 0:
+        raise argparse.ArgumentTypeError(f"{what} must be positive, got {text!r}")
+    return a, b
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``'160x120'`` -> ``(160, 120)`` (width x height)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 160x120, got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
-    return w, h
+    return _parse_pair(text, "WIDTHxHEIGHT", "160x120")
 
 
 def parse_grid(text: str) -> tuple[int, int]:
     """``'3x4'`` -> ``(3, 4)`` (rows x columns)."""
-    try:
-        r, c = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected ROWSxCOLS such as 3x4, got {text!r}") from None
-    if r <= 0 or c <= 0:
-        raise argparse.ArgumentTypeError(f"grid must be positive, got {text!r}")
-    return r, c
+    return _parse_pair(text, "ROWSxCOLS", "3x4")
 
 
 def cache_root() -> Path:

@@ -266,7 +266,7 @@ def _panel_hit(origin, dirs, panel: Panel, light):
         col = _gate_color(a, b, panel.seed)
         col[np.abs(b) > half] = np.array([0.55, 0.55, 0.58], np.float32)  # legs
     elif panel.kind == "piece":  # a loose bar of a gate: navy, lettering, a checker end
-        col = _gate_color(a * (GATE_OUTER_M / max(panel.width, 1e-3)) * 0.5, b * 0 + half - GATE_BAR_M / 2, panel.seed)
+        col = _gate_color(a * (GATE_OUTER_M / max(panel.width, 1e-3)) * 0.5, np.full_like(b, half - GATE_BAR_M / 2), panel.seed)
     elif panel.kind == "person":
         col = np.broadcast_to(panel.color, (a.shape[0], 3)).copy()
         col[b > 0.27 * panel.height] = np.array([0.75, 0.58, 0.45], np.float32)
