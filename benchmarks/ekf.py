@@ -172,7 +172,7 @@ def main(argv=None) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
-    from benchmarks import _machine
+    from gatejax import machine as _machine
 
     machine = _machine.describe()
     machine.update(dtype="float64" if args.x64 else "float32", python=platform.python_version(),

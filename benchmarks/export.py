@@ -26,9 +26,9 @@ import time
 import jax
 import numpy as np
 
-from benchmarks._machine import describe
+from gatejax.machine import describe
 from experiments import export_onnx as ex
-from experiments._common import parse_grid
+from gatejax.cli import parse_grid
 from gatejax import export as gx
 from gatejax import model
 from gatejax.train import TrainConfig

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._machine import describe
+from gatejax.machine import describe
 from gatejax import parallel, train
 
 

@@ -339,7 +339,7 @@ def main(argv=None) -> None:
         print(json.dumps(worker(args.worker, args.steps, args.batch, args.worker_data_wait)), flush=True)
         return
 
-    from benchmarks import _machine
+    from gatejax import machine as _machine
 
     names = [n for n in args.only.split(",") if n]
     for n in names:

@@ -135,7 +135,7 @@ def main(argv=None) -> int:
         if saved and Path(saved).exists():
             data_root = Path(saved)
         else:
-            from experiments._common import default_dataset
+            from gatejax.data.cache import default_dataset
 
             data_root = default_dataset(size=tuple(config.image_size))
     data = _trainloop.load_data(data_root, config)

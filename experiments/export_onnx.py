@@ -44,7 +44,7 @@ from typing import Any, Mapping, Sequence
 import jax
 import numpy as np
 
-from experiments._common import parse_grid
+from gatejax.cli import parse_grid
 from gatejax import encoding, model
 from gatejax import export as gx
 from gatejax.train import TrainConfig
@@ -451,7 +451,7 @@ def briefly_trained(config: TrainConfig, steps: int, train_samples: int = 320, s
     For checking the exporter without a checkpoint: not a useful detector, but its weights,
     BatchNorm statistics and outputs are not the initial ones.
     """
-    from experiments._common import default_dataset
+    from gatejax.data.cache import default_dataset
     from gatejax import train
     from gatejax.data import audr
 
@@ -470,7 +470,7 @@ def briefly_trained(config: TrainConfig, steps: int, train_samples: int = 320, s
 
 def synthetic_test_images(n: int, seed: int = 1, size=(160, 120)) -> np.ndarray:
     """``n`` uint8 synthetic images (a dataset of seed ``seed``, not the training seed 0)."""
-    from experiments._common import default_dataset
+    from gatejax.data.cache import default_dataset
     from gatejax.data import audr
 
     ds = audr.read_dataset(default_dataset(n, seed, tuple(size), progress=False), size=tuple(size))

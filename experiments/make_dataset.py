@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments._common import parse_size
+from gatejax.cli import parse_size
 
 
 def main(argv=None) -> int:

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from experiments._common import parse_grid
+from gatejax.cli import parse_grid
 
 
 def draw_sample(image_rgb, centers, distances, yaws, mask, grid, scale=3, color=(0, 255, 0), label=None, predictions=None):

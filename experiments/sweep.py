@@ -37,7 +37,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from experiments._common import parse_grid
+from gatejax.cli import parse_grid
 
 LAMBDA_NAMES = ("coord", "dist", "ori", "obj", "noobj")
 DEFAULT_LAMBDAS = {"coord": 5.0, "obj": 5.0, "noobj": 0.5, "dist": 5.0, "ori": 5.0}
@@ -512,9 +512,9 @@ def main(argv=None) -> int:
     import jax
     from tqdm import tqdm
 
-    from benchmarks._machine import describe
+    from gatejax.machine import describe
     from experiments import _trainloop as TL
-    from experiments._common import default_dataset
+    from gatejax.data.cache import default_dataset
     from gatejax import train as T
 
     t0 = time.perf_counter()

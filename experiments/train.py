@@ -4,7 +4,7 @@
         --lambda-coord 5 --lambda-obj 5 --lambda-noobj 0.5 --lambda-dist 5 --lambda-ori 5
         --seed S --lr 1e-3 --lr-boundaries 5,8 --lr-multipliers 0.1,0.01 --max-minutes M]
 
-Without ``--data`` the cached synthetic dataset (``experiments._common.default_dataset``)
+Without ``--data`` the cached synthetic dataset (``gatejax.data.cache.default_dataset``)
 is used, generated on first use. Starting the same command again after the process died
 resumes from ``OUT/latest``. TensorBoard: ``tensorboard --logdir OUT/tb``.
 """
@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments._common import parse_grid, parse_size
+from gatejax.cli import parse_grid, parse_size
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
 
     data = args.data
     if data is None:
-        from experiments._common import DEFAULT_SAMPLES, default_dataset
+        from gatejax.data.cache import DEFAULT_SAMPLES, default_dataset
 
         data = default_dataset(samples=args.samples or DEFAULT_SAMPLES, size=tuple(args.size), progress=not args.quiet)
     print("config:", json.dumps(config.to_dict()), flush=True)

@@ -1,0 +1,136 @@
+"""Orbax checkpoints of training runs (a disk edge of the package, beside ``gatejax.data``).
+
+Layout of a run folder::
+
+    RUN/latest/<step>/{state,meta}   last finished epoch (resume point)
+    RUN/best/<step>/{state,meta}     epoch with the lowest validation loss
+
+``state`` holds ``params, batch_stats, opt_state, step, rng`` (StandardSave); ``meta`` is
+JSON with at least ``format``, ``config`` and ``steps_per_epoch`` (the driver adds the
+epoch counter, history, data fingerprint and camera). A path given to the readers may be a
+run folder (its best checkpoint, else its latest), a ``best``/``latest`` folder or a step
+folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from gatejax import train as T
+
+LATEST, BEST = "latest", "best"
+FORMAT = "gatejax-train-v1"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, unreadable or does not fit the requested run."""
+
+
+def _manager(directory: Path, create: bool):
+    options = ocp.CheckpointManagerOptions(max_to_keep=1, create=create, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(directory.absolute(), options=options)
+
+
+def _state_tree(state: T.TrainState) -> dict[str, Any]:
+    return {
+        "step": state.step,
+        "params": state.params,
+        "batch_stats": state.batch_stats,
+        "opt_state": state.opt_state,
+        "rng": state.rng,
+    }
+
+
+def clean_json(obj):
+    """JSON-safe copy: NaN/inf -> None, numpy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {str(k): clean_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean_json(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def save_checkpoint(directory: Path, state: T.TrainState, meta: dict[str, Any]) -> None:
+    """Write ``state`` and ``meta`` as the only checkpoint under ``directory`` (step = state.step)."""
+    mngr = _manager(Path(directory), create=True)
+    step = int(state.step)
+    args = ocp.args.Composite(
+        state=ocp.args.StandardSave(_state_tree(state)), meta=ocp.args.JsonSave(clean_json(meta))
+    )
+    if step in mngr.all_steps():  # an epoch with 0 steps or a rewrite of the same step
+        mngr.delete(step)
+    mngr.save(step, args=args, force=True)
+    mngr.wait_until_finished()
+    mngr.close()
+
+
+def _resolve(path: Path) -> tuple[Path, int | None]:
+    """Checkpoint manager folder and step for a run folder, a best/latest folder or a step folder."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if (path / BEST).is_dir() or (path / LATEST).is_dir():
+        return _resolve(path / BEST if (path / BEST).is_dir() else path / LATEST)
+    if path.name.isdigit() and (path / "state").exists():
+        return path.parent, int(path.name)
+    steps = sorted(int(p.name) for p in path.iterdir() if p.name.isdigit() and p.is_dir())
+    if not steps:
+        raise CheckpointError(
+            f"no checkpoint under {path} (expected {path}/<step>/ or a run folder with {BEST}/ or {LATEST}/)"
+        )
+    return path, steps[-1]
+
+
+def read_meta(path: str | Path) -> dict[str, Any]:
+    """The JSON metadata of a checkpoint (run, best/latest or step folder)."""
+    directory, step = _resolve(Path(path))
+    meta_file = directory / str(step) / "meta" / "metadata"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {directory / str(step)} has no metadata ({meta_file} missing)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint metadata {meta_file} is corrupted: {e}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or "config" not in meta:
+        raise CheckpointError(f"{meta_file} is not a {FORMAT} checkpoint")
+    return meta
+
+
+def restore_checkpoint(path: str | Path) -> tuple[T.TrainState, dict[str, Any]]:
+    """``(state, meta)`` of a checkpoint; :class:`CheckpointError` when missing or corrupted."""
+    directory, step = _resolve(Path(path))
+    meta = read_meta(directory / str(step))
+    try:
+        config = T.TrainConfig.from_dict(meta["config"])
+        steps_per_epoch = int(meta["steps_per_epoch"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {directory / str(step)}: bad config in metadata: {e}") from None
+    abstract = jax.eval_shape(
+        lambda k: _state_tree(T.create_train_state(k, config, steps_per_epoch)), jax.random.PRNGKey(0)
+    )
+    try:
+        mngr = _manager(directory, create=False)
+        tree = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
+        mngr.close()
+    except Exception as e:  # orbax / tensorstore raise many types for damaged files
+        raise CheckpointError(
+            f"checkpoint {directory / str(step)} could not be restored ({type(e).__name__}: {str(e)[:300]})"
+        ) from None
+    return T.TrainState(**tree, config=config, steps_per_epoch=steps_per_epoch), meta
+
+
+def restore_for_inference(path: str | Path) -> tuple[dict[str, Any], T.TrainConfig, int]:
+    """``(variables, config, step)`` of a checkpoint (a run folder means its best checkpoint)."""
+    state, meta = restore_checkpoint(path)
+    return state.variables, state.config, int(state.step)
