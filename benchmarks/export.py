@@ -22,15 +22,16 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
-from gatejax.machine import describe
-from experiments import export_onnx as ex
-from gatejax.cli import parse_grid
 from gatejax import export as gx
-from gatejax import model
+from gatejax import inference, model
+from gatejax import onnx_export as ox
+from gatejax.cli import guard, parse_grid
+from gatejax.machine import describe
 from gatejax.train import TrainConfig
 
 
@@ -39,9 +40,9 @@ def _variants(variables, config, threads, unoptimized):
     jax_plain = jax.jit(functools.partial(model.apply_eval, grid=grid))
     jax_folded = jax.jit(functools.partial(gx.apply_folded, grid=grid))
     folded = gx.fold_batchnorm(variables)
-    m_plain, m_folded = ex.convert(variables, config), ex.convert(variables, config, fold_bn=True)
+    m_plain, m_folded = ox.convert(variables, config), ox.convert(variables, config, fold_bn=True)
     run = lambda m, opt=True: functools.partial(  # noqa: E731
-        lambda s, x: s.run([gx.OUTPUT_NAME], {gx.INPUT_NAME: x})[0], ex.session(m, threads=threads, optimize=opt))
+        lambda s, x: s.run([gx.OUTPUT_NAME], {gx.INPUT_NAME: x})[0], ox.session(m, threads=threads, optimize=opt))
     out = {
         "jax": lambda x: np.asarray(jax_plain(variables, x)),
         "jax_folded": lambda x: np.asarray(jax_folded(folded, x)),
@@ -77,22 +78,37 @@ def measure(variants, x, repeats, per_round=2, warmup=5):
     }
 
 
+def positive_ints(text: str) -> list[int]:
+    """``'1,32'`` -> ``[1, 32]``; every value a positive integer."""
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 1,32, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"values must be >= 1, got {text!r}")
+    return values
+
+
+@guard
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.export", description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=str, default=None, help="write the results here")
     ap.add_argument("--grid", type=parse_grid, default=(3, 4), help="grid RxC (default 3x4; ignored with --checkpoint)")
-    ap.add_argument("--checkpoint", default=None, help="export this checkpoint (default: random weights; "
+    ap.add_argument("--checkpoint", type=Path, default=None, help="export this checkpoint (default: random weights; "
                     "latency does not depend on the weights' values)")
-    ap.add_argument("--batches", default="1,32", help="batch sizes (default 1,32)")
+    ap.add_argument("--batches", type=positive_ints, default=[1, 32], help="batch sizes (default 1,32)")
     ap.add_argument("--repeats", type=int, default=300, help="timed calls per variant and batch at batch 1 "
                     "(scaled down for larger batches, at least 40)")
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its own)")
     ap.add_argument("--unoptimized", action="store_true",
                     help="also time onnxruntime with graph optimisations off (the effect of folding there)")
     args = ap.parse_args(argv)
+    if args.repeats < 1 or (args.threads is not None and args.threads < 1):
+        ap.error("--repeats and --threads must be >= 1")
 
     if args.checkpoint:
-        variables, config, _, _ = ex.load_checkpoint(args.checkpoint)
+        net = inference.load(args.checkpoint)
+        variables, config = net.variables, net.config
     else:
         config = TrainConfig(grid=args.grid)
         variables = jax.jit(model.init_variables, static_argnums=(1, 2))(
@@ -102,7 +118,7 @@ def main(argv=None) -> int:
     w, h = config.image_size
     rng = np.random.default_rng(0)
     results = {}
-    for b in (int(v) for v in args.batches.split(",")):
+    for b in args.batches:
         x = rng.uniform(0, 1, (b, h, w, 3)).astype(np.float32)
         repeats = max(40, args.repeats // max(1, b // 4))
         results[str(b)] = measure(variants, x, repeats)

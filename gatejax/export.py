@@ -1,8 +1,11 @@
 """Pure helpers for exporting the GateNet inference function (no file I/O, no ONNX here).
 
-The converter call, file writing and onnxruntime checks live at the edge, in
-``experiments/export_onnx.py``; this module holds what is a plain function of pytrees:
+The converter call, the graph fixes, file writing and the onnxruntime checks are in
+:mod:`gatejax.onnx_export` (which imports onnx, jax2onnx and onnxruntime lazily, so this
+module works without the ``export`` extra); this module holds what is a plain function of
+pytrees:
 
+* :class:`ExportError` -- a checkpoint or graph that cannot be exported;
 * :func:`check_variables` -- clear error when variables do not fit a grid / input size;
 * :func:`fold_batchnorm` -- BatchNorm (eval mode) folded into the preceding convolutions;
 * :func:`apply_folded` -- the inference function on folded parameters (no BatchNorm);
@@ -36,6 +39,10 @@ BATCH_DIM = "batch"
 OUTPUT_CHANNELS = ("confidence", "x_offset", "y_offset", "distance_m", "yaw_rad")
 
 Folded = dict[str, dict[str, jax.Array]]
+
+
+class ExportError(ValueError):
+    """A model or graph that cannot be exported (the message names the file / value)."""
 
 
 def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:

@@ -4,6 +4,7 @@ metadata, and clear errors on bad checkpoints.
 Weights are random He-normal with perturbed BatchNorm statistics and affine parameters (so
 folding and eval-mode BatchNorm are exercised, and confidences straddle the threshold);
 the 1,000-image check with trained weights is ``python -m experiments.export_onnx --verify``.
+The conversion lives in ``gatejax.onnx_export``; the script's errors are tested at the end.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import numpy as np
 import onnx
 import pytest
 
-from experiments import export_onnx as ex
 from gatejax import export as gx
+from gatejax import onnx_export as ex
 from gatejax import fisheye, model
 from gatejax.train import TrainConfig
+from tests._checkpoints import assert_clear_error, perturbed_variables, run_cli, write_checkpoint
 
 SIZE = (160, 120)
 N_IMAGES = 128
@@ -27,30 +29,6 @@ N_IMAGES = 128
 def variable_shapes(grid, image_size=SIZE):
     return jax.eval_shape(functools.partial(model.init_variables, grid=grid, image_size=image_size),
                           jax.random.PRNGKey(0))
-
-
-def perturbed_variables(grid, seed, image_size=SIZE):
-    """He-normal weights with BatchNorm statistics / scale / offset far from their initial values.
-
-    Drawn with numpy from the model's variable shapes (no JAX init pass to compile).
-    """
-    rng = np.random.default_rng(seed)
-
-    def draw(path, leaf):
-        name = jax.tree_util.keystr(path, simple=True, separator="/")
-        shape = leaf.shape
-        if name.endswith("kernel"):
-            return rng.normal(0.0, np.sqrt(2.0 / np.prod(shape[:-1])), shape)
-        if name.endswith("mean"):
-            return rng.normal(0.0, 0.3, shape)
-        if name.endswith("var"):
-            return rng.uniform(0.3, 3.0, shape)
-        if name.endswith("scale"):
-            return rng.uniform(0.5, 1.5, shape)
-        return rng.normal(0.0, 0.1 if name.startswith("params/conv") else 0.3, shape)  # biases, BN offsets
-
-    tree = jax.tree_util.tree_map_with_path(draw, variable_shapes(grid, image_size))
-    return jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, np.float32), tree)
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +74,8 @@ def test_graph_is_clean_and_documented(exported, grid, fold_bn):
     assert [(o.domain, o.version) for o in m.opset_import] == [("", ex.DEFAULT_OPSET)]
     assert m.ir_version == onnx.helper.find_min_ir_version_for(list(m.opset_import))
     (inp,), (out,) = m.graph.input, m.graph.output
-    assert (inp.name, ex._dims(inp)) == ("images", ["batch", 120, 160, 3])
-    assert (out.name, ex._dims(out)) == ("predictions", ["batch", *grid, 5])
+    assert (inp.name, ex.value_dims(inp)) == ("images", ["batch", 120, 160, 3])
+    assert (out.name, ex.value_dims(out)) == ("predictions", ["batch", *grid, 5])
     ops = {n.op_type for n in m.graph.node}
     # Static shapes only: no run-time shape arithmetic left from the dynamic batch.
     assert not ops & {"Shape", "Gather", "Concat", "Squeeze", "Unsqueeze"}
@@ -116,7 +94,7 @@ def test_onnxruntime_logs_no_warnings_and_the_check_can_fail(exported):
     # A stale value_info (what jax2onnx's raw output has) is caught by both checks.
     bad = onnx.ModelProto()
     bad.CopyFrom(models[False])
-    vi = next(v for v in bad.graph.value_info if ex._dims(v)[1:] == [32, 60, 80])
+    vi = next(v for v in bad.graph.value_info if ex.value_dims(v)[1:] == [32, 60, 80])
     vi.type.tensor_type.shape.dim[1].dim_value = 33
     assert any(vi.name in p for p in ex.graph_problems(bad))
     warnings = ex.onnxruntime_warnings(bad)
@@ -167,7 +145,7 @@ def test_metadata_round_trips(exported):
 def test_export_onnx_writes_a_loadable_file(exported, tmp_path):
     config, variables, _ = exported[(3, 4)]
     path = tmp_path / "sub" / "gatenet.onnx"
-    ex.export_onnx(variables, config, path)
+    ex.save(variables, config, path)
     m = onnx.load(str(path))
     assert ex.graph_problems(m, config.grid, SIZE) == []
     x = np.full((2, 120, 160, 3), 0.5, np.float32)
@@ -177,7 +155,7 @@ def test_export_onnx_writes_a_loadable_file(exported, tmp_path):
 
 def test_variables_of_another_grid_or_size_are_rejected():
     config = TrainConfig(grid=(3, 4))
-    with pytest.raises(ex.ExportError, match=r"params/head/bias has shape \(20,\) but grid 3x4 .* needs \(60,\)"):
+    with pytest.raises(gx.ExportError, match=r"params/head/bias has shape \(20,\) but grid 3x4 .* needs \(60,\)"):
         ex.convert(variable_shapes((2, 2)), config)
     with pytest.raises(ValueError, match=r"params/head/kernel has shape \(96, 60\) but .* needs \(240, 60\)"):
         gx.check_variables(variable_shapes((3, 4), (96, 64)), (3, 4), SIZE)
@@ -188,28 +166,93 @@ def test_variables_of_another_grid_or_size_are_rejected():
         gx.check_variables(broken, (3, 4), SIZE)
 
 
-def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
-    with pytest.raises(ex.ExportError, match="does not exist"):
-        ex.load_checkpoint(tmp_path / "nope")
-    assert ex.main(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "m.onnx")]) == 2
-    assert "does not exist" in capsys.readouterr().err
-    assert not (tmp_path / "m.onnx").exists()
+# ------------------------------------------------------------------ checkpoints and the CLI
 
 
-def test_checkpoint_of_another_grid_is_a_clear_error(tmp_path):
-    tl = pytest.importorskip("experiments._trainloop")
-    from gatejax import train
+def test_inference_load_checks_the_grid_and_says_when_the_camera_is_missing(tmp_path):
+    from gatejax import checkpoint, inference
 
-    config = TrainConfig(grid=(2, 2))
-    v = perturbed_variables(config.grid, 5)  # built directly: create_train_state would compile the init pass
-    state = train.TrainState(step=jax.numpy.zeros((), jax.numpy.int32), params=v["params"],
-                             batch_stats=v["batch_stats"], opt_state=train.make_optimizer(config, 1).init(v["params"]),
-                             rng=jax.random.PRNGKey(0), config=config, steps_per_epoch=1)
-    tl.save_checkpoint(tmp_path / "run" / tl.BEST, state,
-                       {"format": tl.FORMAT, "config": config.to_dict(), "steps_per_epoch": 1, "camera": None})
-    with pytest.raises(ex.ExportError, match="is for grid 2x2, not the requested 3x4"):
-        ex.load_checkpoint(tmp_path / "run", grid=(3, 4))
-    variables, got_config, step, camera = ex.load_checkpoint(tmp_path / "run", grid=(2, 2))
-    assert got_config == config and step == 0 and camera is None
-    np.testing.assert_array_equal(variables["params"]["head"]["kernel"], state.params["head"]["kernel"])
-    assert ex.main(["--checkpoint", str(tmp_path / "run"), "--grid", "3x4", "--out", str(tmp_path / "m.onnx")]) == 2
+    config = write_checkpoint(tmp_path / "run", grid=(2, 2), step=3)
+    with pytest.raises(checkpoint.CheckpointError, match="is for grid 2x2, not the requested 3x4"):
+        inference.load(tmp_path / "run", grid=(3, 4))
+    net = inference.load(tmp_path / "run", grid=(2, 2))
+    assert net.config == config and net.step == 3
+    np.testing.assert_array_equal(net.variables["params"]["head"]["kernel"],
+                                  perturbed_variables((2, 2), 5)["params"]["head"]["kernel"])
+    authors = fisheye.camera_to_dict(fisheye.authors_camera(SIZE))
+    assert fisheye.camera_to_dict(net.camera) == authors
+    assert net.camera_note == (f"checkpoint {tmp_path / 'run'} has no camera: using the authors' "
+                               "calibration scaled to 160x120")
+    # a stored camera is used as it is (scaled to the input size if stored at another), no note
+    other = fisheye.from_k_d([[300.0, 0, 321.0], [0, 305.0, 238.0], [0, 0, 1]], [-0.05, 0.01, 0, 0], (640, 480))
+    write_checkpoint(tmp_path / "cam", grid=(2, 2), camera=fisheye.camera_to_dict(other))
+    net = inference.load(tmp_path / "cam")
+    assert net.camera_note is None and net.camera.size == SIZE
+    assert float(net.camera.fx) == pytest.approx(75.0) and float(net.camera.cy) == pytest.approx(59.5)
+    write_checkpoint(tmp_path / "bad", grid=(2, 2), camera={"fx": 1.0})
+    with pytest.raises(checkpoint.CheckpointError, match="bad camera in its metadata"):
+        inference.load(tmp_path / "bad")
+
+
+def test_export_cli_says_which_camera_it_stores(tmp_path, capsys):
+    from experiments import export_onnx as cli
+
+    write_checkpoint(tmp_path / "run", grid=(2, 2))
+    out = tmp_path / "m.onnx"
+    assert cli.main(["--checkpoint", str(tmp_path / "run"), "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    notes = [line for line in stdout.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and "has no camera: using the authors' calibration scaled to 160x120" in notes[0]
+    meta = ex.read_metadata(onnx.load(str(out)))
+    assert meta["gatejax.camera"] == fisheye.camera_to_dict(fisheye.authors_camera(SIZE))
+    assert meta["gatejax.grid"] == [2, 2]
+    camera = fisheye.camera_to_dict(fisheye.authors_camera((320, 240)))  # another size: scaled
+    write_checkpoint(tmp_path / "cam", grid=(2, 2), camera=camera)
+    assert cli.main(["--checkpoint", str(tmp_path / "cam"), "--out", str(out), "--fold-bn"]) == 0
+    assert "note:" not in capsys.readouterr().out
+    stored = ex.read_metadata(onnx.load(str(out)))["gatejax.camera"]
+    assert stored["width"] == 160 and stored["fx"] == pytest.approx(camera["fx"] / 2)
+
+
+@pytest.mark.parametrize("case", ["missing", "not-a-checkpoint", "other-grid", "bad-camera-file"])
+def test_export_cli_errors_are_one_line(tmp_path, capsys, case):
+    from experiments import export_onnx as cli
+
+    out = tmp_path / "m.onnx"
+    (tmp_path / "empty").mkdir()
+    if case in ("other-grid", "bad-camera-file"):
+        write_checkpoint(tmp_path / "run", grid=(2, 2))
+    argv, fragment = {
+        "missing": (["--checkpoint", str(tmp_path / "nope")], "does not exist"),
+        "not-a-checkpoint": (["--checkpoint", str(tmp_path / "empty")], "no checkpoint under"),
+        "other-grid": (["--checkpoint", str(tmp_path / "run"), "--grid", "3x4"], "is for grid 2x2, not the requested 3x4"),
+        "bad-camera-file": (["--checkpoint", str(tmp_path / "run"), "--camera", str(tmp_path / "cam.json")],
+                            "cam.json"),
+    }[case]
+    code = cli.main(argv + ["--out", str(out)])
+    assert_clear_error(code, capsys.readouterr().err, fragment)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--init-steps", "0", "--grid", "3by4"], "expected ROWSxCOLS"),
+    (["--init-steps", "-1"], "--init-steps must be >= 0"),
+    (["--init-steps", "0", "--verify", "-5"], "--verify must be >= 0"),
+])
+def test_export_cli_bad_arguments(tmp_path, capsys, argv, fragment):
+    from experiments import export_onnx as cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv + ["--out", str(tmp_path / "m.onnx")])
+    assert_clear_error(e.value.code, capsys.readouterr().err, fragment)
+
+
+def test_console_errors_have_no_traceback(tmp_path):
+    """The real command line, for the script and its benchmark: one error line, exit 2."""
+    (tmp_path / "empty").mkdir()
+    proc = run_cli("experiments.export_onnx", "--checkpoint", tmp_path / "empty", "--out", tmp_path / "m.onnx")
+    assert_clear_error(proc, proc.stderr, "no checkpoint under")
+    proc = run_cli("benchmarks.export", "--checkpoint", tmp_path / "nope")
+    assert_clear_error(proc, proc.stderr, "does not exist")
+    proc = run_cli("benchmarks.export", "--batches", "1,x")
+    assert_clear_error(proc, proc.stderr, "expected comma-separated integers")

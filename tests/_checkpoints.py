@@ -1,0 +1,74 @@
+"""Test helpers: small real checkpoints (written by ``gatejax.checkpoint``) and CLI error checks."""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from gatejax import checkpoint, model, train
+from gatejax.train import TrainConfig
+
+
+def perturbed_variables(grid, seed, image_size=(160, 120)):
+    """He-normal weights with BatchNorm statistics / scale / offset far from their initial
+    values, drawn with numpy from the model's variable shapes (no init pass to compile)."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(functools.partial(model.init_variables, grid=tuple(grid), image_size=tuple(image_size)),
+                            jax.random.PRNGKey(0))
+
+    def draw(path, leaf):
+        name = jax.tree_util.keystr(path, simple=True, separator="/")
+        shape = leaf.shape
+        if name.endswith("kernel"):
+            return rng.normal(0.0, np.sqrt(2.0 / np.prod(shape[:-1])), shape)
+        if name.endswith("mean"):
+            return rng.normal(0.0, 0.3, shape)
+        if name.endswith("var"):
+            return rng.uniform(0.3, 3.0, shape)
+        if name.endswith("scale"):
+            return rng.uniform(0.5, 1.5, shape)
+        return rng.normal(0.0, 0.1 if name.startswith("params/conv") else 0.3, shape)  # biases, BN offsets
+
+    tree = jax.tree_util.tree_map_with_path(draw, shapes)
+    return jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, np.float32), tree)
+
+
+def write_checkpoint(run_dir: Path, grid=(2, 2), camera: dict | None = None, seed: int = 5, step: int = 0) -> TrainConfig:
+    """A run folder with a ``best`` checkpoint of random (perturbed) weights; returns its config."""
+    config = TrainConfig(grid=tuple(grid))
+    v = perturbed_variables(config.grid, seed, config.image_size)
+    fresh = train.create_train_state(jax.random.PRNGKey(seed), config, 1)
+    state = fresh.replace(step=jax.numpy.asarray(step, jax.numpy.int32), params=v["params"],
+                          batch_stats=v["batch_stats"])
+    checkpoint.save_checkpoint(Path(run_dir) / checkpoint.BEST, state,
+                               {"format": checkpoint.FORMAT, "config": config.to_dict(), "steps_per_epoch": 1,
+                                "camera": camera})
+    return config
+
+
+def run_cli(module: str, *argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m module argv...`` in a subprocess (the real console behaviour)."""
+    return subprocess.run([sys.executable, "-m", module, *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, cwd=Path(__file__).resolve().parents[1])
+
+
+def assert_clear_error(proc_or_code, err: str, *fragments: str) -> None:
+    """Exit code 2, no traceback, one ``error:`` line naming every fragment.
+
+    A guard error is the only stderr line; an argparse error is its usage (which may wrap)
+    followed by the ``prog: error: ...`` line.
+    """
+    code = proc_or_code if isinstance(proc_or_code, int) else proc_or_code.returncode
+    assert code == 2, (code, err)
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    errors = [line for line in lines if "error:" in line]
+    assert len(errors) == 1, err
+    assert errors[0] == lines[-1] and (len(lines) == 1 or lines[0].startswith("usage:")), err
+    for f in fragments:
+        assert f in errors[0], (f, err)
