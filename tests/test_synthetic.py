@@ -106,5 +106,5 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="samples"):
         synthetic.generate_dataset("/tmp/never", samples=0, seed=0, progress=False)
     with pytest.raises(ValueError, match="unknown scene label"):
-        geo = synthetic._Geometry(fisheye.authors_camera((32, 24)), 1)
+        geo = synthetic.Geometry(fisheye.authors_camera((32, 24)), 1)
         synthetic.sample_scene(np.random.default_rng(0), "nope", geo)
