@@ -11,6 +11,7 @@ with every panel and keeps the nearest hit.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,6 +35,7 @@ class Geometry:
 
         self.fisheye = fisheye
         self.camera = camera
+        self.supersample = supersample
         self.mount = fisheye.Mount()
         width, height = camera.size
         s = supersample
@@ -117,7 +119,11 @@ def _room_hit(origin, dirs, room):
 
 
 def _panel_hit(origin, dirs, panel: Panel, light):
-    """(indices of rays, t, colour) where the rays (``(3, M)``) hit the panel's shape."""
+    """Where the rays (``(3, M)``) hit the panel's shape: ``(ray indices, t, colour, frame)``.
+
+    ``frame`` is True where the hit is on a gate's frame (not its legs or feet), and False
+    for every other kind of panel.
+    """
     c = panel.center.astype(np.float32)
     normal = np.array([math.cos(panel.yaw), math.sin(panel.yaw), 0.0], np.float32)
     along = np.array([-math.sin(panel.yaw), math.cos(panel.yaw), 0.0], np.float32)
@@ -151,20 +157,36 @@ def _panel_hit(origin, dirs, panel: Panel, light):
         leg = (on_leg < LEG_W_M / 2) & (b < -half) & (b >= bottom)
         foot = (b < bottom + 0.05) & (b >= bottom) & (on_leg < 0.3)
         shape = frame | leg | foot
+        on_frame = frame
     elif panel.kind == "person":
         w, h = panel.width, panel.height
         body = ((a / (w / 2)) ** 2 + ((b + 0.1 * h) / (0.42 * h)) ** 2) < 1.0
         head = (a**2 + (b - 0.38 * h) ** 2) < (0.11 * h) ** 2
         shape = body | head
+        on_frame = np.zeros_like(shape)
     else:  # occluder, box, gate piece
         shape = (np.abs(a) <= panel.width / 2) & (np.abs(b) <= panel.height / 2)
+        on_frame = np.zeros_like(shape)
     hit = np.nonzero(ok & shape)[0]
     idx, t, a, b = idx[hit], t[hit], a[hit], b[hit]
-    return idx, t, panel_color(panel, a, b, normal, light)
+    return idx, t, panel_color(panel, a, b, normal, light), on_frame[hit]
 
 
-def render(scene: Scene, rays_cam: np.ndarray, cam_to_world: np.ndarray, cam_origin: np.ndarray):
-    """Ray-cast a scene.
+class Hits(NamedTuple):
+    """What each ray of a render sees, and how much of each gate's frame is in view.
+
+    Frame counts are rays (sub-pixels) on the gate's frame: its legs and feet do not count.
+    """
+
+    colour: np.ndarray  # (M, 3) float32, linear RGB
+    owner: np.ndarray  # (M,) int32: index of the nearest panel in scene.panels, -1 = the hall
+    frame: np.ndarray  # (M,) bool: the nearest hit is a gate's frame (owner < num_gates)
+    visible: np.ndarray  # (num_gates,) int64: rays that see the gate's frame
+    total: np.ndarray  # (num_gates,) int64: rays that would see it with no other panel
+
+
+def render(scene: Scene, rays_cam: np.ndarray, cam_to_world: np.ndarray, cam_origin: np.ndarray) -> Hits:
+    """Ray-cast a scene: the nearest of the hall's surfaces and the scene's panels, per ray.
 
     Args:
       scene: the scene.
@@ -173,22 +195,25 @@ def render(scene: Scene, rays_cam: np.ndarray, cam_to_world: np.ndarray, cam_ori
       cam_origin: ``(3,)`` camera centre in the world.
 
     Returns:
-      ``(colour (M, 3) float32 linear, visible (num_gates,) int, total (num_gates,) int)``:
-      for each gate the rays that see its frame, and those that would without occluders.
+      :class:`Hits`; ``1 - visible / total`` is the occluded fraction of a gate's frame.
     """
     dirs = cam_to_world.astype(np.float32) @ rays_cam
     origin = cam_origin.astype(np.float32)
     t_best, col = _room_hit(origin, dirs, scene.room)
+    t_room = t_best.copy()
     owner = np.full(dirs.shape[1], -1, np.int32)
+    frame = np.zeros(dirs.shape[1], bool)
     total = np.zeros(scene.num_gates, np.int64)
     for k, panel in enumerate(scene.panels):
-        idx, t, c = _panel_hit(origin, dirs, panel, scene.light)
+        idx, t, c, on_frame = _panel_hit(origin, dirs, panel, scene.light)
+        if k < scene.num_gates:  # in front of the hall, whatever other panel may hide it
+            total[k] = int(np.count_nonzero(on_frame & (t < t_room[idx])))
         front = t < t_best[idx]
-        if k < scene.num_gates:
-            total[k] = int(front.sum())  # gates come first: nothing but the room is drawn yet
         idx, t, c = idx[front], t[front], c[front]
         t_best[idx] = t
         col[idx] = c
         owner[idx] = k
-    visible = np.bincount(owner[owner >= 0], minlength=len(scene.panels))[: scene.num_gates]
-    return col, visible, total
+        frame[idx] = on_frame[front]
+    gate_frame = owner[frame]
+    visible = np.bincount(gate_frame, minlength=scene.num_gates)[: scene.num_gates].astype(np.int64)
+    return Hits(col, owner, frame, visible, total)

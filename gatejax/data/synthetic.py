@@ -30,11 +30,12 @@ Scene labels, by construction: ``single`` one gate fully in the image at 1.5-8 m
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from gatejax.data.raycast import Geometry, render
+from gatejax.data.raycast import Geometry, Hits, render
 from gatejax.data.scenes import (
     GATE_BAR_M,
     GATE_INNER_M,
@@ -56,64 +57,99 @@ from gatejax.data.shading import NAVY, WHITE, camera_response, finish
 
 __all__ = [
     "GATE_BAR_M", "GATE_INNER_M", "GATE_OUTER_M", "HALL", "LEG_W_M", "MIN_VISIBLE_RAYS", "NAVY",
-    "SCENES", "WHITE", "Geometry", "Panel", "Placement", "Scene", "ViewRenderer", "camera_response",
-    "finish", "generate_dataset", "render", "render_sample", "sample_light", "sample_room",
-    "sample_scene", "scene_labels", "wrap_half_pi",
+    "SCENES", "WHITE", "Geometry", "Hits", "Panel", "Placement", "Scene", "View", "ViewRenderer",
+    "annotate", "camera_response", "finish", "generate_dataset", "render", "render_sample",
+    "sample_light", "sample_room", "sample_scene", "sample_view", "scene_labels", "wrap_half_pi",
 ]
 
 _Geometry = Geometry  # the name before the split
 
 
-def render_sample(index: int, seed: int, label: str, geo: Geometry, supersample: int):
-    """Render sample ``index`` of the set with ``seed``: (RGB uint8 image, gate records)."""
+def annotate(scene: Scene, pl: Placement, hits: Hits) -> list[tuple[int, dict]]:
+    """The annotated gates of a rendered scene: ``(panel index, gate record)``, in panel order.
+
+    A gate is annotated when its centre projects inside the lens's valid field and at least
+    ``MIN_VISIBLE_RAYS`` rays see its frame; the record (``audr.gate_record``) holds the
+    labels described in this module's docstring, from the 3-D geometry.
+    """
     from gatejax.data.audr import gate_record
 
-    rng = np.random.default_rng([seed, index])
-    width, height = geo.camera.size
-    s = supersample
-    for _attempt in range(200):
+    width, height = pl.geo.camera.size
+    out = []
+    for k in range(scene.num_gates):
+        center, yaw = scene.panels[k].center, scene.panels[k].yaw
+        p_cam = pl.to_cam(center)
+        px, valid = pl.geo.project(p_cam[None])
+        if not bool(valid[0]) or hits.visible[k] < MIN_VISIBLE_RAYS:
+            continue
+        out_px, out_valid = pl.outline_px(center, yaw)
+        pts = out_px[out_valid]
+        bbox = (
+            float(np.clip(pts[:, 0].min(), 0, width - 1)),
+            float(np.clip(pts[:, 1].min(), 0, height - 1)),
+            float(np.clip(pts[:, 0].max(), 0, width - 1)),
+            float(np.clip(pts[:, 1].max(), 0, height - 1)),
+        )
+        yaw_rel = wrap_half_pi(yaw - pl.drone_yaw)
+        out.append((k, gate_record(px[0], float(np.linalg.norm(p_cam)), yaw_rel, bbox, p_cam)))
+    return out
+
+
+@dataclass
+class View:
+    """An accepted sample before the camera response: what :func:`render_sample` writes."""
+
+    scene: Scene
+    placement: Placement
+    hits: Hits  # at the supersampled resolution
+    gates: list  # [(panel index, gate record)] of the annotated gates, the main gate first
+    occluded: float  # fraction of the main gate's frame that other panels hide
+
+
+def sample_view(rng: np.random.Generator, label: str, geo: Geometry, attempts: int = 200) -> View | None:
+    """Sample and ray-cast scenes with ``label`` until one holds what the label says.
+
+    The main gate (panel 0) must be annotated; ``occlusion``: 15-80 % of its frame hidden;
+    ``single``, ``far``, ``close``, ``partial``: at most 10 % hidden; ``single``: the only
+    annotated gate; ``multiple``: at least two. None after ``attempts`` tries.
+    """
+    for _attempt in range(attempts):
         sampled = sample_scene(rng, label, geo)
         if sampled is None:
             continue
         scene, pl = sampled
-        col, visible, total = render(scene, geo.rays, pl.cam_to_world, pl.origin)
-        gates = []
-        for k in range(scene.num_gates):
-            center, yaw = scene.panels[k].center, scene.panels[k].yaw
-            p_cam = pl.to_cam(center)
-            px, valid = geo.project(p_cam[None])
-            if not bool(valid[0]) or visible[k] < MIN_VISIBLE_RAYS:
-                continue
-            gates.append((k, p_cam, px[0], yaw))
-        main_visible = len(gates) > 0 and gates[0][0] == 0
-        if not main_visible:
+        hits = render(scene, geo.rays, pl.cam_to_world, pl.origin)
+        gates = annotate(scene, pl, hits)
+        if not gates or gates[0][0] != 0:
             continue
+        occluded = 1.0 - hits.visible[0] / max(hits.total[0], 1)
         if label == "occlusion":
-            occluded = 1.0 - visible[0] / max(total[0], 1)
             if not (0.15 <= occluded <= 0.8):
                 continue
-        elif label in ("single", "far", "close", "partial") and visible[0] < 0.9 * total[0]:
+        elif label in ("single", "far", "close", "partial") and occluded > 0.1:
             continue  # a distractor hides the gate: not what the label says
         if label == "multiple" and len(gates) < 2:
             continue
         if label == "single" and len(gates) != 1:
             continue
-        records = []
-        for k, p_cam, c_px, yaw in gates:
-            out_px, out_valid = pl.outline_px(scene.panels[k].center, yaw)
-            pts = out_px[out_valid]
-            bbox = (
-                float(np.clip(pts[:, 0].min(), 0, width - 1)),
-                float(np.clip(pts[:, 1].min(), 0, height - 1)),
-                float(np.clip(pts[:, 0].max(), 0, width - 1)),
-                float(np.clip(pts[:, 1].max(), 0, height - 1)),
-            )
-            yaw_rel = wrap_half_pi(yaw - pl.drone_yaw)
-            records.append(gate_record(c_px, float(np.linalg.norm(p_cam)), yaw_rel, bbox, p_cam))
-        # box filter over each pixel's s x s rays (INTER_AREA is exactly that for integer s)
-        img = cv2.resize(col.reshape(height * s, width * s, 3), (width, height), interpolation=cv2.INTER_AREA)
-        return finish(img, rng), records
-    raise RuntimeError(f"could not sample a {label!r} scene for sample {index} (seed {seed})")
+        return View(scene, pl, hits, gates, float(occluded))
+    return None
+
+
+def _downsample(colour: np.ndarray, geo: Geometry) -> np.ndarray:
+    """Each pixel the mean of its ``s x s`` rays (INTER_AREA is exactly that for integer s)."""
+    width, height = geo.camera.size
+    s = geo.supersample
+    return cv2.resize(colour.reshape(height * s, width * s, 3), (width, height), interpolation=cv2.INTER_AREA)
+
+
+def render_sample(index: int, seed: int, label: str, geo: Geometry):
+    """Render sample ``index`` of the set with ``seed``: (RGB uint8 image, gate records)."""
+    rng = np.random.default_rng([seed, index])
+    view = sample_view(rng, label, geo)
+    if view is None:
+        raise RuntimeError(f"could not sample a {label!r} scene for sample {index} (seed {seed})")
+    return finish(_downsample(view.hits.colour, geo), rng), [rec for _, rec in view.gates]
 
 
 # ----------------------------------------------------------------------------- generation
@@ -126,14 +162,13 @@ def _worker_init(camera_dict: dict, supersample: int) -> None:
 
     camera = fisheye.camera_from_dict(camera_dict)
     _WORKER["geo"] = Geometry(camera, supersample)
-    _WORKER["s"] = supersample
 
 
 def _worker_render(job):
     root, index, seed, label = job
     from gatejax.data.audr import write_image
 
-    img, records = render_sample(index, seed, label, _WORKER["geo"], _WORKER["s"])
+    img, records = render_sample(index, seed, label, _WORKER["geo"])
     name = f"{index:06d}.png"
     write_image(root, name, img)
     return index, {"image": name, "annotations": records, "scene": label}
@@ -206,14 +241,14 @@ class ViewRenderer:
     where ``gates`` is a sequence of ``(center_xyz_m, normal_yaw_rad)`` in the world frame
     (gate centre height above the floor = its z). ``seed`` draws the room textures, lighting
     and camera effects; keep it fixed along a flight for a steady scene (noise still varies
-    with ``frame``).
+    with ``frame``). :meth:`layers` gives what the rays hit and the gates' labels.
     """
 
     def __init__(self, camera, supersample: int = 2):
         self.geo = Geometry(camera, supersample)
         self.supersample = supersample
 
-    def render(self, drone_position_m, drone_ypr_rad, gates, seed: int = 0, frame: int = 0, distractors=()):
+    def _scene(self, drone_position_m, drone_ypr_rad, gates, seed, distractors):
         scene_rng = np.random.default_rng([seed, 1])
         room, light = sample_room(scene_rng), sample_light(scene_rng)
         panels = [
@@ -223,10 +258,22 @@ class ViewRenderer:
         panels += list(distractors)
         scene = Scene("flight", np.asarray(drone_position_m), np.asarray(drone_ypr_rad), panels, len(gates), light, room)
         _, cam_to_world, origin = self.geo.camera_pose(scene.drone_position, scene.drone_ypr)
-        col, _, _ = render(scene, self.geo.rays, cam_to_world, origin)
-        width, height = self.geo.camera.size
-        s = self.supersample
-        img = cv2.resize(col.reshape(height * s, width * s, 3), (width, height), interpolation=cv2.INTER_AREA)
+        pl = Placement(self.geo, origin, cam_to_world, float(scene.drone_ypr[0]))
+        return scene, pl, render(scene, self.geo.rays, cam_to_world, origin)
+
+    def render(self, drone_position_m, drone_ypr_rad, gates, seed: int = 0, frame: int = 0, distractors=()):
+        _, _, hits = self._scene(drone_position_m, drone_ypr_rad, gates, seed, distractors)
+        img = _downsample(hits.colour, self.geo)
         # one camera response for the whole flight; blur and noise per frame
         response = camera_response(np.random.default_rng([seed, 2]))
         return finish(img, np.random.default_rng([seed, 3, frame]), response)
+
+    def layers(self, drone_position_m, drone_ypr_rad, gates, seed: int = 0, distractors=()):
+        """``(hits, records)``: the :class:`~gatejax.data.raycast.Hits` of the view, at the
+        supersampled resolution ``(H * s, W * s)``, and the gate record of each gate of
+        ``gates`` (None for a gate that would not be annotated)."""
+        scene, pl, hits = self._scene(drone_position_m, drone_ypr_rad, gates, seed, distractors)
+        records = [None] * len(gates)
+        for k, rec in annotate(scene, pl, hits):
+            records[k] = rec
+        return hits, records
