@@ -1,6 +1,6 @@
 """Simulated flight through a 4-gate track: detections -> decode -> back-project -> associate -> EKF.
 
-The track (``experiments._track.default_track``): 4 gates about 4.5 m apart at heights
+The track (``gatejax.flight.default_track``): 4 gates about 4.5 m apart at heights
 1.4-2.1 m, flown in a loop at 2 m/s with camera frames at 50 Hz. The filters are seeded
 from a coarse map (the true gates plus ``--map-noise`` Gaussian error).
 
@@ -15,7 +15,8 @@ Outputs (in ``--out``): ``results.json`` (config, per-pass errors of the next ga
 summary), ``map_error.png`` (per-gate error over time), ``fig10.png`` (one gate's
 coordinates: raw detections as dots, the EKF mean with its 2-sigma band, the true value,
 the moments it is passed; like the paper's Fig. 10), ``top_view.png`` (map vs true gates,
-like Fig. 7) and, with ``--table2``, ``table2.md`` / ``table2.json``.
+like Fig. 7) and, with ``--table2``, ``table2.md`` and ``table2.json`` (every cell's trials
+and success rate, and the settings they ran with).
 
 Table II study (``--table2``): a 2-lap flight per trial. At the lap boundary (the moment
 the drone passes gate 0 after lap 1) one gate, drawn from gates 1-3, is moved by 0.5-2 m
@@ -25,6 +26,12 @@ the moment the drone is ``--check-before-m`` (1 m) before the moved gate, the es
 within ``--tol-m`` (0.25 m) and ``--tol-deg`` (10 deg, modulo 180) of it. ``--trials``
 (8) trials per cell; all trials run as one batched EKF (``vmap`` over flights). A moved
 gate 1 leaves the least time (1-3 s between the move and the check), gates 2 and 3 most.
+
+With ``--checkpoint``, the frames are rendered through, and the detections back-projected
+with, the camera saved in the checkpoint; a checkpoint without one falls back to the
+authors' calibration scaled to the network input, and the script says so. The simulation,
+detectors, filter runs and scores are ``gatejax.flight`` / ``gatejax.track`` functions;
+this script parses options, prints, plots and writes files.
 
 Examples::
 
@@ -36,16 +43,21 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
-POSITION_CHANGES_M = (0.5, 1.0, 1.5, 2.0)
-ORIENTATION_CHANGES_DEG = (0, 15, 30, 45, 60)
+from gatejax import fisheye, inference
+from gatejax import flight as fl
+from gatejax import track as tr
+from gatejax.cli import guard
+from gatejax.track import ORIENTATION_CHANGES_DEG, POSITION_CHANGES_M
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -105,202 +117,55 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-# ------------------------------------------------------------------------ detectors
+# ------------------------------------------------------------------------ detector
 
 
-class Detector:
-    """Frames -> ``ekf.FrameDetections`` for a batch of flights padded to one length."""
-
-    def __init__(self, args):
-        from gatejax import fisheye
-
-        self.args = args
-        self.progress = not args.no_progress
-        if args.checkpoint is not None:
-            self.variables, self.config = load_network(args.checkpoint)
-            self.grid = tuple(self.config.grid)
-            self.camera = fisheye.authors_camera(tuple(self.config.image_size))
-            self.threshold = (args.threshold if args.threshold is not None
-                              else float(getattr(self.config, "threshold", 0.5)))
-        else:
-            self.grid = (3, 4)
-            self.camera = fisheye.authors_camera((160, 120))
-            self.threshold = 0.5 if args.threshold is None else args.threshold
-            from experiments import _track
-
-            self.oracle = _track.make_oracle(self.camera, self.grid, args.oracle_noise)
-        from experiments import _track
-
-        self.decode = _track.make_decoder(self.threshold, self.camera)
-
-    def __call__(self, key, gates_true, poses):
-        """``gates_true (T, G, 4)``, ``poses`` (T leading) -> FrameDetections (T leading)."""
-        if self.args.checkpoint is None:
-            pred = self.oracle(key, gates_true, poses)
-        else:
-            pred = self._network(gates_true, poses, int(key[-1]))
-        return self.decode(pred, poses)
-
-    def _network(self, gates_true, poses, seed):
-        import jax
-        import jax.numpy as jnp
-        from tqdm import tqdm
-
-        from gatejax import model
-        from gatejax.data.synthetic import ViewRenderer
-
-        renderer = ViewRenderer(self.camera)
-        apply = jax.jit(lambda v, x: model.apply_eval(v, x.astype(jnp.float32) / 255.0, self.grid))
-        pos = np.asarray(poses.position_m)
-        ypr = np.stack([np.asarray(poses.yaw_rad), np.asarray(poses.pitch_rad),
-                        np.asarray(poses.roll_rad)], -1)
-        preds, batch = [], []
-        for t in tqdm(range(len(pos)), desc="render+GateNet", disable=not self.progress,
-                      leave=False):
-            gates = [(g[:3], g[3]) for g in np.asarray(gates_true[t])]
-            batch.append(renderer.render(pos[t], ypr[t], gates, seed=seed, frame=t))
-            if len(batch) == 128 or t == len(pos) - 1:
-                preds.append(np.asarray(apply(self.variables, jnp.asarray(np.stack(batch)))))
-                batch = []
-        return jnp.asarray(np.concatenate(preds))
-
-
-def load_network(path: Path):
-    """``(variables, config)`` of a training checkpoint, via the training code's restore."""
-    try:
-        from experiments import _trainloop
-    except ImportError:
-        sys.exit("error: checkpoint restore (experiments._trainloop.restore_for_inference) is "
-                 "not in this checkout yet; use --oracle-noise SIGMA")
-    try:
-        variables, config, _ = _trainloop.restore_for_inference(path)
-    except Exception as e:  # noqa: BLE001 -- orbax raises many types
-        sys.exit(f"error: checkpoint {path} could not be restored: {type(e).__name__}: {e}")
-    return variables, config
-
-
-# ------------------------------------------------------------------------ simulation
-
-
-def pad_flights(flights):
-    """Stack flights of different lengths: repeat the last frame; ``valid (F, T)``."""
-    t_max = max(len(f.time_s) for f in flights)
-
-    def pad(a):
-        extra = t_max - len(a)
-        return np.concatenate([a, np.repeat(a[-1:], extra, axis=0)]) if extra else a
-
-    pos = np.stack([pad(f.position_m) for f in flights])
-    ypr = np.stack([pad(f.ypr_rad) for f in flights])
-    gates = np.stack([pad(f.gates_true) for f in flights])
-    valid = np.stack([np.arange(t_max) < len(f.time_s) for f in flights])
-    return pos, ypr, gates, valid
-
-
-def run_flights(flights, coarse_maps, detector: Detector, args, seed: int, progress=None):
-    """Detect and filter F flights in one batched EKF run.
-
-    Returns the EKF's ``StepOutput`` as numpy with leading ``(F, T)`` axes (flights padded
-    to the longest; padded frames have no detections) and the true gates ``(F, T, G, 4)``.
-    """
-    import jax
-    import jax.numpy as jnp
+def progress_bar(args, desc: str):
+    """A ``progress`` wrapper for the gatejax loops (a tqdm bar, or none)."""
     from tqdm import tqdm
 
-    from gatejax import ekf, fisheye
-
-    pos, ypr, gates, valid = pad_flights(flights)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(flights))
-    frames = []
-    for i in tqdm(range(len(flights)), desc=progress or "detect", leave=False,
-                  disable=args.no_progress or (progress is None and len(flights) == 1)):
-        poses = fisheye.Pose(*(jnp.asarray(a, jnp.float32) for a in
-                               (pos[i], ypr[i, :, 0], ypr[i, :, 1], ypr[i, :, 2])))
-        fr = detector(keys[i], gates[i], poses)
-        frames.append(fr._replace(mask=fr.mask & jnp.asarray(valid[i])[:, None]))
-    frames = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
-    config = ekf.default_config(args.rate)
-    init = ekf.initial_map(jnp.asarray(np.stack(coarse_maps), jnp.float32), args.map_noise_std,
-                           args.map_yaw_std)
-    run = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
-    out = jax.tree_util.tree_map(np.asarray, run(init, frames, detector.camera, config,
-                                                 args.model))
-    return out, gates
+    return functools.partial(tqdm, desc=desc, leave=False, disable=args.no_progress)
 
 
-def coarse_map(rng, gates, position_std, yaw_std):
-    err = rng.normal(size=gates.shape) * np.array([position_std] * 3 + [yaw_std])
-    err[:, 2] *= 0.5  # heights are easier to measure by hand
-    return gates + err
-
-
-# ----------------------------------------------------------------------- main flight
-
-
-def next_gate_errors(flight, mean, gates_true):
-    """At each pass of a gate, the error of the next gate (the paper: < 0.25 m)."""
-    from experiments import _track
-
-    pos, yaw = _track.map_errors(mean, gates_true)
-    rows = []
-    num = gates_true.shape[1]
-    for p in range(len(flight.pass_frame) - 1):
-        t, k = int(flight.pass_frame[p]), int(flight.pass_gate[p])
-        nxt = (k + 1) % num
-        rows.append({"lap": int(flight.pass_lap[p]), "passed_gate": k, "next_gate": nxt,
-                     "time_s": float(flight.time_s[t]), "position_error_m": float(pos[t, nxt]),
-                     "yaw_error_deg": float(np.degrees(yaw[t, nxt]))})
-    return rows
+def make_detector(args):
+    """The ``gatejax.track.Detector`` the options ask for; prints which camera it uses."""
+    if args.checkpoint is None:
+        print("camera: the authors' calibration at 160x120 (oracle detections)")
+        return tr.oracle_detector(fisheye.authors_camera((160, 120)), args.oracle_noise,
+                                  threshold=0.5 if args.threshold is None else args.threshold)
+    net = inference.load(args.checkpoint)
+    w, h = net.config.image_size
+    print(f"note: {net.camera_note}" if net.camera_note else f"camera: the checkpoint's, {w}x{h}")
+    return tr.network_detector(net.variables, net.config, net.camera, args.threshold,
+                               progress=progress_bar(args, "render+GateNet"))
 
 
 def main_flight(args, detector):
-    from experiments import _track
-
+    """The flight of ``--laps`` laps: ``(report, plot inputs)``."""
     rng = np.random.default_rng(args.seed)
-    gates = _track.default_track()
-    flight = _track.fly(gates, args.laps, args.speed, args.rate)
-    cmap = coarse_map(rng, gates, args.map_noise_std, args.map_yaw_std)
+    gates = fl.default_track()
+    flight = fl.fly(gates, args.laps, args.speed, args.rate)
+    cmap = fl.coarse_map(rng, gates, args.map_noise_std, args.map_yaw_std)
     t0 = time.time()
-    out, gates_true = run_flights([flight], [cmap], detector, args, args.seed)
-    elapsed = time.time() - t0
-    mean = out.posterior.mean[0]
-    cov = out.posterior.cov[0]
-    pos, yaw = _track.map_errors(mean, gates_true[0])
-    rows = next_gate_errors(flight, mean, gates_true[0])
-    errs = np.array([r["position_error_m"] for r in rows])
-    by_lap = {}
-    for r in rows:
-        by_lap.setdefault(r["lap"], []).append(r["position_error_m"])
-    summary = {
-        "frames": len(flight.time_s),
-        "seconds_simulated": float(flight.time_s[-1]),
-        "seconds_wall_detect_and_filter": elapsed,
-        "detections": int(out.det_valid[0].sum()),
-        "fused": int(out.association.gate_mask[0].sum()),
-        "unmatched": int(out.association.n_unmatched[0].sum()),
-        "next_gate_error_at_pass_m": {"mean": float(errs.mean()), "max": float(errs.max()),
-                                      "fraction_below_0.25m": float(np.mean(errs < 0.25))},
-        "next_gate_error_at_pass_max_by_lap_m": {str(k): float(max(v)) for k, v in by_lap.items()},
-        "final_map_error_m": [float(v) for v in pos[-1]],
-        "final_yaw_error_deg": [float(np.degrees(v)) for v in yaw[-1]],
-        "coarse_map_error_m": [float(v) for v in np.linalg.norm(cmap[:, :3] - gates[:, :3], axis=1)],
-    }
-    args.out.mkdir(parents=True, exist_ok=True)
-    plots(args, flight, gates, cmap, mean, cov, out, pos, yaw)
-    return {"summary": summary, "next_gate_at_pass": rows,
-            "map_error_every_10_frames": {
-                "time_s": flight.time_s[::10].round(3).tolist(),
-                "position_error_m": pos[::10].round(4).tolist(),
-                "yaw_error_deg": np.degrees(yaw[::10]).round(3).tolist()}}
+    out, gates_true = tr.run_flights([flight], [cmap], detector, rate_hz=args.rate, model=args.model,
+                                     position_std_m=args.map_noise_std, yaw_std_rad=args.map_yaw_std,
+                                     seed=args.seed)
+    one = jax.tree_util.tree_map(lambda a: a[0], out)  # the only flight
+    report = tr.flight_summary(flight, gates, cmap, one, gates_true[0])
+    report["summary"]["seconds_wall_detect_and_filter"] = time.time() - t0
+    return report, (flight, gates, cmap, one)
 
 
-def plots(args, flight, gates, cmap, mean, cov, out, pos, yaw):
+def plots(args, flight, gates, cmap, out):
+    """map_error.png, fig10.png and top_view.png of one filtered flight (``out`` without the
+    flight axis)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from experiments import _track
+    mean, cov = out.posterior.mean, out.posterior.cov
+    pos, yaw = tr.map_errors(mean, flight.gates_true)
 
     t = flight.time_s
     T = len(t)
@@ -325,8 +190,8 @@ def plots(args, flight, gates, cmap, mean, cov, out, pos, yaw):
 
     # Fig. 10: one gate's coordinates
     g = args.gate
-    assoc = out.association.gate_of_det[0][:T]  # (T, K)
-    det_world = out.det_world[0][:T]
+    assoc = out.association.gate_of_det[:T]  # (T, K)
+    det_world = out.det_world[:T]
     tt, kk = np.nonzero(assoc == g)
     fig, ax = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
     labels = ["x (m)", "y (m)", "z (m)", "yaw (deg)"]
@@ -337,8 +202,8 @@ def plots(args, flight, gates, cmap, mean, cov, out, pos, yaw):
         raw = det_world[tt, kk, j]
         truth = true_g[:, j]
         if j == 3:  # modulo pi, shown near the truth
-            m = truth + _track.wrap_half_pi(m - truth)
-            raw = truth[tt] + _track.wrap_half_pi(raw - truth[tt])
+            m = truth + tr.wrap_half_pi(m - truth)
+            raw = truth[tt] + tr.wrap_half_pi(raw - truth[tt])
             m, s, raw, truth = np.degrees(m), np.degrees(s), np.degrees(raw), np.degrees(truth)
         ax[j].plot(t[tt], raw, ".", ms=2, color="0.55", label="detections (back-projected)")
         ax[j].plot(t, m, color="C3", lw=1.2, label="EKF estimate")
@@ -360,7 +225,7 @@ def plots(args, flight, gates, cmap, mean, cov, out, pos, yaw):
     # Fig. 7: top view
     fig, ax = plt.subplots(figsize=(7, 7))
     ax.plot(flight.position_m[:, 0], flight.position_m[:, 1], color="0.7", lw=0.8, label="flight")
-    ok = out.association.gate_of_det[0][:T] >= 0
+    ok = out.association.gate_of_det[:T] >= 0
     ax.plot(det_world[..., 0][ok], det_world[..., 1][ok], ".", ms=1, color="C0", alpha=0.3,
             label="fused detections")
     half = 0.75  # half the inner opening
@@ -396,52 +261,8 @@ def source_name(args):
 # ------------------------------------------------------------------------- Table II
 
 
-def table2(args, detector):
-    """All cells x trials as one batch of flights (one compiled detector + EKF run)."""
-    from tqdm import tqdm
-
-    from experiments import _track
-
-    gates = _track.default_track()
-    rng = np.random.default_rng(args.seed + 1000)
-    cells = [(dp, dt) for dp in POSITION_CHANGES_M for dt in ORIENTATION_CHANGES_DEG]
-    before = int(round(args.check_before_m / args.speed * args.rate))
-    flights, cmaps, moved, cell_of = [], [], [], []
-    for c, (dp, dtheta) in enumerate(cells):
-        for _ in range(args.trials):
-            k = int(rng.integers(1, gates.shape[0]))
-            phi = rng.uniform(0, 2 * math.pi)
-            sign = rng.choice([-1.0, 1.0])
-            new = gates[k].copy()
-            new[:2] += dp * np.array([math.cos(phi), math.sin(phi)])
-            new[3] += sign * math.radians(dtheta)
-            flights.append(_track.fly(gates, 2, args.speed, args.rate, moved=(k, new)))
-            cmaps.append(coarse_map(rng, gates, args.map_noise_std, args.map_yaw_std))
-            moved.append(k)
-            cell_of.append(c)
-    out, gates_true = run_flights(flights, cmaps, detector, args, args.seed + 1,
-                                  progress="Table II flights")
-    results = {f"{dp:g}m_{dt:g}deg": {"position_change_m": dp, "orientation_change_deg": dt,
-                                      "trials": []} for dp, dt in cells}
-    p_move = gates.shape[0]  # waypoint index of the pass of gate 0 that ends lap 0
-    for i, (f, k) in enumerate(zip(flights, moved)):
-        dp, dt = cells[cell_of[i]]
-        p = next(j for j in range(p_move + 1, len(f.pass_gate)) if f.pass_gate[j] == k)
-        t_check = int(f.pass_frame[p]) - before
-        t_move = int(f.pass_frame[p_move])
-        pos, yaw = _track.map_errors(out.posterior.mean[i], gates_true[i])
-        fused = int(out.association.gate_mask[i, t_move:t_check, k].sum())
-        ok = bool(pos[t_check, k] <= args.tol_m and np.degrees(yaw[t_check, k]) <= args.tol_deg)
-        results[f"{dp:g}m_{dt:g}deg"]["trials"].append({
-            "gate": k, "success": ok, "position_error_m": float(pos[t_check, k]),
-            "yaw_error_deg": float(np.degrees(yaw[t_check, k])), "fused_after_move": fused,
-            "seconds_move_to_check": (t_check - t_move) / args.rate})
-    for r in results.values():
-        r["success_rate"] = float(np.mean([t["success"] for t in r["trials"]]))
-    return results
-
-
 def table2_markdown(results, args) -> str:
+
     head = "| position change \\ orientation change | " + " | ".join(
         f"{d} deg" for d in ORIENTATION_CHANGES_DEG) + " |"
     lines = [head, "|" + "---|" * (len(ORIENTATION_CHANGES_DEG) + 1)]
@@ -459,6 +280,22 @@ def table2_markdown(results, args) -> str:
     return "\n".join(lines) + "\n"
 
 
+def table2(args, detector) -> dict:
+    """The Table II cells: all cells x trials as one batch of flights (one EKF run)."""
+    rng = np.random.default_rng(args.seed + 1000)
+    trials = tr.moved_gate_trials(fl.default_track(), rng, args.trials, speed_mps=args.speed,
+                                  rate_hz=args.rate, position_std_m=args.map_noise_std,
+                                  yaw_std_rad=args.map_yaw_std)
+    out, gates_true = tr.run_flights([t.flight for t in trials], [t.coarse_map for t in trials], detector,
+                                     rate_hz=args.rate, model=args.model, position_std_m=args.map_noise_std,
+                                     yaw_std_rad=args.map_yaw_std, seed=args.seed + 1,
+                                     progress=progress_bar(args, "Table II flights"))
+    before = int(round(args.check_before_m / args.speed * args.rate))
+    return tr.score_moved_gate(trials, out, gates_true, check_frames_before=before, rate_hz=args.rate,
+                               tol_m=args.tol_m, tol_deg=args.tol_deg)
+
+
+@guard
 def main(argv=None) -> int:
     args = parse_args(argv)
     args.map_noise_std = max(args.map_noise, 0.05)  # prior std of the filters (m)
@@ -466,9 +303,12 @@ def main(argv=None) -> int:
     print(f"experiments.track: {source_name(args)}, model={args.model}, laps={args.laps}, "
           f"speed={args.speed} m/s, rate={args.rate} Hz, map noise={args.map_noise} m, "
           f"seed={args.seed}, out={args.out}", flush=True)
-    detector = Detector(args)
-    report = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}
-    report.update(main_flight(args, detector))
+    detector = make_detector(args)
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    report, (flight, gates, cmap, out) = main_flight(args, detector)
+    report = {"config": config, **report}
+    args.out.mkdir(parents=True, exist_ok=True)
+    plots(args, flight, gates, cmap, out)
     s = report["summary"]
     print(f"flight: {s['frames']} frames ({s['seconds_simulated']:.1f} s), {s['detections']} "
           f"detections, {s['fused']} fused, {s['unmatched']} unmatched")
@@ -477,15 +317,16 @@ def main(argv=None) -> int:
           f"{e['max']:.3f} m, {100 * e['fraction_below_0.25m']:.0f}% below 0.25 m; by lap (max): "
           + ", ".join(f"lap {k}: {v:.3f}" for k, v in s["next_gate_error_at_pass_max_by_lap_m"].items()))
     print("final map error (m): " + ", ".join(f"{v:.3f}" for v in s["final_map_error_m"]))
+    written = ["results.json", "map_error.png", "fig10.png", "top_view.png"]
     if args.table2:
-        t2 = table2(args, detector)
-        report["table2"] = t2
+        t2 = report["table2"] = table2(args, detector)
         md = table2_markdown(t2, args)
         (args.out / "table2.md").write_text(md)
+        (args.out / "table2.json").write_text(json.dumps({"config": config, "cells": t2}, indent=1))
+        written += ["table2.md", "table2.json"]
         print(md)
     (args.out / "results.json").write_text(json.dumps(report, indent=1))
-    print(f"wrote {args.out}/results.json, map_error.png, fig10.png, top_view.png"
-          + (", table2.md" if args.table2 else ""))
+    print(f"wrote {', '.join(str(args.out / w) for w in written)}")
     return 0
 
 

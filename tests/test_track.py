@@ -1,4 +1,5 @@
-"""experiments.track and its simulation helpers: flight, oracle detector, end-to-end run."""
+"""gatejax.flight / gatejax.track (flight, oracle detector, batched filter runs, Table II scoring)
+and the experiments.track script (end-to-end run, outputs, one-line errors)."""
 
 import json
 import math
@@ -8,15 +9,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import _track, track
+from experiments import track
 from gatejax import ekf, fisheye
+from gatejax import flight as fl
+from gatejax import track as tr
+from tests._checkpoints import assert_clear_error, run_cli, write_checkpoint
 
 
 def test_flight_passes_through_gates_at_capped_speed():
-    gates = _track.default_track()
+    gates = fl.default_track()
     spacing = np.linalg.norm(gates[:, :3] - np.roll(gates[:, :3], -1, axis=0), axis=1)
     assert np.all(np.abs(spacing - 4.5) < 0.3) and np.ptp(gates[:, 2]) > 0.4
-    f = _track.fly(gates, laps=2)
+    f = fl.fly(gates, laps=2)
     speed = np.linalg.norm(np.diff(f.position_m, axis=0), axis=1) * f.rate_hz
     assert speed.max() <= 2.0 + 1e-6
     np.testing.assert_array_equal(f.pass_gate, [0, 1, 2, 3, 0, 1, 2, 3, 0])
@@ -25,22 +29,22 @@ def test_flight_passes_through_gates_at_capped_speed():
     assert np.all(np.diff(f.pass_frame) > 0)
     # a moved gate: flown through in lap 1, true after the lap boundary only
     new = gates[2] + np.array([1.0, 0.5, 0.0, math.radians(30)])
-    g = _track.fly(gates, laps=2, moved=(2, new))
+    g = fl.fly(gates, laps=2, moved=(2, new))
     assert np.linalg.norm(g.position_m[g.pass_frame[6]] - new[:3]) < 0.05
     np.testing.assert_allclose(g.gates_true[g.pass_frame[3], 2], gates[2])
     np.testing.assert_allclose(g.gates_true[g.pass_frame[4] + 1, 2], new)
     with pytest.raises(ValueError):
-        _track.fly(gates, laps=1, speed_mps=3.0)
+        fl.fly(gates, laps=1, speed_mps=3.0)
 
 
 def test_noiseless_oracle_backprojects_to_the_true_gates():
-    gates = _track.default_track()
-    f = _track.fly(gates, laps=1)
+    gates = fl.default_track()
+    f = fl.fly(gates, laps=1)
     camera = fisheye.authors_camera()
     poses = f.poses()
-    oracle = _track.make_oracle(camera, (3, 4), sigma=0.0,
-                                noise=_track.OracleNoise(miss_prob=0.0))
-    frames = _track.make_decoder(0.5, camera)(oracle(jax.random.PRNGKey(0), f.gates_true, poses),
+    oracle = tr.make_oracle(camera, (3, 4), sigma=0.0,
+                                noise=tr.OracleNoise(miss_prob=0.0))
+    frames = tr.make_decoder(0.5, camera)(oracle(jax.random.PRNGKey(0), f.gates_true, poses),
                                               poses)
     world, valid = jax.vmap(ekf.detections_to_world, in_axes=(0, None))(frames, camera)
     world, valid = np.asarray(world), np.asarray(valid)
@@ -50,7 +54,7 @@ def test_noiseless_oracle_backprojects_to_the_true_gates():
         g = int(np.argmin(d))
         assert d[g] < 2e-3 * max(1.0, float(frames.raw[t, k, 2]))
         # world yaw = drone yaw + yaw_relative, modulo pi (symmetric gates)
-        assert abs(_track.wrap_half_pi(world[t, k, 3] - gates[g, 3])) < 1e-4
+        assert abs(tr.wrap_half_pi(world[t, k, 3] - gates[g, 3])) < 1e-4
         assert -math.pi / 2 < float(frames.raw[t, k, 3]) <= math.pi / 2
 
 
@@ -68,9 +72,17 @@ def test_track_end_to_end(tmp_path, capsys):
         assert (out / name).stat().st_size > 10_000
     assert "| 2 m |" in (out / "table2.md").read_text()
     t2 = report["table2"]
-    assert len(t2) == len(track.POSITION_CHANGES_M) * len(track.ORIENTATION_CHANGES_DEG)
+    assert len(t2) == len(tr.POSITION_CHANGES_M) * len(tr.ORIENTATION_CHANGES_DEG)
     assert all(len(c["trials"]) == 1 and c["trials"][0]["fused_after_move"] > 0 for c in t2.values())
-    assert "next-gate error" in capsys.readouterr().out
+    # table2.json: the same cells as results.json, the settings they ran with
+    saved = json.loads((out / "table2.json").read_text())
+    assert saved["cells"] == t2 and saved["config"]["trials"] == 1 and saved["config"]["tol_m"] == 0.25
+    for name, cell in saved["cells"].items():
+        assert name == tr.cell_name(cell["position_change_m"], cell["orientation_change_deg"])
+        assert cell["success_rate"] == np.mean([t["success"] for t in cell["trials"]])
+    stdout = capsys.readouterr().out
+    assert "next-gate error" in stdout and "table2.json" in stdout
+    assert "camera: the authors' calibration at 160x120 (oracle detections)" in stdout
 
 
 @pytest.mark.parametrize("argv", [
@@ -83,9 +95,77 @@ def test_track_end_to_end(tmp_path, capsys):
 ])
 def test_bad_arguments_are_clear_errors(argv, capsys):
     with pytest.raises(SystemExit) as e:
-        track.parse_args(argv)
-    assert e.value.code == 2
-    assert "error:" in capsys.readouterr().err
+        track.main(argv)
+    assert_clear_error(e.value.code, capsys.readouterr().err)
+
+
+def test_padded_flights_have_no_detections_after_their_end():
+    gates = fl.default_track()
+    flights = [fl.fly(gates, laps=1, rate_hz=10.0), fl.fly(gates, laps=2, rate_hz=10.0)]
+    detector = tr.oracle_detector(fisheye.authors_camera(), sigma=1.0)
+    cmaps = [fl.coarse_map(np.random.default_rng(i), gates, 0.4, 0.15) for i in range(2)]
+    out, gates_true = tr.run_flights(flights, cmaps, detector, rate_hz=10.0)
+    n0, n1 = len(flights[0].time_s), len(flights[1].time_s)
+    assert out.det_valid.shape[:2] == (2, n1) and gates_true.shape == (2, n1, 4, 4) and n0 < n1
+    assert out.det_valid[0, :n0].sum() > 50 and out.det_valid[1].sum() > 100
+    assert not out.det_valid[0, n0:].any() and not out.association.gate_mask[0, n0:].any()
+    # no measurement after the end: the map only predicts (means stay, covariances grow)
+    np.testing.assert_array_equal(out.posterior.mean[0, n0:], np.broadcast_to(out.posterior.mean[0, n0 - 1],
+                                                                              out.posterior.mean[0, n0:].shape))
+    assert np.all(np.diff(out.posterior.cov[0, n0:, :, 0, 0], axis=0) > 0)
+
+
+def test_moved_gate_scoring_judges_the_estimate_before_the_gate():
+    gates = fl.default_track()
+    trials = tr.moved_gate_trials(gates, np.random.default_rng(0), 1, speed_mps=2.0, rate_hz=10.0,
+                                  position_std_m=0.4, yaw_std_rad=0.15)
+    assert len(trials) == len(tr.POSITION_CHANGES_M) * len(tr.ORIENTATION_CHANGES_DEG)
+    for t in trials:  # the drawn gate really moved by the cell's amounts, at the lap boundary
+        before, after = t.flight.gates_true[0, t.gate], t.flight.gates_true[-1, t.gate]
+        assert 1 <= t.gate <= 3
+        assert np.linalg.norm(after[:2] - before[:2]) == pytest.approx(t.position_change_m)
+        assert abs(after[3] - before[3]) == pytest.approx(math.radians(t.orientation_change_deg))
+    _, _, gates_true, _ = fl.pad_flights([t.flight for t in trials])
+    mean = gates_true.copy()
+    mean[..., 0] += np.where(np.arange(len(trials)) % 2 == 0, 0.2, 0.3)[:, None, None]  # tol 0.25 m
+    T = gates_true.shape[1]
+    out = ekf.StepOutput(posterior=ekf.GaussState(mean, np.zeros(mean.shape + (4,))),
+                         det_world=None, det_valid=None,
+                         association=ekf.Association(None, np.ones((len(trials), T, 4), bool), None, None))
+    cells = tr.score_moved_gate(trials, out, gates_true, check_frames_before=5, rate_hz=10.0,
+                                tol_m=0.25, tol_deg=10.0)
+    flat = [t for c in cells.values() for t in c["trials"]]
+    assert [t["success"] for t in flat] == [i % 2 == 0 for i in range(len(trials))]
+    assert all(t["position_error_m"] == pytest.approx(0.2 if i % 2 == 0 else 0.3) for i, t in enumerate(flat))
+    assert all(t["seconds_move_to_check"] > 0.5 for t in flat)
+
+
+def test_checkpoint_without_camera_is_said_and_used(tmp_path, capsys):
+    write_checkpoint(tmp_path / "run", grid=(2, 2))
+    out = tmp_path / "out"
+    assert track.main(["--checkpoint", str(tmp_path / "run"), "--laps", "1", "--rate", "5", "--out", str(out),
+                       "--no-progress"]) == 0
+    stdout = capsys.readouterr().out
+    notes = [line for line in stdout.splitlines() if line.startswith("note:")]
+    assert notes == [f"note: checkpoint {tmp_path / 'run'} has no camera: using the authors' calibration "
+                     "scaled to 160x120"]
+    assert json.loads((out / "results.json").read_text())["summary"]["frames"] > 40
+
+
+@pytest.mark.parametrize("case", ["not-a-checkpoint", "empty-step"])
+def test_checkpoint_errors_are_one_line(tmp_path, capsys, case):
+    bad = tmp_path / "bad"
+    (bad / ("3" if case == "empty-step" else "junk")).mkdir(parents=True)
+    code = track.main(["--checkpoint", str(bad), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert_clear_error(code, capsys.readouterr().err, str(bad))
+
+
+def test_console_error_has_no_traceback(tmp_path):
+    (tmp_path / "empty").mkdir()
+    proc = run_cli("experiments.track", "--checkpoint", tmp_path / "empty", "--out", tmp_path / "o")
+    assert_clear_error(proc, proc.stderr, "no checkpoint under")
+    proc = run_cli("experiments.track", "--oracle-noise", "-0.5")
+    assert_clear_error(proc, proc.stderr, "--oracle-noise must be in [0, 20]")
 
 
 def test_help():
