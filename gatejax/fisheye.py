@@ -78,20 +78,67 @@ def _make_camera(fx, fy, cx, cy, k, size) -> Camera:
                   size=(width, height))
 
 
-def scaled(camera: Camera, new_size: tuple[int, int]) -> Camera:
-    """Intrinsics for the image resized to ``new_size`` = (width, height).
+RESIZE_MODES = ("nearest", "linear", "area", "cubic")
 
-    fx, cx scale by new_w / old_w; fy, cy by new_h / old_h; k is unchanged.
+
+def _resize_axis(old: int, new: int, mode: str) -> tuple[float, float]:
+    """``(a, b)``: ``cv2.resize`` along one axis moves pixel coordinate ``x`` to ``a x + b``."""
+    a = new / old
+    if mode in ("linear", "area", "cubic"):
+        # pixel centres map to pixel centres: x' + 0.5 = (x + 0.5) a
+        return a, 0.5 * a - 0.5
+    # nearest: pixel x' shows source pixel floor(x' * ifx), in OpenCV's double arithmetic;
+    # x' = (x + m) a fits it best, m the mean of x' / a - floor(x' * ifx) (0 for integer 1/a)
+    ifx = 1.0 / (new / old)
+    xs = np.arange(new, dtype=np.float64)
+    m = float(np.mean(xs * (old / new) - np.minimum(np.floor(xs * ifx), old - 1)))
+    return a, m * a
+
+
+def resize_map(old_size: tuple[int, int], new_size: tuple[int, int], mode: str = "nearest"):
+    """Where ``cv2.resize(img, new_size, interpolation=mode)`` puts a point of ``img``.
+
+    A point at pixel ``(x, y)`` of an image of ``old_size = (W, H)`` is at
+    ``(ax x + bx, ay y + by)`` in the resized image, with ``a = W'/W`` (``H'/H``) and
+
+    * ``linear``, ``area``, ``cubic``: ``b = a/2 - 1/2`` (pixel centres map to pixel
+      centres, ``x' = (x + 0.5) a - 0.5``; exact for ``linear``, within 0.05 source px for
+      ``cubic`` and a non-integer ``area`` ratio, within 0.3 source px for ``area`` upscaling);
+    * ``nearest``: OpenCV shows source pixel ``floor(x' W/W')`` at ``x'``, so ``b = m a``
+      with ``m`` the mean of ``x' W/W' - floor(x' W/W')`` over the row (``m = 0`` when
+      ``W/W'`` is an integer: ``x' = x a`` exactly; ``m = 0.25`` for 720 -> 160); each pixel
+      is off this line by at most ``m`` source px, the sampling jitter of nearest itself.
+
+    Returns:
+      ``((ax, bx), (ay, by))``.
     """
-    sx = new_size[0] / camera.size[0]
-    sy = new_size[1] / camera.size[1]
-    return Camera(fx=camera.fx * sx, fy=camera.fy * sy, cx=camera.cx * sx,
-                  cy=camera.cy * sy, k=camera.k,
+    if mode not in RESIZE_MODES:
+        raise ValueError(f"mode must be one of {RESIZE_MODES}, got {mode!r}")
+    (w0, h0), (w1, h1) = (tuple(int(v) for v in s) for s in (old_size, new_size))
+    if min(w0, h0, w1, h1) <= 0:
+        raise ValueError(f"sizes must be positive, got {old_size} -> {new_size}")
+    return _resize_axis(w0, w1, mode), _resize_axis(h0, h1, mode)
+
+
+def scaled(camera: Camera, new_size: tuple[int, int], mode: str = "nearest") -> Camera:
+    """Intrinsics of the image ``cv2.resize``-d to ``new_size`` = (width, height) with ``mode``.
+
+    ``fx' = ax fx``, ``cx' = ax cx + bx`` (likewise y) with :func:`resize_map`, so a point
+    projects where the resized image shows it; ``k`` is unchanged. For integer factors with
+    the default ``nearest`` this is ``fx' = fx W'/W``, ``cx' = cx W'/W`` (the authors' /9).
+    """
+    (ax, bx), (ay, by) = resize_map(camera.size, new_size, mode)
+    return Camera(fx=camera.fx * ax, fy=camera.fy * ay, cx=camera.cx * ax + bx,
+                  cy=camera.cy * ay + by, k=camera.k,
                   size=(int(new_size[0]), int(new_size[1])))
 
 
 def authors_camera(size: tuple[int, int] = (160, 120)) -> Camera:
-    """The authors' calibration (REFERENCE.md), scaled to ``size`` = (width, height)."""
+    """The authors' calibration (REFERENCE.md), scaled to ``size`` = (width, height).
+
+    Scaled as for a nearest-neighbour resize of their 1440x1080 images (:func:`scaled`);
+    for 160x120 that is their values divided by 9.
+    """
     full = _make_camera(**_AUTHORS_FULL, size=_AUTHORS_FULL_SIZE)
     return scaled(full, size)
 
