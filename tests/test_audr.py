@@ -61,9 +61,11 @@ def test_reads_the_authors_format_as_it_is(tmp_path):
     assert ds.camera is None and list(ds.scene) == ["", "", ""]
     assert ds.source_size == (720, 540)
     assert ds.center_px.shape == (3, 2, 2)
+    # nearest 720 -> 160 shows source column floor(4.5 x') at x': 4.5 x' - 0.25 on average,
+    # so a source point x is at x' = (x + 0.25) / 4.5 (likewise 540 -> 120)
     s = 160 / 720
-    np.testing.assert_allclose(ds.center_px[0, 0], [250.5 * s, 215.0 * s], rtol=1e-6)
-    np.testing.assert_allclose(ds.center_px[1, 0], [-30.0 * s, 100.0 * s], rtol=1e-6)
+    np.testing.assert_allclose(ds.center_px[0, 0], [(250.5 + 0.25) * s, (215.0 + 0.25) * s], rtol=1e-6)
+    np.testing.assert_allclose(ds.center_px[1, 0], [(-30.0 + 0.25) * s, (100.0 + 0.25) * s], rtol=1e-6)
     assert ds.mask.tolist() == [[True, False], [True, True], [False, False]]
     np.testing.assert_allclose(ds.distance_m[1], [1.9, 7.5], rtol=1e-6)
     np.testing.assert_allclose(ds.yaw_rad[0, 0], -0.4, rtol=1e-6)
@@ -147,7 +149,7 @@ def test_nan_is_rejected(tmp_path):
 def test_unreadable_image_and_bad_indices(tmp_path):
     root = _authors_folder(tmp_path)
     (root / "images" / "frame_2.jpg").write_bytes(b"not an image")
-    with pytest.raises(audr.DatasetError, match=r"sample 2 \(frame_2.jpg\): image file .* is unreadable"):
+    with pytest.raises(audr.DatasetError, match=r"sample 2 \(frame_2.jpg\): image file .*frame_2.jpg \(12 bytes\) is not an image"):
         audr.read_dataset(root, cache=False)
     root2 = _authors_folder(tmp_path / "b")
     np.save(root2 / "test-indices.npy", np.array([1, 3]))
@@ -162,6 +164,103 @@ def test_unreadable_image_and_bad_indices(tmp_path):
     (root2 / "annotations.json").write_text("{broken")
     with pytest.raises(audr.DatasetError, match="not valid JSON"):
         audr.read_dataset(root2, cache=False)
+
+
+@pytest.mark.parametrize("key", ["center_x", "center_y", "distance", "yaw_relative"])
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_values_name_file_sample_image_gate_and_key(tmp_path, key, literal):
+    root = _authors_folder(tmp_path)
+    doc = json.loads((root / "annotations.json").read_text())
+    doc["annotations"][1]["annotations"][1][key] = "@@"  # the second gate of the second sample
+    (root / "annotations.json").write_text(json.dumps(doc).replace('"@@"', literal))
+    path = str(root / "annotations.json")
+    with pytest.raises(audr.DatasetError) as err:
+        audr.read_dataset(root, cache=False)
+    assert str(err.value).startswith(f"{path}: sample 1 (frame_1.jpg), gate 1: key {key!r} is not finite")
+
+
+@pytest.mark.parametrize("distance", [-1.9, -1e-9, 0.0, -0.0])
+def test_distance_must_be_positive(tmp_path, distance):
+    root = _authors_folder(tmp_path)
+    _mutate(root, lambda d: d["annotations"][1]["annotations"][0].update(distance=distance))
+    with pytest.raises(audr.DatasetError,
+                       match=r"annotations.json: sample 1 \(frame_1.jpg\), gate 0: key 'distance' must be positive"):
+        audr.read_dataset(root, cache=False)
+
+
+@pytest.mark.parametrize(
+    "damage,pattern",
+    [
+        (lambda p: p.unlink(), r"image file .*frame_1.jpg is missing"),
+        (lambda p: p.write_bytes(b""), r"image file .*frame_1.jpg is empty \(0 bytes\)"),
+        (lambda p: p.write_bytes(b"GIF89a but not really"), r"image file .*frame_1.jpg \(21 bytes\) is not an image OpenCV can decode"),
+        (lambda p: p.write_bytes(p.read_bytes()[:200]), r"image file .*frame_1.jpg \(200 bytes\) is not an image OpenCV can decode"),
+        (lambda p: (p.unlink(), p.mkdir()), r"image file .*frame_1.jpg is not a file"),
+    ],
+    ids=["missing", "empty", "not-an-image", "truncated", "directory"],
+)
+def test_bad_image_files_name_the_sample(tmp_path, damage, pattern):
+    root = _authors_folder(tmp_path)
+    damage(root / "images" / "frame_1.jpg")
+    with pytest.raises(audr.DatasetError, match=r"annotations.json: sample 1 \(frame_1.jpg\): " + pattern):
+        audr.read_dataset(root, cache=False)
+    with pytest.raises(audr.DatasetError, match=pattern):  # and with the decoded-image cache on
+        audr.read_dataset(root, cache=True)
+
+
+def test_an_image_damaged_after_caching_is_still_an_error(tmp_path):
+    root = _authors_folder(tmp_path)
+    audr.read_dataset(root, cache=True)
+    assert list((root / ".cache").glob("images-*.npz"))
+    (root / "images" / "frame_0.jpg").write_bytes(b"")
+    with pytest.raises(audr.DatasetError, match=r"sample 0 \(frame_0.jpg\): image file .* is empty"):
+        audr.read_dataset(root, cache=True)
+
+
+def test_an_index_listed_twice_in_a_split(tmp_path):
+    root = _authors_folder(tmp_path)
+    np.save(root / "train-indices.npy", np.array([2, 0, 2]))
+    with pytest.raises(audr.DatasetError,
+                       match=r"train-indices.npy: index 2 is listed 2 times \(positions 0, 2\)"):
+        audr.read_dataset(root, cache=False)
+
+
+@pytest.mark.parametrize(
+    "files,first,second",
+    [
+        ({"train": [0, 2], "test": [1, 2]}, "train", "test"),
+        ({"train": [0], "val": [2], "test": [1, 2]}, "val", "test"),
+        ({"train": [0, 1], "val": [1], "test": [2]}, "train", "val"),
+    ],
+)
+def test_a_sample_in_two_splits_names_both_files(tmp_path, files, first, second):
+    root = _authors_folder(tmp_path)
+    for name, idx in files.items():
+        np.save(root / f"{name}-indices.npy", np.array(idx))
+    a, b = (str(root / f"{k}-indices.npy") for k in (first, second))
+    with pytest.raises(audr.DatasetError) as err:
+        audr.read_dataset(root, cache=False)
+    assert str(err.value).startswith(f"{a} and {b}: 1 sample(s) in both splits")
+
+
+def test_camera_file_of_another_image_size(tmp_path):
+    root = _authors_folder(tmp_path)  # 720x540 images
+    (root / "camera.json").write_text(json.dumps(fisheye.camera_to_dict(fisheye.authors_camera((1440, 1080)))))
+    with pytest.raises(audr.DatasetError,
+                       match=r"camera.json: describes 1440x1080 images, but sample 0 \(frame_0.jpg\) is 720x540"):
+        audr.read_dataset(root, cache=False)
+    (root / "camera.json").write_text(json.dumps(fisheye.camera_to_dict(fisheye.authors_camera((720, 540)))))
+    assert audr.read_dataset(root, cache=False).camera.size == (160, 120)
+
+
+def test_bad_arguments(tmp_path):
+    root = _authors_folder(tmp_path)
+    with pytest.raises(ValueError, match="interpolation"):
+        audr.read_dataset(root, interpolation="lanczos")
+    with pytest.raises(ValueError, match="size"):
+        audr.read_dataset(root, size=(0, 120))
+    with pytest.raises(ValueError, match="max_gates"):
+        audr.read_dataset(root, max_gates=0)
 
 
 def test_batches_are_deterministic_and_cover_the_epoch():

@@ -18,8 +18,11 @@ Layout of a dataset folder (the authors' loader reads the first four)::
 
 Pixel values in ``annotations.json`` refer to the stored image's own size. The reader
 resizes every image to the network input size (nearest-neighbour by default, as the
-authors do) and scales the centres by the same factors ``x' = x * W'/W`` that
-``fisheye.scaled`` applies to ``fx, cx``, so labels and camera stay consistent.
+authors do; or linear, area, cubic) and moves the centres where that resize moves a point,
+``x' = a x + b`` of ``fisheye.resize_map`` for the interpolation used: ``x' = x W'/W`` for
+nearest with an integer factor, ``x' = (x + 0.5) W'/W - 0.5`` for the others. The camera
+file is scaled by the same map (``fisheye.scaled(camera, size, interpolation)``), so a
+point projected by the returned camera lands on its label.
 Keys the reader does not need (``class_id``, the bbox, ``gx, gy, gz``) are optional.
 """
 
@@ -45,6 +48,7 @@ CAMERA = "camera.json"
 SPLITS = ("train", "val", "test")
 REQUIRED_GATE_KEYS = ("center_x", "center_y", "distance", "yaw_relative")
 OPTIONAL_NUMBER_KEYS = ("xmin", "ymin", "xmax", "ymax", "gx", "gy", "gz")
+# the modes of fisheye.RESIZE_MODES
 INTERPOLATIONS = {
     "nearest": cv2.INTER_NEAREST,
     "linear": cv2.INTER_LINEAR,
@@ -150,6 +154,8 @@ def parse_annotations(doc: Any, path: Path | str = ANNOTATIONS) -> list[dict]:
                 if key not in gate:
                     raise DatasetError(f"{gwhere}: missing key {key!r}")
             cx, cy, d, yaw = (_number(gate[k], gwhere, k) for k in REQUIRED_GATE_KEYS)
+            if d <= 0:
+                raise DatasetError(f"{gwhere}: key 'distance' must be positive (metres), got {d!r}")
             for key in OPTIONAL_NUMBER_KEYS:
                 if key in gate:
                     _number(gate[key], gwhere, key)
@@ -162,7 +168,9 @@ def parse_annotations(doc: Any, path: Path | str = ANNOTATIONS) -> list[dict]:
 
 
 def _read_splits(root: Path, n: int) -> dict[str, np.ndarray]:
-    splits = {}
+    """The split index files: 1-D integer arrays in ``0..n-1``, no index twice, no sample
+    in two splits. ``val-indices.npy`` may be missing (the authors' format has none)."""
+    splits, paths = {}, {}
     for name in SPLITS:
         path = root / f"{name}-indices.npy"
         if not path.exists():
@@ -181,16 +189,38 @@ def _read_splits(root: Path, n: int) -> dict[str, np.ndarray]:
             raise DatasetError(
                 f"{path}: index {int(idx[bad][0])} is outside the annotation list (0..{n - 1})"
             )
-        splits[name] = idx.astype(np.int64)
+        values, first, counts = np.unique(idx, return_index=True, return_counts=True)
+        if (counts > 1).any():
+            k = int(np.argmax(counts > 1))
+            where = np.nonzero(idx == values[k])[0]
+            raise DatasetError(
+                f"{path}: index {int(values[k])} is listed {int(counts[k])} times "
+                f"(positions {', '.join(str(int(p)) for p in where[:4])})"
+            )
+        splits[name], paths[name] = idx.astype(np.int64), path
+    names = list(paths)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            common = np.intersect1d(splits[a], splits[b])
+            if common.size:
+                raise DatasetError(
+                    f"{paths[a]} and {paths[b]}: {common.size} sample(s) in both splits "
+                    f"(e.g. index {int(common[0])})"
+                )
     return splits
 
 
 def _read_image(path: Path, where: str) -> np.ndarray:
     if not path.exists():
         raise DatasetError(f"{where}: image file {path} is missing")
+    if not path.is_file():
+        raise DatasetError(f"{where}: image file {path} is not a file")
+    size = path.stat().st_size
+    if size == 0:
+        raise DatasetError(f"{where}: image file {path} is empty (0 bytes)")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{where}: image file {path} is unreadable")
+    if img is None or img.size == 0:
+        raise DatasetError(f"{where}: image file {path} ({size} bytes) is not an image OpenCV can decode")
     return img
 
 
@@ -255,16 +285,24 @@ def read_dataset(
       size: network input ``(W, H)``.
       max_gates: padded gates per image; ``None`` = the most any image has (at least 1).
         A sample with more gates than ``max_gates`` is an error.
-      interpolation: ``nearest`` (the authors'), ``linear``, ``area`` or ``cubic``.
+      interpolation: ``nearest`` (the authors'), ``linear``, ``area`` or ``cubic``; the
+        centres and the camera move as this resize moves points (``fisheye.resize_map``).
       cache: keep the decoded uint8 array on disk (``<root>/.cache`` or ``$GATEJAX_CACHE``)
         so the next run does not decode the image files again.
 
     Raises:
-      DatasetError: naming the file and sample, on any bad input.
+      DatasetError: naming the file and sample, on any bad input: a missing key, a
+        non-number, a non-finite value or a distance <= 0 (also naming the gate and key); a
+        missing, empty or undecodable image; a split index out of range or listed twice, or
+        a sample in two splits (naming both files); a camera file of another image size.
     """
     root = Path(root)
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, got {interpolation!r}")
+    if len(size) != 2 or min(int(size[0]), int(size[1])) <= 0:
+        raise ValueError(f"size must be a positive (width, height), got {size!r}")
+    if max_gates is not None and int(max_gates) < 1:
+        raise ValueError(f"max_gates must be at least 1, got {max_gates!r}")
     if not root.is_dir():
         raise DatasetError(f"{root}: not a dataset folder")
     path_json = root / ANNOTATIONS
@@ -308,11 +346,14 @@ def read_dataset(
     dist = np.zeros((n, g), np.float32)
     yaw = np.zeros((n, g), np.float32)
     mask = np.zeros((n, g), bool)
-    width, height = size
+    maps = {}  # source size -> the resize's point map, the one fisheye.scaled applies
     for i, rec in enumerate(records):
-        sx, sy = width / src_sizes[i, 0], height / src_sizes[i, 1]
+        src = (int(src_sizes[i, 0]), int(src_sizes[i, 1]))
+        if src not in maps:
+            maps[src] = fisheye.resize_map(src, tuple(size), interpolation)
+        (ax, bx), (ay, by) = maps[src]
         for j, (cx, cy, d, th) in enumerate(rec["gates"]):
-            center[i, j] = (cx * sx, cy * sy)
+            center[i, j] = (ax * cx + bx, ay * cy + by)
             dist[i, j], yaw[i, j], mask[i, j] = d, th, True
 
     camera = None
@@ -322,7 +363,15 @@ def read_dataset(
             camera = fisheye.camera_from_dict(_load_json(cam_path))
         except (KeyError, TypeError, ValueError) as e:
             raise DatasetError(f"{cam_path}: not a camera file ({e})") from None
-        camera = fisheye.scaled(camera, tuple(size))
+        other = np.nonzero((src_sizes[:, 0] != camera.size[0]) | (src_sizes[:, 1] != camera.size[1]))[0]
+        if other.size:
+            i = int(other[0])
+            raise DatasetError(
+                f"{cam_path}: describes {camera.size[0]}x{camera.size[1]} images, but sample {i} "
+                f"({records[i]['image']}) is {int(src_sizes[i, 0])}x{int(src_sizes[i, 1])}: the camera "
+                "file must hold the intrinsics of the stored images"
+            )
+        camera = fisheye.scaled(camera, tuple(size), interpolation)
 
     return Dataset(
         images=images,
