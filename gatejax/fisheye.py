@@ -103,7 +103,8 @@ def resize_map(old_size: tuple[int, int], new_size: tuple[int, int], mode: str =
 
     * ``linear``, ``area``, ``cubic``: ``b = a/2 - 1/2`` (pixel centres map to pixel
       centres, ``x' = (x + 0.5) a - 0.5``; exact for ``linear``, within 0.05 source px for
-      ``cubic`` and a non-integer ``area`` ratio, within 0.3 source px for ``area`` upscaling);
+      ``cubic`` and for ``area`` downscaling; ``area`` upscaling is nearest-like, each pixel
+      within 0.6 source px of the map);
     * ``nearest``: OpenCV shows source pixel ``floor(x' W/W')`` at ``x'``, so ``b = m a``
       with ``m`` the mean of ``x' W/W' - floor(x' W/W')`` over the row (``m = 0`` when
       ``W/W'`` is an integer: ``x' = x a`` exactly; ``m = 0.25`` for 720 -> 160); each pixel

@@ -263,6 +263,46 @@ def test_bad_arguments(tmp_path):
         audr.read_dataset(root, max_gates=0)
 
 
+@pytest.fixture(scope="module")
+def blob_dataset(tmp_path_factory):
+    """720x540 images with a bright blob at each gate's projected centre, and camera.json."""
+    root = tmp_path_factory.mktemp("blobs")
+    cam = fisheye.authors_camera((720, 540))
+    points = np.array([[[0.3, -0.2, 3.0], [-1.0, 0.4, 2.5]], [[0.05, 0.05, 6.0], [1.5, 0.9, 2.0]]])
+    yy, xx = np.mgrid[0:540, 0:720].astype(np.float64)
+    images, samples = [], []
+    for i, pts in enumerate(points):
+        img = np.zeros((540, 720), np.float64)
+        gates = []
+        for p in pts:
+            c = np.asarray(fisheye.project(cam, jnp.asarray(p)), np.float64)
+            img += np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * 9.0**2))
+            gates.append(audr.gate_record(c, float(np.linalg.norm(p)), 0.0, (0, 0, 1, 1), p))
+        images.append(np.repeat(np.round(250 * img).astype(np.uint8)[..., None], 3, -1))
+        samples.append({"image": f"{i}.png", "annotations": gates})
+    audr.write_dataset(root, images, samples, {"train": np.array([0]), "test": np.array([1])}, cam)
+    return root, points
+
+
+@pytest.mark.parametrize("interpolation", list(audr.INTERPOLATIONS))
+def test_resized_labels_agree_with_the_scaled_camera_and_the_resized_image(blob_dataset, interpolation):
+    """720x540 -> 160x120: every label is where the returned camera projects the gate's 3-D
+    position and where the resized image shows the blob drawn at the stored label."""
+    root, points = blob_dataset
+    ds = audr.read_dataset(root, size=(160, 120), interpolation=interpolation, cache=False)
+    assert ds.camera.size == (160, 120) and ds.source_size == (720, 540)
+    projected = np.asarray(fisheye.project(ds.camera, jnp.asarray(points)), np.float64)
+    np.testing.assert_allclose(ds.center_px, projected, atol=2e-4)
+    for i, centres in enumerate(ds.center_px):
+        grey = ds.images[i, ..., 0].astype(np.float64)
+        for c in centres:
+            x0, y0 = (int(round(v)) for v in c)
+            ys, xs = np.mgrid[y0 - 9:y0 + 10, x0 - 9:x0 + 10]
+            win = grey[y0 - 9:y0 + 10, x0 - 9:x0 + 10]
+            seen = np.array([(win * xs).sum(), (win * ys).sum()]) / win.sum()
+            assert np.abs(seen - c).max() < 0.01, (interpolation, seen, c)
+
+
 def test_batches_are_deterministic_and_cover_the_epoch():
     a = list(batching.batches(100, 32, seed=3, epoch=1))
     b = list(batching.batches(100, 32, seed=3, epoch=1))
