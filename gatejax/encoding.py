@@ -19,6 +19,7 @@ Pixel coordinates follow OpenCV (integer coordinates are pixel centres, x right,
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -26,6 +27,19 @@ import jax.numpy as jnp
 
 CONF, X_OFF, Y_OFF, DIST, YAW = 0, 1, 2, 3, 4
 NUM_CHANNELS = 5
+YAW_PERIOD_RAD = math.pi  # a gate looks the same from front and back: yaw is defined modulo pi
+
+
+def yaw_difference(yaw_a_rad: jax.Array, yaw_b_rad: jax.Array) -> jax.Array:
+    """``yaw_a - yaw_b`` wrapped to ``[-pi/2, pi/2]``, the yaw being defined modulo pi.
+
+    ``yaw_relative`` lives in ``(-pi/2, pi/2]`` (``gatejax.data.synthetic``), so a
+    difference of ``pi - eps`` is an error of ``-eps``. Differentiable with derivative 1 in
+    ``yaw_a`` everywhere (``round`` has a zero derivative; no NaN): the squared error is
+    continuous across the wrap at ``+-pi/2``, the absolute error too, each with a kink there.
+    """
+    d = yaw_a_rad - yaw_b_rad
+    return d - YAW_PERIOD_RAD * jnp.round(d / YAW_PERIOD_RAD)
 
 
 def cell_size(grid: tuple[int, int], image_size: tuple[int, int]) -> tuple[float, float]:

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW
+from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW, yaw_difference
 
 
 class LossWeights(NamedTuple):
@@ -40,11 +40,16 @@ def loss(
 
     L = sum_cells  lambda_coord 1obj [(x - x^)^2 + (y - y^)^2]
                  + lambda_dist  1obj (d - d^)^2
-                 + lambda_ori   1obj (theta - theta^)^2
+                 + lambda_ori   1obj wrap(theta - theta^)^2
                  + lambda_obj   1obj (c - c^)^2
                  + lambda_noobj (1 - 1obj) (c - c^)^2,
 
-    with 1obj = the target confidence of the cell (0 or 1).
+    with 1obj = the target confidence of the cell (0 or 1) and ``wrap`` to ``[-pi/2, pi/2]``
+    (``encoding.yaw_difference``): the yaw is defined modulo pi, so a prediction pi - eps
+    away from the target is eps off, not pi - eps. Eq. 1 writes the plain difference, which
+    is the same inside ``(-pi/2, pi/2]``. The gradient of the wrapped term is that of the
+    plain one (``2 (theta - theta^)`` per unit weight) wherever no wrap occurs, finite at
+    the wrap points.
 
     Args:
       pred: (B, R, C, 5) network output.
@@ -68,7 +73,7 @@ def loss(
     parts = {
         "coord": weights.coord * reduce(obj * (sq[..., X_OFF] + sq[..., Y_OFF])),
         "dist": weights.dist * reduce(obj * sq[..., DIST]),
-        "ori": weights.ori * reduce(obj * sq[..., YAW]),
+        "ori": weights.ori * reduce(obj * jnp.square(yaw_difference(pred[..., YAW], target[..., YAW]))),
         "obj": weights.obj * reduce(obj * sq[..., CONF]),
         "noobj": weights.noobj * reduce(noobj * sq[..., CONF]),
     }

@@ -7,7 +7,10 @@ Eq. 2 as the authors compute it: per sample, the absolute errors are summed over
 that hold a ground-truth gate (the error is multiplied by the target confidence, whatever
 the predicted confidence), then averaged over the N samples of the group, samples without
 a gate included (they add 0). E_c adds the x and y offset errors (cell units), E_d is in
-metres, E_theta in radians.
+metres, E_theta in radians: ``|wrap(theta^ - theta)|`` with the difference wrapped to
+``[-pi/2, pi/2]``, the yaw being defined modulo pi (a gate looks the same from front and
+back: predicting +1.5 for a true -1.5 is an error of pi - 3 = 0.14, not 3). Eq. 2 writes
+the plain difference, the same for any two yaws within pi/2 of each other.
 
 Detection (cell level, at a confidence threshold, default 0.7 as the authors): a cell with
 predicted confidence > threshold is a true positive when the target cell holds a gate and a
@@ -22,7 +25,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW
+from gatejax.encoding import CONF, DIST, X_OFF, Y_OFF, YAW, YAW_PERIOD_RAD
 
 DEFAULT_THRESHOLD = 0.7
 # Scene labels in the column order of the paper's Table I (with the synthetic set's names
@@ -34,21 +37,26 @@ def per_sample(pred: Any, target: Any, threshold: float = DEFAULT_THRESHOLD) -> 
     """Per-sample sums (each (N,)): Eq. 2 errors and detection counts.
 
     Returns:
-      dict with ``e_c``, ``e_d``, ``e_theta`` (sums over gate cells), ``gates`` (gate cells),
-      ``tp``, ``fp``, ``fn`` (cell counts at ``threshold``) and ``detections`` (cells above it).
+      dict with ``e_c``, ``e_d``, ``e_theta`` (Eq. 2 sums over gate cells, the yaw error
+      wrapped modulo pi), ``gates`` (gate cells), ``tp``, ``fp``, ``fn`` (cell counts at
+      ``threshold``) and ``detections`` (cells above it).
     """
     pred = np.asarray(pred, np.float64)
     target = np.asarray(target, np.float64)
     if pred.shape != target.shape or pred.ndim != 4 or pred.shape[-1] != 5:
         raise ValueError(f"pred and target must both be (N, R, C, 5), got {pred.shape} and {target.shape}")
     gate = target[..., CONF] > 0.5
-    err = np.abs(pred - target) * gate[..., None]
+    # np.where, not a product: a non-finite prediction in a cell without a gate scores 0
+    err = np.where(gate[..., None], np.abs(pred - target), 0.0)
+    d_yaw = pred[..., YAW] - target[..., YAW]
+    wrapped = d_yaw - YAW_PERIOD_RAD * np.round(d_yaw / YAW_PERIOD_RAD)  # encoding.yaw_difference
+    err_yaw = np.where(gate, np.abs(wrapped), 0.0)
     detected = pred[..., CONF] > threshold
     axes = (1, 2)
     return {
         "e_c": np.sum(err[..., X_OFF] + err[..., Y_OFF], axis=axes),
         "e_d": np.sum(err[..., DIST], axis=axes),
-        "e_theta": np.sum(err[..., YAW], axis=axes),
+        "e_theta": np.sum(err_yaw, axis=axes),
         "gates": np.sum(gate, axis=axes),
         "tp": np.sum(detected & gate, axis=axes),
         "fp": np.sum(detected & ~gate, axis=axes),

@@ -102,3 +102,15 @@ def test_decode_threshold_is_strict_and_cells_are_reported():
 def test_bad_grid_is_rejected():
     with pytest.raises(ValueError, match="grid"):
         encoding.cell_size((0, 4), (160, 120))
+
+
+def test_yaw_difference_wraps_to_half_pi_with_unit_derivative():
+    a = jnp.array([1.5, -1.5, 0.2, 1.4, 4.0, math.pi / 2 + 1e-3, -7.0])
+    b = jnp.array([-1.5, 1.5, 0.1, 1.4 - math.pi, 0.0, 0.0, 0.0])
+    d = np.asarray(encoding.yaw_difference(a, b))
+    ref = [math.remainder(float(x) - float(y), math.pi) for x, y in zip(a, b)]
+    np.testing.assert_allclose(d, ref, atol=1e-6)
+    assert np.all(np.abs(d) <= math.pi / 2 + 1e-6)
+    g = jax.vmap(jax.grad(lambda x, y: encoding.yaw_difference(x, y), argnums=(0, 1)))(a, b)
+    np.testing.assert_array_equal(np.asarray(g[0]), 1.0)
+    np.testing.assert_array_equal(np.asarray(g[1]), -1.0)

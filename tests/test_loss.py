@@ -1,4 +1,6 @@
-"""Eq. 1 against a direct NumPy evaluation, term by term."""
+"""Eq. 1 against a direct NumPy evaluation, term by term; the yaw term wraps modulo pi."""
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +21,7 @@ def numpy_eq1(pred, target, lam):
                 one = float(t[0])
                 terms["coord"] += lam["coord"] * one * ((p[1] - t[1]) ** 2 + (p[2] - t[2]) ** 2)
                 terms["dist"] += lam["dist"] * one * (p[3] - t[3]) ** 2
-                terms["ori"] += lam["ori"] * one * (p[4] - t[4]) ** 2
+                terms["ori"] += lam["ori"] * one * math.remainder(p[4] - t[4], math.pi) ** 2
                 terms["obj"] += lam["obj"] * one * (p[0] - t[0]) ** 2
                 terms["noobj"] += lam["noobj"] * (1 - one) * (p[0] - t[0]) ** 2
     return {k: v / b for k, v in terms.items()}
@@ -29,6 +31,7 @@ def random_problem(seed, b=6, rows=3, cols=4):
     rng = np.random.default_rng(seed)
     pred = rng.normal(size=(b, rows, cols, 5)).astype(np.float32)
     target = rng.normal(size=(b, rows, cols, 5)).astype(np.float32)
+    pred[..., 4] *= 2.0  # yaw errors beyond pi/2 occur, so the wrap is exercised
     target[..., 0] = rng.uniform(size=(b, rows, cols)) < 0.3
     target[..., 1:] *= target[..., :1]  # empty cells are all zero, as encode() makes them
     return pred, target
@@ -77,3 +80,47 @@ def test_lambdas_are_data_vmap_over_a_sweep():
         one = LossWeights(*(float(v[k]) for v in sweep))
         np.testing.assert_allclose(float(totals[k]), float(loss(pred, target, one)[0]), rtol=1e-6)
     assert float(parts["coord"][2]) == 0.0 and float(parts["dist"][1]) == 0.0
+
+
+def _one_gate(pred_yaw, true_yaw):
+    """(1, 1, 1, 5) grids: one gate cell, all channels right except the yaw."""
+    target = jnp.array([1.0, 0.5, 0.5, 3.0, 0.0]).at[4].set(true_yaw).reshape(1, 1, 1, 5)
+    pred = target.at[..., 4].set(pred_yaw)
+    return pred, target
+
+
+def test_yaw_error_wraps_modulo_pi():
+    w = LossWeights(ori=1.0)
+    for pred_yaw, true_yaw, err in [(1.5, -1.5, 3.0 - math.pi), (-1.5, 1.5, math.pi - 3.0), (0.2, 0.1, 0.1),
+                                    (1.4, 1.4 - math.pi, 0.0), (0.3, 0.3 + 2 * math.pi, 0.0), (4.0, 0.0, 4.0 - math.pi)]:
+        _, parts = loss(*_one_gate(pred_yaw, true_yaw), w)
+        assert float(parts["ori"]) == pytest.approx(err**2, abs=1e-5), (pred_yaw, true_yaw)
+    # the error is continuous across the wrap at +-pi/2
+    below, _ = loss(*_one_gate(math.pi / 2 - 1e-4, 0.0), w)
+    above, _ = loss(*_one_gate(math.pi / 2 + 1e-4, 0.0), w)
+    assert float(below) == pytest.approx(float(above), rel=1e-3)
+
+
+def test_yaw_gradient_is_the_wrapped_error_and_never_nan():
+    w = LossWeights(ori=1.0)
+    grad = jax.grad(lambda p, t: loss(*_one_gate(p, t), w)[0], argnums=(0, 1))
+    # d/dpred of wrap(p - t)^2 = 2 wrap(p - t): pred 1.5, true -1.5 pulls pred *up* towards pi - 1.5
+    gp, gt = grad(1.5, -1.5)
+    assert float(gp) == pytest.approx(2 * (3.0 - math.pi), abs=1e-5) and float(gt) == pytest.approx(-float(gp))
+    assert float(grad(0.2, 0.1)[0]) == pytest.approx(0.2, abs=1e-5)
+    ds = jnp.concatenate([jnp.linspace(-10.0, 10.0, 2001), jnp.array([math.pi / 2, -math.pi / 2, math.pi, 0.0])])
+    g = jax.vmap(lambda d: grad(d, 0.0)[0])(ds)
+    assert bool(jnp.all(jnp.isfinite(g)))
+    assert float(jnp.max(jnp.abs(g))) <= math.pi + 1e-4  # |2 wrap| <= pi
+    # a gradient step on the yaw lowers the wrapped loss, across the wrap too
+    for p in (1.5, -1.2, 3.0):
+        before = float(loss(*_one_gate(p, -1.5), w)[0])
+        after = float(loss(*_one_gate(p - 0.1 * float(grad(p, -1.5)[0]), -1.5), w)[0])
+        assert after < before
+
+
+def test_empty_cells_give_no_yaw_gradient_even_for_huge_predictions():
+    target = jnp.zeros((1, 1, 2, 5)).at[0, 0, 0].set(jnp.array([1.0, 0.5, 0.5, 3.0, 0.4]))
+    pred = target.at[0, 0, 1, 4].set(1e30)  # empty cell: any yaw
+    g = jax.grad(lambda p: loss(p, target)[0])(pred)
+    assert bool(jnp.all(jnp.isfinite(g))) and float(g[0, 0, 1, 4]) == 0.0

@@ -1,5 +1,7 @@
 """Eq. 2 and detection metrics against a hand-computed example."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -82,3 +84,32 @@ def test_empty_group_ratios_are_nan_and_shapes_are_checked():
     assert np.isnan(out["false_negative_pct"])
     with pytest.raises(ValueError, match="pred and target"):
         metrics.evaluate(empty, empty[:, :2])
+
+
+def test_e_theta_wraps_modulo_pi():
+    """A gate looks the same from front and back: yaw errors are taken modulo pi."""
+    cases = [(1.5, -1.5, math.pi - 3.0), (-1.5, 1.5, math.pi - 3.0), (0.25, 0.1, 0.15),
+             (1.0, 1.0 - math.pi, 0.0), (0.3, 0.3 + 2 * math.pi, 0.0), (math.pi / 2 + 0.2, 0.0, math.pi / 2 - 0.2)]
+    for pred_yaw, true_yaw, err in cases:
+        target = grid({1: [1, 0.5, 0.5, 3.0, true_yaw]})[None]
+        pred = grid({1: [0.9, 0.5, 0.5, 3.0, pred_yaw]})[None]
+        out = metrics.evaluate(pred, target)["overall"]
+        assert out["e_theta"] == pytest.approx(err, abs=1e-12), (pred_yaw, true_yaw)
+        assert out["e_c"] == 0.0 and out["e_d"] == 0.0
+    # never more than pi/2, whatever the prediction
+    rng = np.random.default_rng(0)
+    target = np.zeros((50, 1, 3, 5))
+    target[:, 0, 1] = [1, 0.5, 0.5, 3.0, 0.0]
+    target[:, 0, 1, 4] = rng.uniform(-math.pi / 2, math.pi / 2, 50)
+    pred = target.copy()
+    pred[..., 4] = rng.uniform(-20, 20, (50, 1, 3))
+    e = metrics.per_sample(pred, target)["e_theta"]
+    assert e.max() <= math.pi / 2 + 1e-12 and e.min() >= 0.0
+    np.testing.assert_allclose(e, [abs(math.remainder(p - t, math.pi)) for p, t in zip(pred[:, 0, 1, 4], target[:, 0, 1, 4])])
+
+
+def test_non_finite_predictions_in_empty_cells_score_nothing():
+    target = grid({1: [1, 0.5, 0.5, 3.0, 0.1]})[None]
+    pred = grid({1: [0.9, 0.6, 0.5, 3.5, 0.2], 2: [0.1, np.nan, np.inf, -np.inf, np.nan]})[None]
+    out = metrics.evaluate(pred, target)["overall"]
+    assert out["e_c"] == pytest.approx(0.1) and out["e_d"] == pytest.approx(0.5) and out["e_theta"] == pytest.approx(0.1)
