@@ -1,5 +1,6 @@
 """Synthetic dataset: AU-DR layout, byte determinism, labels from geometry vs cv2.fisheye."""
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -108,3 +109,148 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="unknown scene label"):
         geo = synthetic.Geometry(fisheye.authors_camera((32, 24)), 1)
         synthetic.sample_scene(np.random.default_rng(0), "nope", geo)
+
+
+# ----------------------------------------------------------------------------- rendered pixels
+
+CAMERA = fisheye.authors_camera((160, 120))
+S = 2  # supersampling of the masks below: (2H, 2W) = (240, 320) rays
+
+
+@pytest.fixture(scope="module")
+def view_renderer():
+    return synthetic.ViewRenderer(CAMERA, S)
+
+
+def _heading(psi):
+    """Unit vectors forward and left of a drone with yaw ``psi`` (world frame)."""
+    return np.array([math.cos(psi), math.sin(psi), 0.0]), np.array([-math.sin(psi), math.cos(psi), 0.0])
+
+
+def _gate_mask(hits, frame_only=True):
+    """(2H, 2W) bool: the rays that see gate 0 (its frame only, or legs too)."""
+    m = hits.owner.reshape(120 * S, 160 * S) == 0
+    return m & hits.frame.reshape(m.shape) if frame_only else m
+
+
+def _runs(row):
+    """(start, end) of each run of True in a 1-D bool array."""
+    idx = np.nonzero(row)[0]
+    cut = np.nonzero(np.diff(idx) > 1)[0]
+    return list(zip(np.r_[idx[0], idx[cut + 1]], np.r_[idx[cut], idx[-1]]))
+
+
+def _sub(px):
+    """Sub-pixel index of pixel coordinate ``px`` (OpenCV centres) at supersampling S."""
+    return (px + 0.5) * S - 0.5
+
+
+def test_positive_yaw_relative_looks_turned_left(view_renderer):
+    """README: yaw_relative > 0 = the gate's normal turned to the drone's left (counter-
+    clockwise from above). Its left side is then nearer: from the pixels, the left vertical
+    bar is wider and taller than the right one; negative yaw mirrors that; 0 is symmetric."""
+    psi = 2.0  # the drone's own yaw must cancel out of the label
+    pos = np.array([1.0, -2.0, 1.0])
+    forward, _ = _heading(psi)
+    center = pos + 4.0 * forward + np.array([0.0, 0.0, 1.0])  # straight ahead, 4.1 m
+    bars = {}
+    for turn in (0.6, 0.0, -0.6):
+        hits, (rec,) = view_renderer.layers(pos, [psi, 0.0, 0.0], [(center, psi + turn)])
+        assert rec["yaw_relative"] == pytest.approx(turn, abs=1e-9)
+        assert abs(rec["center_x"] - float(CAMERA.cx)) < 1e-3  # on the vertical centre line
+        mask = _gate_mask(hits)
+        runs = _runs(mask[int(round(_sub(rec["center_y"])))])  # the row through the centre
+        assert len(runs) == 2, runs  # left bar, opening, right bar
+        (l0, l1), (r0, r1) = runs
+        widths = (l1 - l0 + 1, r1 - r0 + 1)
+        heights = (int(mask[:, (l0 + l1) // 2].sum()), int(mask[:, (r0 + r1) // 2].sum()))
+        bars[turn] = widths, heights
+    (wl, wr), (hl, hr) = bars[0.6]
+    assert wl > 1.3 * wr and hl > 1.15 * hr, bars[0.6]  # measured 14 vs 8 and 84 vs 66 rays
+    assert bars[-0.6] == ((wr, wl), (hr, hl))
+    (w0l, w0r), (h0l, h0r) = bars[0.0]
+    assert abs(w0l - w0r) <= 1 and abs(h0l - h0r) <= 1
+    # the same gate seen from its other side (normal + pi): same pixels, same label
+    hits, (rec,) = view_renderer.layers(pos, [psi, 0.0, 0.0], [(center, psi + 0.6 + math.pi)])
+    assert rec["yaw_relative"] == pytest.approx(0.6, abs=1e-9)
+    ref, _ = view_renderer.layers(pos, [psi, 0.0, 0.0], [(center, psi + 0.6)])
+    assert np.mean(_gate_mask(hits) == _gate_mask(ref)) > 0.9999
+
+
+def test_mirrored_image_is_the_rendering_with_negated_yaw(view_renderer):
+    """Flip the image of a gate with yaw y left of the view: it is (pixel for pixel on the
+    gate) the rendering of the mirrored gate, yaw -y, its centre mirrored about the
+    principal point; and gatejax.train.augment's flip gives that gate's labels."""
+    psi, ypr = -0.7, [-0.7, 0.08, 0.0]  # any yaw and pitch; roll would break the mirror
+    pos = np.array([-3.0, 2.0, 1.2])
+    forward, left = _heading(psi)
+    up = np.array([0.0, 0.0, 0.9])
+    a_hits, (a,) = view_renderer.layers(pos, ypr, [(pos + 4.5 * forward + 1.3 * left + up, psi + 0.5)])
+    b_hits, (b,) = view_renderer.layers(pos, ypr, [(pos + 4.5 * forward - 1.3 * left + up, psi - 0.5)])
+    c_hits, _ = view_renderer.layers(pos, ypr, [(pos + 4.5 * forward - 1.3 * left + up, psi + 0.5)])
+    flipped = _gate_mask(a_hits, frame_only=False)[:, ::-1]
+
+    def iou(m):
+        return (flipped & m).sum() / (flipped | m).sum()
+
+    assert flipped.sum() > 2000
+    assert iou(_gate_mask(b_hits, frame_only=False)) > 0.99  # measured 0.998 (cx is 0.0045 px off centre)
+    assert iou(_gate_mask(c_hits, frame_only=False)) < 0.6  # yaw not negated: measured 0.36
+    assert a["yaw_relative"] == pytest.approx(0.5) and b["yaw_relative"] == pytest.approx(-0.5)
+    assert b["center_x"] == pytest.approx(2 * float(CAMERA.cx) - a["center_x"], abs=1e-3)
+    assert b["center_y"] == pytest.approx(a["center_y"], abs=1e-3)
+    assert b["distance"] == pytest.approx(a["distance"], rel=1e-6)
+
+    import jax
+
+    from gatejax import train
+
+    batch = {"images": np.zeros((1, 120, 160, 3), np.uint8), "center_px": np.array([[[a["center_x"], a["center_y"]]]], np.float32),
+             "distance_m": np.array([[a["distance"]]], np.float32), "yaw_rad": np.array([[a["yaw_relative"]]], np.float32),
+             "mask": np.ones((1, 1), bool)}
+    out = train.augment(batch, jax.random.PRNGKey(0), 1.0, 160)
+    np.testing.assert_allclose(np.asarray(out["center_px"])[0, 0], [b["center_x"], b["center_y"]], atol=0.02)
+    np.testing.assert_allclose(float(np.asarray(out["yaw_rad"])[0, 0]), b["yaw_relative"], atol=1e-6)
+
+
+def _frame_rays(panel, origin, dirs):
+    """Rays (``dirs`` (3, M), world) whose hit on the panel's plane lies on a gate frame:
+    the outer square minus the opening (computed here in float64, not by the renderer)."""
+    normal = np.array([math.cos(panel.yaw), math.sin(panel.yaw), 0.0])
+    along = np.array([-math.sin(panel.yaw), math.cos(panel.yaw), 0.0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = ((panel.center - origin) @ normal) / (normal @ dirs)
+    hit = origin[:, None] + t * dirs - panel.center[:, None]
+    a, b = np.abs(along @ hit), np.abs(hit[2])
+    half, inner = synthetic.GATE_OUTER_M / 2, synthetic.GATE_INNER_M / 2
+    return (t > 0) & (a <= half) & (b <= half) & ~((a < inner) & (b < inner))
+
+
+def test_occlusion_fraction_is_the_hidden_share_of_the_frame_pixels(dataset):
+    """For occlusion samples of the written set: the fraction the renderer accepted the
+    sample with (15-80 %) equals 1 - (frame rays of the main gate seen in the render) /
+    (its frame rays with no other panel), both counted on the rendered owner masks, the
+    frame told apart from the legs by this test's own geometry."""
+    doc = json.loads((dataset / "annotations.json").read_text())["annotations"]
+    occlusion = [i for i, r in enumerate(doc) if r["scene"] == "occlusion"]
+    assert len(occlusion) == N // 6
+    geo = synthetic.Geometry(fisheye.authors_camera((160, 120)), 2)
+    for i in occlusion[:3]:
+        view = synthetic.sample_view(np.random.default_rng([5, i]), "occlusion", geo)
+        assert [rec for _, rec in view.gates] == doc[i]["annotations"]  # the sample that was written
+        scene, pl = view.scene, view.placement
+        dirs = pl.cam_to_world @ geo.rays.astype(np.float64)
+        frame = _frame_rays(scene.panels[0], pl.origin, dirs)
+        gates_only = dataclasses.replace(scene, panels=scene.panels[: scene.num_gates])
+        alone = synthetic.render(gates_only, geo.rays, pl.cam_to_world, pl.origin)
+        total = np.count_nonzero((alone.owner == 0) & frame)
+        seen = np.count_nonzero((view.hits.owner == 0) & frame)
+        assert abs(total - view.hits.total[0]) <= 2 and abs(seen - view.hits.visible[0]) <= 2
+        assert 0.15 <= view.occluded <= 0.8
+        assert view.occluded == pytest.approx(1 - seen / total, abs=2e-3)
+        # the hidden frame rays are covered by the occluder placed for the label (panel
+        # num_gates), not by the hall
+        hidden = (alone.owner == 0) & frame & (view.hits.owner != 0)
+        assert hidden.sum() == total - seen
+        assert np.mean(view.hits.owner[hidden] == scene.num_gates) > 0.9
+        assert scene.panels[scene.num_gates].kind in ("occluder", "person")
