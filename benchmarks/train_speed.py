@@ -16,7 +16,7 @@ load from other processes on a shared machine hits them alike. Per worker:
   framework (uint8 -> /255 -> eval-mode network) -> numpy -> decode (cells with
   confidence > 0.7 to pixel centres, the same numpy code for all frameworks).
 * **infer b32**: eval-mode forward of 32 uint8 images (normalisation included).
-* **data wait** (gatejax only): an epoch of the host loop of ``experiments/_trainloop.py``
+* **data wait** (gatejax only): an epoch of the host loop of ``gatejax/driver.py``
   (index batches from in-memory arrays, ``train_step``) against the same number of steps on
   one batch already on the device; the share of epoch time spent on the input path is
   ``1 - t_no_input / t_epoch``.
@@ -161,7 +161,7 @@ class _JaxRunner:
         return np.asarray(self._infer(self.state.variables, images))
 
     def data_wait(self, batch: dict[str, np.ndarray], steps: int) -> dict[str, float]:
-        """Share of an epoch's wall time spent on the input path of ``_trainloop``."""
+        """Share of an epoch's wall time spent on the input path of ``gatejax.driver``."""
         from gatejax.data import batching
 
         n = steps * len(batch["images"])

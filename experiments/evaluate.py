@@ -3,9 +3,9 @@
     python -m experiments.evaluate --checkpoint checkpoints/NAME [--data DIR] [--split test]
         [--threshold 0.7] [--json OUT.json] [--markdown OUT.md]
 
-``--checkpoint`` is a run folder (its ``best`` checkpoint), or a ``best``/``latest`` or step
-folder. Without ``--data`` the dataset the run was trained on is used (if it still exists),
-else the cached synthetic set. Errors are Eq. 2 scored on ground-truth gate cells;
+``--checkpoint`` is a run folder (its ``best`` checkpoint), a ``best``/``latest`` or step
+folder, or an inference checkpoint. Without ``--data`` the dataset the run was trained on
+is used; when it no longer exists that is an error (never a silent switch to other data). Errors are Eq. 2 scored on ground-truth gate cells;
 detections are cells with confidence above the threshold (``gatejax.metrics``).
 Throughput is frames per second at batch 1 on this machine, counting resize (nearest, from
 the stored image size), normalisation, inference and decoding, as Table I's fps.
@@ -13,7 +13,6 @@ the stored image size), normalisation, inference and decoding, as Table I's fps.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -21,6 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from gatejax import cli
 
 LABEL_TITLES = {"single": "single gate", "multiple": "multiple gate", "close": "too close",
                 "too_close": "too close", "far": "too far", "partial": "partial", "occlusion": "occlusion"}
@@ -109,50 +110,51 @@ def format_tables(result: dict, markdown: bool) -> str:
             + f"\n\nDetection ({thr})\n" + text([det_head, *det_rows]))
 
 
+@cli.guard
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.splitlines()[0])
+    ap = cli.Parser(prog="python -m experiments.evaluate", description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="run folder, best/latest folder or step folder")
-    ap.add_argument("--data", type=Path, default=None, help="dataset folder (default: the run's own)")
+    ap.add_argument("--data", type=Path, default=None, help="dataset folder (default: the one the run was trained on)")
     ap.add_argument("--split", default="test", choices=("train", "val", "test", "all"))
     ap.add_argument("--threshold", type=float, default=0.7, help="detection confidence threshold (default 0.7)")
     ap.add_argument("--json", type=Path, default=None, help="JSON output (default CKPT_RUN/eval-SPLIT.json)")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown output (default: the JSON path with .md)")
     ap.add_argument("--fps-frames", type=int, default=200, help="frames timed for the throughput (default 200)")
     args = ap.parse_args(argv)
+    if not 0.0 < args.threshold < 1.0:
+        raise cli.UsageError(f"--threshold must be in (0, 1), got {args.threshold}")
+    if args.fps_frames < 1:
+        raise cli.UsageError(f"--fps-frames must be >= 1, got {args.fps_frames}")
 
-    from experiments import _trainloop
-    from gatejax import metrics, model
+    from gatejax import checkpoint, driver, model
+    from gatejax.data import splits
 
-    try:
-        state, meta = _trainloop.restore_checkpoint(args.checkpoint)
-    except _trainloop.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    config = state.config
+    state, config, meta = driver.load_for_eval(args.checkpoint)
     data_root = args.data
     if data_root is None:
         saved = meta.get("data")
-        if saved and Path(saved).exists():
-            data_root = Path(saved)
-        else:
-            from gatejax.data.cache import default_dataset
-
-            data_root = default_dataset(size=tuple(config.image_size))
-    data = _trainloop.load_data(data_root, config)
-    indices = {"train": data.train, "val": data.val, "test": data.test,
-               "all": np.arange(len(data.ds))}[args.split]
+        if not saved:
+            raise cli.UsageError(f"{args.checkpoint} records no dataset; pass --data DIR")
+        data_root = Path(saved)
+        if not data_root.exists():
+            raise cli.UsageError(f"the dataset {data_root} that {args.checkpoint} was trained on does not exist "
+                                 "(here); pass --data DIR to evaluate on another copy")
+    data = splits.load_data(data_root, config.image_size, seed=config.seed)
+    if args.data is None and meta.get("data_fingerprint") not in (None, data.fingerprint):
+        print(f"warning: {data_root} changed since training (fingerprint {meta['data_fingerprint']} then, "
+              f"{data.fingerprint} now)", file=sys.stderr)
+    indices = data.split(args.split)
     if len(indices) == 0:
-        print(f"error: the {args.split} split of {data_root} is empty", file=sys.stderr)
-        return 2
+        raise cli.UsageError(f"the {args.split} split of {data_root} is empty")
 
-    pred, target, parts = _trainloop.predict(state, data, indices, config)
-    found = metrics.evaluate(pred, target, data.ds.scene[indices], args.threshold)
+    result_tables, _, _ = driver.assess(state, data, indices, args.threshold, config.lambdas)
     fps = throughput(state.variables, config, source_frames(data, indices), args.threshold, args.fps_frames)
     result = {
         "checkpoint": str(args.checkpoint), "step": int(state.step), "epoch": meta.get("epoch"),
-        "data": str(data_root), "split": args.split, "threshold": args.threshold,
-        "params": model.count_params(state.params), "fps": fps, "loss": parts,
-        "overall": found["overall"], "labels": found["labels"], "config": config.to_dict(),
+        "data": str(data_root), "data_fingerprint": data.fingerprint, "split": args.split,
+        "threshold": args.threshold, "params": model.count_params(state.params), "fps": fps,
+        "loss": result_tables["loss"], "overall": result_tables["overall"], "labels": result_tables["labels"],
+        "config": config.to_dict(),
     }
     print(format_tables(result, markdown=False))
     run_dir = args.checkpoint if (args.checkpoint / "best").is_dir() or (args.checkpoint / "latest").is_dir() \
@@ -160,7 +162,7 @@ def main(argv=None) -> int:
     json_path = args.json or run_dir / f"eval-{args.split}.json"
     md_path = args.markdown or json_path.with_suffix(".md")
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(_trainloop._clean(result), indent=1) + "\n")
+    json_path.write_text(json.dumps(checkpoint.clean_json(result), indent=1) + "\n")
     md_path.write_text(format_tables(result, markdown=True))
     print(f"\nwrote {json_path} and {md_path}")
     return 0

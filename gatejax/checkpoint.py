@@ -27,6 +27,7 @@ from gatejax import train as T
 
 LATEST, BEST = "latest", "best"
 FORMAT = "gatejax-train-v1"
+INFERENCE_FORMAT = "gatejax-inference-v1"
 
 
 class CheckpointError(RuntimeError):
@@ -93,7 +94,7 @@ def _resolve(path: Path) -> tuple[Path, int | None]:
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
-    """The JSON metadata of a checkpoint (run, best/latest or step folder)."""
+    """The JSON metadata of a checkpoint (run, best/latest or step folder; training or inference)."""
     directory, step = _resolve(Path(path))
     meta_file = directory / str(step) / "meta" / "metadata"
     try:
@@ -102,23 +103,20 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {directory / str(step)} has no metadata ({meta_file} missing)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint metadata {meta_file} is corrupted: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT or "config" not in meta:
-        raise CheckpointError(f"{meta_file} is not a {FORMAT} checkpoint")
+    if not isinstance(meta, dict) or meta.get("format") not in (FORMAT, INFERENCE_FORMAT) or "config" not in meta:
+        raise CheckpointError(f"{meta_file} is not a {FORMAT} or {INFERENCE_FORMAT} checkpoint")
     return meta
 
 
-def restore_checkpoint(path: str | Path) -> tuple[T.TrainState, dict[str, Any]]:
-    """``(state, meta)`` of a checkpoint; :class:`CheckpointError` when missing or corrupted."""
-    directory, step = _resolve(Path(path))
-    meta = read_meta(directory / str(step))
+def config_of(meta: dict[str, Any], where: str = "checkpoint") -> T.TrainConfig:
+    """The :class:`~gatejax.train.TrainConfig` recorded in a checkpoint's metadata."""
     try:
-        config = T.TrainConfig.from_dict(meta["config"])
-        steps_per_epoch = int(meta["steps_per_epoch"])
+        return T.TrainConfig.from_dict(meta["config"])
     except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"checkpoint {directory / str(step)}: bad config in metadata: {e}") from None
-    abstract = jax.eval_shape(
-        lambda k: _state_tree(T.create_train_state(k, config, steps_per_epoch)), jax.random.PRNGKey(0)
-    )
+        raise CheckpointError(f"{where}: bad config in metadata: {e}") from None
+
+
+def _restore_tree(directory: Path, step: int, abstract: Any) -> Any:
     try:
         mngr = _manager(directory, create=False)
         tree = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
@@ -127,10 +125,60 @@ def restore_checkpoint(path: str | Path) -> tuple[T.TrainState, dict[str, Any]]:
         raise CheckpointError(
             f"checkpoint {directory / str(step)} could not be restored ({type(e).__name__}: {str(e)[:300]})"
         ) from None
-    return T.TrainState(**tree, config=config, steps_per_epoch=steps_per_epoch), meta
+    return tree
+
+
+def restore_checkpoint(path: str | Path) -> tuple[T.TrainState, dict[str, Any]]:
+    """``(state, meta)`` of a training checkpoint; :class:`CheckpointError` when missing or corrupted.
+
+    The state's hyper-parameters are rebuilt from the recorded config
+    (``TrainConfig.from_dict(meta["config"])``, also :func:`config_of`).
+    """
+    directory, step = _resolve(Path(path))
+    where = str(directory / str(step))
+    meta = read_meta(directory / str(step))
+    if meta["format"] == INFERENCE_FORMAT:
+        raise CheckpointError(f"{where} is an inference checkpoint (no optimizer state): it can be "
+                              "evaluated or exported, not resumed")
+    config = config_of(meta, where)
+    try:
+        steps_per_epoch = int(meta["steps_per_epoch"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{where}: bad steps_per_epoch in metadata: {e}") from None
+    fresh = jax.eval_shape(lambda k: T.create_train_state(k, config, steps_per_epoch), jax.random.PRNGKey(0))
+    tree = _restore_tree(directory, step, _state_tree(fresh))
+    hparams = T.make_hparams(config, steps_per_epoch)
+    return T.TrainState(**tree, hparams=hparams, program=config.program), meta
+
+
+def save_inference(directory: Path, variables: dict[str, Any], step: int, meta: dict[str, Any]) -> None:
+    """A small checkpoint for inference: params, BatchNorm statistics, step, and ``meta``.
+
+    ``meta`` must hold ``config`` (a TrainConfig dict); put the camera of the data in
+    ``meta["camera"]``. Readable by :func:`restore_for_inference` and :func:`read_meta`.
+    """
+    mngr = _manager(Path(directory), create=True)
+    tree = {"step": np.asarray(step, np.int32), "params": variables["params"],
+            "batch_stats": variables["batch_stats"]}
+    meta = {**meta, "format": INFERENCE_FORMAT}
+    if int(step) in mngr.all_steps():
+        mngr.delete(int(step))
+    mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
+                                                  meta=ocp.args.JsonSave(clean_json(meta))), force=True)
+    mngr.wait_until_finished()
+    mngr.close()
 
 
 def restore_for_inference(path: str | Path) -> tuple[dict[str, Any], T.TrainConfig, int]:
-    """``(variables, config, step)`` of a checkpoint (a run folder means its best checkpoint)."""
-    state, meta = restore_checkpoint(path)
-    return state.variables, state.config, int(state.step)
+    """``(variables, config, step)`` of a training or inference checkpoint (a run folder: its best)."""
+    directory, step = _resolve(Path(path))
+    where = str(directory / str(step))
+    meta = read_meta(directory / str(step))
+    if meta["format"] == FORMAT:
+        state, _ = restore_checkpoint(directory / str(step))
+        return state.variables, config_of(meta, where), int(state.step)
+    config = config_of(meta, where)
+    fresh = jax.eval_shape(lambda k: T.create_train_state(k, config, 1), jax.random.PRNGKey(0))
+    abstract = {"step": fresh.step, "params": fresh.params, "batch_stats": fresh.batch_stats}
+    tree = _restore_tree(directory, step, abstract)
+    return {"params": tree["params"], "batch_stats": tree["batch_stats"]}, config, int(tree["step"])

@@ -79,3 +79,182 @@ def guard(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str
             return 2
 
     return wrapped
+
+
+# ----------------------------------------------------------------------------- parsers
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line (``prog: error: ... (see --help)``), exit 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
+        sys.exit(2)
+
+
+# ----------------------------------------------------------------------------- TrainConfig flags
+
+# Short spellings kept from earlier versions of the scripts: flag -> field.
+ALIASES = {"learning_rate": ("--lr",), "image_size": ("--size",),
+           "bn_recalibration_batches": ("--bn-recalibration",)}
+
+
+def _field_help() -> dict[str, str]:
+    """Help of each TrainConfig field: the comment after it in the source, when there is one."""
+    import inspect
+    import re
+
+    from gatejax.train import TrainConfig
+
+    out = {}
+    for line in inspect.getsource(TrainConfig).splitlines():
+        m = re.match(r"\s+(\w+): [^=]+=[^#]*#\s*(.+)$", line)
+        if m:
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
+def _scalar_parser(name: str, kind: str):
+    def parse(text: str):
+        text = str(text).strip()
+        try:
+            if kind == "int":
+                return int(text)
+            if kind == "float":
+                return float(text)
+            if kind == "ints":
+                return tuple(int(v) for v in text.split(",") if v.strip())
+            if kind == "floats":
+                return tuple(float(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--{name.replace('_', '-')}: not a valid {kind[:-1] if kind.endswith('s') else kind} "
+                                             f"{'list ' if kind.endswith('s') else ''}{text!r}") from None
+        if kind == "grid":
+            return parse_grid(text)
+        if kind == "size":
+            return parse_size(text)
+        return text
+
+    return parse
+
+
+def field_kinds() -> dict[str, str]:
+    """TrainConfig field -> value kind (int, float, str, ints, floats, grid, size, lambdas)."""
+    import dataclasses
+    import typing
+
+    from gatejax.train import TrainConfig
+
+    hints = typing.get_type_hints(TrainConfig)
+    kinds = {}
+    for f in dataclasses.fields(TrainConfig):
+        t = hints[f.name]
+        if f.name == "grid":
+            kinds[f.name] = "grid"
+        elif f.name == "image_size":
+            kinds[f.name] = "size"
+        elif f.name == "lambdas":
+            kinds[f.name] = "lambdas"
+        elif t is int:
+            kinds[f.name] = "int"
+        elif t is float:
+            kinds[f.name] = "float"
+        elif t is str:
+            kinds[f.name] = "str"
+        elif typing.get_args(t)[:1] == (int,):
+            kinds[f.name] = "ints"
+        elif typing.get_args(t)[:1] == (float,):
+            kinds[f.name] = "floats"
+        else:  # pragma: no cover - a new field type needs a parser here
+            raise TypeError(f"no command-line parser for TrainConfig.{f.name}: {t}")
+    return kinds
+
+
+def flag_names() -> dict[str, str]:
+    """Flat option name (``lambda_coord``, ``learning_rate`` ...) -> TrainConfig field it sets."""
+    from gatejax.loss import LossWeights
+
+    out = {}
+    for name, kind in field_kinds().items():
+        if kind == "lambdas":
+            out.update({f"lambda_{n}": "lambdas" for n in LossWeights._fields})
+        else:
+            out[name] = name
+    return out
+
+
+def parse_value(option: str, text: str):
+    """Parse one value of a flat option (``lambda_coord``, ``grid`` ...) from text."""
+    kinds = field_kinds()
+    kind = "float" if option.startswith("lambda_") else kinds[option]
+    return _scalar_parser(option, kind)(text)
+
+
+def add_config_arguments(ap: argparse.ArgumentParser, multi: bool = False) -> None:
+    """One flag per TrainConfig field (lambdas as ``--lambda-<name>``), default None = unset.
+
+    ``multi``: each flag takes a list of values for a sweep: comma-separated for scalars and
+    grids (``--lambda-coord 1,5,20``, ``--grid 2x3,3x4``), ``;``-separated for list fields
+    (``--lr-boundaries '5,8;12,16'``).
+    """
+    from gatejax.train import TrainConfig
+
+    d = TrainConfig()
+    helps = _field_help()
+    group = ap.add_argument_group("training configuration (gatejax.train.TrainConfig; unset = preset/default)")
+    for option, field in flag_names().items():
+        kind = "float" if option.startswith("lambda_") else field_kinds()[field]
+        default = getattr(d.lambdas, option[len("lambda_"):]) if option.startswith("lambda_") else getattr(d, field)
+        if isinstance(default, tuple):
+            shown = "x".join(map(str, default)) if kind in ("grid", "size") else ",".join(map(str, default))
+        else:
+            shown = default
+        text = helps.get(field if not option.startswith("lambda_") else "lambdas", "")
+        if option.startswith("lambda_"):
+            text = f"lambda_{option[7:]} of Eq. 1"
+        flags = [f"--{option.replace('_', '-')}", *ALIASES.get(option, ())]
+        parse = _scalar_parser(option, kind)
+        if multi:
+            sep = ";" if kind in ("ints", "floats") else ","
+
+            def parse_list(text, parse=parse, sep=sep):
+                return [parse(v) for v in str(text).split(sep) if v.strip()]
+
+            group.add_argument(*flags, dest=option, type=parse_list, default=None, metavar="V1" + sep + "V2",
+                               help=f"{text} (default {shown})")
+        else:
+            group.add_argument(*flags, dest=option, type=parse, default=None, help=f"{text} (default {shown})")
+
+
+def config_overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The flat options set on the command line (``{option: value}``), unset ones left out."""
+    return {o: getattr(args, o) for o in flag_names() if getattr(args, o, None) is not None}
+
+
+def make_config(base: dict[str, object] | None = None, **options):
+    """A TrainConfig from a base dict (TrainConfig.to_dict form) and flat options.
+
+    Flat options are field names, plus ``lambda_<name>`` for the lambdas. Invalid values
+    raise :class:`UsageError` naming the flag.
+    """
+    import re
+
+    from gatejax.train import TrainConfig
+
+    d = dict(TrainConfig().to_dict() if base is None else base)
+    d["lambdas"] = dict(d.get("lambdas", TrainConfig().lambdas._asdict()))
+    names = flag_names()
+    for option, value in options.items():
+        if option not in names:
+            raise UsageError(f"unknown configuration option {option!r}")
+        if option.startswith("lambda_"):
+            d["lambdas"][option[len("lambda_"):]] = value
+        else:
+            d[option] = value
+    try:
+        return TrainConfig.from_dict(d)
+    except (ValueError, TypeError) as e:
+        message = str(e)
+        for name in sorted(names, key=len, reverse=True):
+            message = re.sub(rf"\b{name}\b", "--" + name.replace("_", "-"), message)
+        raise UsageError(message) from None

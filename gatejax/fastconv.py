@@ -32,11 +32,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from gatejax import model
 from gatejax import train as T
-from gatejax.loss import loss
 
 Variables = dict[str, Any]
 
@@ -149,40 +147,18 @@ def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int,
     return _head(variables["params"], x, grid)
 
 
-def _train_step(state: T.TrainState, batch: T.Batch, weights: T.LossWeights):
-    # Same as gatejax.train._train_step with apply_train swapped.
-    config = state.config
-    rng = jax.random.fold_in(state.rng, state.step)
-    if config.flip_prob > 0:
-        batch = T.augment(batch, rng, config)
-    images = T.to_float01(batch["images"])
-    target = T.encode_batch(batch, config)
+@functools.partial(jax.jit, donate_argnums=(0,))
+def train_step(state: T.TrainState, batch: T.Batch, weights: T.LossWeights | None = None):
+    """As :func:`gatejax.train.train_step`, with :func:`apply_train` of this module.
 
-    def objective(params):
-        variables = {"params": params, "batch_stats": state.batch_stats}
-        pred, batch_stats = apply_train(variables, images, config.grid)
-        data_loss, parts = loss(pred, target, weights)
-        l2 = config.weight_decay * T.l2_penalty(params)
-        return data_loss + l2, (data_loss, parts, l2, batch_stats)
-
-    grads, (data_loss, parts, l2, batch_stats) = jax.grad(objective, has_aux=True)(state.params)
-    tx = T.make_optimizer(config, state.steps_per_epoch)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    metrics = {
-        "loss": data_loss,
-        **parts,
-        "l2": l2,
-        "learning_rate": T.learning_rate_schedule(config, state.steps_per_epoch)(state.step),
-    }
-    new_state = state.replace(
-        step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state
-    )
-    return new_state, metrics
+    The same as training a state whose config has ``kernels="fastconv"``; the returned state
+    keeps the argument's program.
+    """
+    program = state.program
+    new_state, metrics = T._train_step(state.replace(program=program._replace(kernels="fastconv")), batch, weights)
+    return new_state.replace(program=program), metrics
 
 
-train_step = functools.partial(jax.jit, donate_argnums=(0,))(_train_step)
-train_step.__doc__ = "As :func:`gatejax.train.train_step`, with :func:`apply_train` of this module."
 create_train_state = T.create_train_state
 
 __all__ = [

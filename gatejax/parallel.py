@@ -65,7 +65,7 @@ def _stack_steps(history):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=1), *history)
 
 
-def _step_body(state, data, idx, weights):
+def _step_body(state, data, idx, weights=None):
     return train._train_step(state, {k: data[k][idx] for k in train.BATCH_KEYS}, weights)
 
 
@@ -82,6 +82,29 @@ def _step_vmap(states, data, idx, weights):
 @functools.partial(jax.jit, donate_argnums=(0,))
 def _step_map(states, data, idx, weights):
     return jax.lax.map(lambda xs: _step_body(xs[0], data, xs[1], xs[2]), (states, idx, weights))
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _step_vmap_own(states, data, idx):
+    return jax.vmap(_step_body, in_axes=(0, None, 0))(states, data, idx)
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _step_map_own(states, data, idx):
+    return jax.lax.map(lambda xs: _step_body(xs[0], data, xs[1]), (states, idx))
+
+
+def step(strategy: str, states: Any, data: dict[str, jax.Array], idx: jax.Array):
+    """One optimizer step of every configuration of a stack, each with its own hyper-parameters.
+
+    ``strategy`` is ``vmap`` or ``map``; ``states`` stacked (donated); ``idx`` ``(K, B)``.
+    Returns ``(states, metrics)`` with metrics ``(K,)`` per name.
+    """
+    if strategy == "vmap":
+        return _step_vmap_own(states, data, idx)
+    if strategy == "map":
+        return _step_map_own(states, data, idx)
+    raise ValueError(f"step() trains a stack with 'vmap' or 'map', got {strategy!r}")
 
 
 def train_epochs(
@@ -122,9 +145,9 @@ def train_epochs(
                 ms.append(m)
             outs.append((state, stack(ms)))
         return stack([o[0] for o in outs]), stack([o[1] for o in outs])
-    step = _step_vmap if strategy == "vmap" else _step_map
+    fn = _step_vmap if strategy == "vmap" else _step_map
     for s in range(steps):
-        states, m = step(states, data, orders[:, s], weights)
+        states, m = fn(states, data, orders[:, s], weights)
         history.append(m)
     return states, _stack_steps(history)
 

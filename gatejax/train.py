@@ -4,11 +4,14 @@ Everything here is a pure function of pytrees:
 
 * :class:`TrainConfig` -- one frozen, hashable dataclass of hyper-parameters (model grid and
   input size, Adam, learning-rate schedule, L2, default lambdas, augmentation, seed, early
-  stopping). It is a static field of the train state, so steps compiled for one config are
-  reused by every state with an equal config.
-* :func:`create_train_state` -- params, BatchNorm statistics, Adam state, step, rng.
+  stopping). Only its :data:`STATIC_FIELDS` (grid, input size, batch size, kernels) are
+  static under ``jit`` (:class:`Program`); the rest travel in the state as data
+  (:func:`make_hparams`) or stay on the host, so changing a seed, a lambda, the learning
+  rate, the epochs or the patience never recompiles the step.
+* :func:`create_train_state` -- params, BatchNorm statistics, Adam state, step, rng, hparams.
 * :func:`train_step` / :func:`eval_step` -- one batch; the loss weights (the lambdas of
-  Eq. 1) are an argument, so a sweep can ``vmap`` over them or over states of many seeds.
+  Eq. 1) come from the state or an argument, so a sweep can ``vmap`` over states of many
+  configurations.
 * :func:`train_epoch` -- a whole epoch as one ``lax.scan`` over batches of device arrays.
 * :func:`recalibrate_batch_stats` -- re-estimate the BatchNorm running statistics from
   training batches before evaluating (see its docstring for why).
@@ -34,7 +37,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Mapping
+import math
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,29 +51,62 @@ from gatejax.loss import TERMS, LossWeights, loss
 
 Batch = Mapping[str, jax.Array]
 BATCH_KEYS = ("images", "center_px", "distance_m", "yaw_rad", "mask")
+SCHEDULES = ("piecewise", "cosine")  # index = the schedule code in the hyper-parameters
+KERNELS = ("flax", "fastconv")  # gatejax.model or gatejax.fastconv (same math)
+# Fields that fix the compiled program (shapes, or which functions are traced). Everything
+# else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
+STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels")
+
+
+def _finite(name: str, value: float, low: float | None = None, high: float | None = None,
+            low_open: bool = False, high_open: bool = False) -> None:
+    ok = math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if not ok:
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+        hi = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
+        rng = " and ".join(x for x in (lo, hi) if x)
+        raise ValueError(f"{name} must be finite{' and ' + rng if rng else ''}, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Hyper-parameters of one training run (hashable; saved with every checkpoint)."""
+    """Hyper-parameters of one training run (hashable; saved with every checkpoint).
+
+    Only :data:`STATIC_FIELDS` shape the compiled train step; every other field is passed to
+    it as data (:func:`make_hparams`) or used on the host, so runs that differ in seed,
+    lambdas, learning rate, schedule, epochs, patience, threshold ... share one program.
+    """
 
     grid: tuple[int, int] = (3, 4)  # (R, C)
     image_size: tuple[int, int] = (160, 120)  # (W, H) of the network input
     batch_size: int = 32
     epochs: int = 300
     learning_rate: float = 1e-3
-    lr_boundaries: tuple[int, ...] = (5, 8)  # epochs at which the multiplier changes
-    lr_multipliers: tuple[float, ...] = (0.1, 0.01)  # multiplier of the base rate from each boundary
+    lr_schedule: str = "piecewise"  # piecewise: multipliers by epoch; cosine: to lr_final_fraction
+    lr_boundaries: tuple[int, ...] = (5, 8)  # piecewise: epochs at which the multiplier changes
+    lr_multipliers: tuple[float, ...] = (0.1, 0.01)  # piecewise: multiplier of the base rate from each boundary
+    lr_final_fraction: float = 0.0  # cosine: final rate / base rate
+    warmup_steps: int = 0  # linear warm-up of the rate over this many steps (0 = none)
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
-    weight_decay: float = 2e-4  # coupled L2 on conv/dense kernels and biases
+    weight_decay: float = 2e-4  # coupled L2 on conv/dense kernels and biases (the authors')
+    decoupled_weight_decay: float = 0.0  # AdamW-style decay of the same weights (rate-scaled)
     lambdas: LossWeights = LossWeights()
     flip_prob: float = 0.5  # horizontal flip: x -> W - 1 - x, yaw -> -yaw
+    brightness: float = 0.0  # photometric jitter: image * (1 + U(-b, b))
+    contrast: float = 0.0  # (image - mean) * (1 + U(-c, c)) + mean
+    saturation: float = 0.0  # grey + (image - grey) * (1 + U(-s, s))
+    kernels: str = "flax"  # "flax" (gatejax.model) or "fastconv" (gatejax.fastconv, same math)
     seed: int = 0
-    patience: int = 10  # early stopping: epochs without a better validation loss
+    patience: int = 10  # early stopping: validations without a better validation loss
+    eval_every_steps: int = 0  # validate every this many steps as well as after each epoch (0: epochs only)
     threshold: float = 0.7  # confidence threshold of the validation detection metrics
-    bn_recalibration_batches: int = 50  # re-estimate BN statistics on this many batches per epoch; 0 = off
+    bn_recalibration_batches: int = 50  # re-estimate BN statistics on this many batches per validation; 0 = off
 
     def __post_init__(self):
         object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))
@@ -78,16 +115,42 @@ class TrainConfig:
         object.__setattr__(self, "lr_multipliers", tuple(float(v) for v in self.lr_multipliers))
         lambdas = self.lambdas
         if isinstance(lambdas, Mapping):
+            unknown = set(lambdas) - set(LossWeights._fields)
+            if unknown:
+                raise ValueError(f"unknown lambdas {sorted(unknown)}; expected {list(LossWeights._fields)}")
             lambdas = LossWeights(**lambdas)
         object.__setattr__(self, "lambdas", LossWeights(*(float(v) for v in lambdas)))
+        for name, v in zip(LossWeights._fields, self.lambdas):
+            _finite(f"lambda_{name}", v, 0.0)
         if len(self.lr_boundaries) != len(self.lr_multipliers):
             raise ValueError("lr_boundaries and lr_multipliers must have the same length")
-        if list(self.lr_boundaries) != sorted(self.lr_boundaries):
-            raise ValueError(f"lr_boundaries must be increasing, got {self.lr_boundaries}")
+        if list(self.lr_boundaries) != sorted(self.lr_boundaries) or any(b < 0 for b in self.lr_boundaries):
+            raise ValueError(f"lr_boundaries must be increasing and >= 0, got {self.lr_boundaries}")
+        for v in self.lr_multipliers:
+            _finite("lr_multipliers", v, 0.0)
         if len(self.grid) != 2 or min(self.grid) < 1:
             raise ValueError(f"grid must be (rows, cols) >= 1, got {self.grid}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        for name in ("batch_size", "epochs", "patience"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "bn_recalibration_batches", "eval_every_steps"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr_schedule not in SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
+        if self.kernels not in KERNELS:
+            raise ValueError(f"kernels must be one of {KERNELS}, got {self.kernels!r}")
+        _finite("learning_rate", self.learning_rate, 0.0, low_open=True)
+        _finite("lr_final_fraction", self.lr_final_fraction, 0.0, 1.0)
+        _finite("adam_b1", self.adam_b1, 0.0, 1.0, high_open=True)
+        _finite("adam_b2", self.adam_b2, 0.0, 1.0, high_open=True)
+        _finite("adam_eps", self.adam_eps, 0.0, low_open=True)
+        _finite("weight_decay", self.weight_decay, 0.0)
+        _finite("decoupled_weight_decay", self.decoupled_weight_decay, 0.0)
+        _finite("flip_prob", self.flip_prob, 0.0, 1.0)
+        for name in ("brightness", "contrast", "saturation"):
+            _finite(name, getattr(self, name), 0.0, 1.0)
+        _finite("threshold", self.threshold, 0.0, 1.0, low_open=True, high_open=True)
         model.feature_shape(self.image_size)
 
     def to_dict(self) -> dict[str, Any]:
@@ -98,52 +161,132 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        """Inverse of :meth:`to_dict`; unknown keys are an error (missing keys take defaults)."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown TrainConfig keys: {sorted(unknown)}")
         return cls(**d)
 
+    @property
+    def program(self) -> "Program":
+        return Program(self.grid, self.image_size, self.batch_size, self.kernels)
+
+
+# Named recipes: flat TrainConfig options over the defaults (``gatejax.cli.make_config``).
+RECIPES: dict[str, dict[str, Any]] = {
+    # the authors' code: Adam 1e-3, x0.1 from epoch 5, x0.01 from epoch 8, batch 32, L2 2e-4
+    "authors": {},
+    # the paper's text: the same with base rate 1e-2
+    "paper": {"learning_rate": 1e-2},
+}
+DEFAULT_RECIPE = "authors"
+
+
+class Program(NamedTuple):
+    """The static part of a config: what fixes the compiled train step (:data:`STATIC_FIELDS`)."""
+
+    grid: tuple[int, int]
+    image_size: tuple[int, int]
+    batch_size: int
+    kernels: str = "flax"
+
+
+def make_hparams(config: TrainConfig, steps_per_epoch: int) -> dict[str, jax.Array]:
+    """The data part of a config, as float32 / int32 arrays the jitted step reads.
+
+    ``lr_boundaries``/``lr_multipliers`` are arrays of their length (a shape); the rest are
+    scalars, so configurations stack along a leading axis for ``vmap``.
+    """
+    if steps_per_epoch < 1:
+        raise ValueError(f"steps_per_epoch must be positive, got {steps_per_epoch}")
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    return {
+        "learning_rate": f32(config.learning_rate),
+        "schedule": jnp.asarray(SCHEDULES.index(config.lr_schedule), jnp.int32),
+        "lr_boundaries": jnp.asarray(config.lr_boundaries, jnp.int32).reshape(-1),
+        "lr_multipliers": f32(config.lr_multipliers).reshape(-1),
+        "lr_final_fraction": f32(config.lr_final_fraction),
+        "warmup_steps": f32(config.warmup_steps),
+        "total_steps": f32(config.epochs * steps_per_epoch),
+        "steps_per_epoch": jnp.asarray(steps_per_epoch, jnp.int32),
+        "adam_b1": f32(config.adam_b1),
+        "adam_b2": f32(config.adam_b2),
+        "adam_eps": f32(config.adam_eps),
+        "weight_decay": f32(config.weight_decay),
+        "decoupled_weight_decay": f32(config.decoupled_weight_decay),
+        "flip_prob": f32(config.flip_prob),
+        "brightness": f32(config.brightness),
+        "contrast": f32(config.contrast),
+        "saturation": f32(config.saturation),
+        "lambdas": LossWeights(*(f32(v) for v in config.lambdas)),
+    }
+
 
 @struct.dataclass
 class TrainState:
-    """Everything that changes during training, plus the static config it was built from."""
+    """Everything that changes during training, its hyper-parameters as data, and the program."""
 
     step: jax.Array  # int32 scalar, optimizer steps taken
     params: Any
     batch_stats: Any
     opt_state: Any
     rng: jax.Array  # uint32 (2,) raw PRNG key; step k uses fold_in(rng, k)
-    config: TrainConfig = struct.field(pytree_node=False)
-    steps_per_epoch: int = struct.field(pytree_node=False)
+    hparams: dict[str, Any]  # make_hparams(config, steps_per_epoch)
+    program: Program = struct.field(pytree_node=False)
 
     @property
     def variables(self) -> dict[str, Any]:
         return {"params": self.params, "batch_stats": self.batch_stats}
 
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.program.grid
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.program.image_size
+
+
+def learning_rate_at(hparams: Mapping[str, Any], step: jax.Array) -> jax.Array:
+    """The rate of optimizer step ``step`` (0-based) under ``hparams``.
+
+    piecewise: ``learning_rate * lr_multipliers[i]`` from epoch ``lr_boundaries[i]``;
+    cosine: from ``learning_rate`` to ``learning_rate * lr_final_fraction`` over the run's
+    ``total_steps`` (after warm-up). Both times a linear warm-up ``(step + 1) / warmup_steps``
+    over the first ``warmup_steps`` steps.
+    """
+    step = jnp.asarray(step, jnp.int32)
+    epoch = step // hparams["steps_per_epoch"]
+    mults = jnp.concatenate([jnp.ones((1,), jnp.float32), hparams["lr_multipliers"]])
+    piecewise = mults[jnp.sum(epoch >= hparams["lr_boundaries"])]
+    s = step.astype(jnp.float32)
+    warm = hparams["warmup_steps"]
+    t = jnp.clip((s - warm) / jnp.maximum(hparams["total_steps"] - warm, 1.0), 0.0, 1.0)
+    final = hparams["lr_final_fraction"]
+    cosine = final + (1.0 - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * t))
+    factor = jnp.where(hparams["schedule"] == 0, piecewise, cosine)
+    warmup = jnp.where(warm > 0, jnp.clip((s + 1.0) / jnp.maximum(warm, 1.0), 0.0, 1.0), 1.0)
+    return hparams["learning_rate"] * factor * warmup
+
 
 def learning_rate_schedule(config: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
-    """Piecewise-constant rate by epoch: ``learning_rate * lr_multipliers[i]`` from ``lr_boundaries[i]``."""
-    if steps_per_epoch < 1:
-        raise ValueError(f"steps_per_epoch must be positive, got {steps_per_epoch}")
-    bounds = jnp.asarray(config.lr_boundaries, jnp.int32)
-    mults = jnp.asarray((1.0,) + config.lr_multipliers, jnp.float32)
-
-    def schedule(step):
-        epoch = jnp.asarray(step, jnp.int32) // steps_per_epoch
-        return config.learning_rate * mults[jnp.sum(epoch >= bounds)]
-
-    return schedule
+    """``step -> rate`` of :func:`learning_rate_at` for a config (host-side convenience)."""
+    hparams = make_hparams(config, steps_per_epoch)
+    return lambda step: learning_rate_at(hparams, step)
 
 
-def make_optimizer(config: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
-    """Adam with the schedule of :func:`learning_rate_schedule` (L2 is in the loss, not here)."""
+def make_optimizer(hparams: Mapping[str, Any]) -> optax.GradientTransformation:
+    """Adam with the rate of :func:`learning_rate_at` (L2 is in the loss, decoupled decay in the step).
+
+    Built inside the jitted step from traced hyper-parameters; its state has the structure
+    of ``optax.adam`` (``ScaleByAdamState``, ``ScaleByScheduleState``) whatever the values.
+    """
     return optax.adam(
-        learning_rate_schedule(config, steps_per_epoch),
-        b1=config.adam_b1,
-        b2=config.adam_b2,
-        eps=config.adam_eps,
+        lambda count: learning_rate_at(hparams, count),
+        b1=hparams["adam_b1"],
+        b2=hparams["adam_b2"],
+        eps=hparams["adam_eps"],
     )
 
 
@@ -156,15 +299,15 @@ def create_train_state(rng: jax.Array, config: TrainConfig, steps_per_epoch: int
     """
     init_rng, aug_rng = jax.random.split(rng)
     variables = model.init_variables(init_rng, config.grid, config.image_size)
-    tx = make_optimizer(config, steps_per_epoch)
+    hparams = make_hparams(config, steps_per_epoch)
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=variables["params"],
         batch_stats=variables["batch_stats"],
-        opt_state=tx.init(variables["params"]),
+        opt_state=make_optimizer(hparams).init(variables["params"]),
         rng=aug_rng,
-        config=config,
-        steps_per_epoch=int(steps_per_epoch),
+        hparams=hparams,
+        program=config.program,
     )
 
 
@@ -177,29 +320,52 @@ def l2_penalty(params: Any) -> jax.Array:
     return total
 
 
-def encode_batch(batch: Batch, config: TrainConfig) -> jax.Array:
+def encode_batch(batch: Batch, grid: tuple[int, int], image_size: tuple[int, int]) -> jax.Array:
     """(B, R, C, 5) grid targets of a batch of raw labels."""
-    enc = functools.partial(encoding.encode, grid=config.grid, image_size=config.image_size)
+    enc = functools.partial(encoding.encode, grid=tuple(grid), image_size=tuple(image_size))
     return jax.vmap(enc)(batch["center_px"], batch["distance_m"], batch["yaw_rad"], batch["mask"])
 
 
-def augment(batch: Batch, rng: jax.Array, config: TrainConfig) -> dict[str, jax.Array]:
+def augment(batch: Batch, rng: jax.Array, flip_prob: jax.Array | float, width: int) -> dict[str, jax.Array]:
     """Random horizontal flip per sample, applied to the image and its labels alike.
 
     Mirroring pixel columns maps a centre ``x`` to ``W - 1 - x`` (OpenCV pixel-centre
-    convention) and negates the relative yaw; ``y`` and the distance are unchanged. This is
-    exact for a camera whose principal point lies on the vertical centre line (the authors'
-    ``cx = 715.46 / 9 = 79.5 = (160 - 1) / 2``).
+    convention) and negates the relative yaw; ``y`` and the distance are unchanged. The
+    mirrored image is what the same camera sees of the mirrored world only when the
+    principal point lies on the vertical centre line, ``cx = (W - 1) / 2`` (the authors'
+    ``715.46 / 9 = 79.5`` at 160 px); the driver turns the flip off, with a warning, for a
+    camera further from it than ``gatejax.driver.FLIP_TOLERANCE_PX``.
     """
     out = {k: jnp.asarray(v) for k, v in batch.items()}
     images, center_px = out["images"], out["center_px"]
-    flip = jax.random.bernoulli(rng, config.flip_prob, (images.shape[0],))
-    width = config.image_size[0]
+    flip = jax.random.bernoulli(rng, flip_prob, (images.shape[0],))
     out["images"] = jnp.where(flip[:, None, None, None], images[:, :, ::-1, :], images)
     cx = jnp.where(flip[:, None], width - 1 - center_px[..., 0], center_px[..., 0])
     out["center_px"] = center_px.at[..., 0].set(cx)
     out["yaw_rad"] = jnp.where(flip[:, None], -out["yaw_rad"], out["yaw_rad"])
     return out
+
+
+def photometric(images: jax.Array, rng: jax.Array, brightness, contrast, saturation) -> jax.Array:
+    """Per-image brightness, contrast and saturation jitter of float [0, 1] images (labels unchanged).
+
+    Factors are ``1 + U(-a, a)`` for amplitudes ``a``; a stage whose amplitude is 0 is the
+    identity exactly (selected, not multiplied by 1). Jittered values are clipped to [0, 1].
+    """
+    kb, kc, ks = jax.random.split(rng, 3)
+    b = images.shape[0]
+
+    def factor(key, amp):
+        return (1.0 + amp * jax.random.uniform(key, (b, 1, 1, 1), minval=-1.0, maxval=1.0)).astype(images.dtype)
+
+    def stage(x, amp, jittered):
+        return jnp.where(amp > 0, jnp.clip(jittered, 0.0, 1.0), x)
+
+    x = stage(images, brightness, images * factor(kb, brightness))
+    mean = jnp.mean(x, axis=(1, 2, 3), keepdims=True)
+    x = stage(x, contrast, (x - mean) * factor(kc, contrast) + mean)
+    grey = jnp.mean(x, axis=-1, keepdims=True)
+    return stage(x, saturation, grey + (x - grey) * factor(ks, saturation))
 
 
 def to_float01(images: jax.Array) -> jax.Array:
@@ -209,31 +375,39 @@ def to_float01(images: jax.Array) -> jax.Array:
     return images.astype(jnp.float32)
 
 
-def _train_step(state: TrainState, batch: Batch, weights: LossWeights):
-    config = state.config
-    rng = jax.random.fold_in(state.rng, state.step)
-    if config.flip_prob > 0:
-        batch = augment(batch, rng, config)
-    images = to_float01(batch["images"])
-    target = encode_batch(batch, config)
+def _apply_train_fn(kernels: str):
+    if kernels == "fastconv":
+        from gatejax import fastconv
+
+        return fastconv.apply_train
+    return model.apply_train
+
+
+def _train_step(state: TrainState, batch: Batch, weights: LossWeights | None = None):
+    h = state.hparams
+    weights = h["lambdas"] if weights is None else weights
+    grid, (width, _) = state.program.grid, state.program.image_size
+    flip_key, photo_key = jax.random.split(jax.random.fold_in(state.rng, state.step))
+    batch = augment(batch, flip_key, h["flip_prob"], width)
+    images = photometric(to_float01(batch["images"]), photo_key, h["brightness"], h["contrast"], h["saturation"])
+    target = encode_batch(batch, grid, state.program.image_size)
+    apply_train = _apply_train_fn(state.program.kernels)
 
     def objective(params):
         variables = {"params": params, "batch_stats": state.batch_stats}
-        pred, batch_stats = model.apply_train(variables, images, config.grid)
+        pred, batch_stats = apply_train(variables, images, grid)
         data_loss, parts = loss(pred, target, weights)
-        l2 = config.weight_decay * l2_penalty(params)
+        l2 = h["weight_decay"] * l2_penalty(params)
         return data_loss + l2, (data_loss, parts, l2, batch_stats)
 
     grads, (data_loss, parts, l2, batch_stats) = jax.grad(objective, has_aux=True)(state.params)
-    tx = make_optimizer(config, state.steps_per_epoch)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    updates, opt_state = make_optimizer(h).update(grads, state.opt_state, state.params)
+    rate = learning_rate_at(h, state.step)
+    decay = h["decoupled_weight_decay"]
+    updates = {name: jax.tree_util.tree_map(lambda u, p: u - rate * decay * p, layer, state.params[name])
+               if name.startswith(("conv", "head")) else layer for name, layer in updates.items()}
     params = optax.apply_updates(state.params, updates)
-    metrics = {
-        "loss": data_loss,
-        **parts,
-        "l2": l2,
-        "learning_rate": learning_rate_schedule(config, state.steps_per_epoch)(state.step),
-    }
+    metrics = {"loss": data_loss, **parts, "l2": l2, "learning_rate": rate}
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state
     )
@@ -241,13 +415,13 @@ def _train_step(state: TrainState, batch: Batch, weights: LossWeights):
 
 
 @functools.partial(jax.jit, donate_argnums=(0,))
-def train_step(state: TrainState, batch: Batch, weights: LossWeights):
-    """One Adam step on a batch (BatchNorm in train mode, flip augmentation).
+def train_step(state: TrainState, batch: Batch, weights: LossWeights | None = None):
+    """One Adam step on a batch (BatchNorm in train mode, flip and photometric augmentation).
 
     Args:
       state: the train state; its buffers are donated (do not reuse the argument).
       batch: raw-label batch (module docstring).
-      weights: the lambdas of Eq. 1.
+      weights: the lambdas of Eq. 1; ``None`` = the state's own (``hparams["lambdas"]``).
 
     Returns:
       ``(new_state, metrics)``; ``metrics`` holds scalars ``loss`` (Eq. 1, without L2), one
@@ -258,16 +432,17 @@ def train_step(state: TrainState, batch: Batch, weights: LossWeights):
 
 
 @jax.jit
-def eval_step(state: TrainState, batch: Batch, weights: LossWeights):
+def eval_step(state: TrainState, batch: Batch, weights: LossWeights | None = None):
     """Loss terms and predictions on a batch, BatchNorm in eval mode, no augmentation.
 
     Returns:
       ``(metrics, pred, target)``: ``metrics`` has ``loss`` and the terms of Eq. 1 (batch
       means), ``pred`` and ``target`` are (B, R, C, 5).
     """
-    config = state.config
-    pred = model.apply_eval(state.variables, to_float01(batch["images"]), config.grid)
-    target = encode_batch(batch, config)
+    weights = state.hparams["lambdas"] if weights is None else weights
+    grid = state.program.grid
+    pred = model.apply_eval(state.variables, to_float01(batch["images"]), grid)
+    target = encode_batch(batch, grid, state.program.image_size)
     total, parts = loss(pred, target, weights)
     return {"loss": total, **parts}, pred, target
 
@@ -289,7 +464,7 @@ def recalibrate_batch_stats(state: TrainState, images: jax.Array) -> TrainState:
     variables = {"params": state.params, "batch_stats": state.batch_stats}
 
     def add(total, batch):
-        moments = model.batch_moments(variables, to_float01(batch), state.config.grid)
+        moments = model.batch_moments(variables, to_float01(batch), state.program.grid)
         return jax.tree_util.tree_map(jnp.add, total, moments), None
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, state.batch_stats)
@@ -297,12 +472,12 @@ def recalibrate_batch_stats(state: TrainState, images: jax.Array) -> TrainState:
     return state.replace(batch_stats=jax.tree_util.tree_map(lambda t: t / images.shape[0], total))
 
 
-def train_epoch(state: TrainState, data: Batch, order: jax.Array, weights: LossWeights):
+def train_epoch(state: TrainState, data: Batch, order: jax.Array, weights: LossWeights | None = None):
     """One epoch as a ``lax.scan``: ``order`` (steps, B) int indices into the arrays of ``data``.
 
     ``data`` holds the whole training set as device arrays (same keys as a batch). Pure and
-    jit-/vmap-able (e.g. ``jax.jit(jax.vmap(train_epoch, (0, None, None, 0)))`` trains many
-    lambdas at once). Returns ``(state, metrics)`` with each metric stacked over steps.
+    jit-/vmap-able. (On XLA:CPU a host loop over :func:`train_step` is much faster; see
+    ``gatejax.parallel``.) Returns ``(state, metrics)`` with each metric stacked over steps.
     """
 
     def body(carry, idx):
@@ -326,6 +501,15 @@ def mean_metrics(history: list[Mapping[str, Any]]) -> dict[str, float]:
 
 __all__ = [
     "BATCH_KEYS",
+    "DEFAULT_RECIPE",
+    "KERNELS",
+    "RECIPES",
+    "SCHEDULES",
+    "STATIC_FIELDS",
+    "Program",
+    "learning_rate_at",
+    "make_hparams",
+    "photometric",
     "TERMS",
     "LossWeights",
     "TrainConfig",

@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import _trainloop
 from experiments import evaluate as ev
+from gatejax import checkpoint as ck
 from gatejax import metrics, model
 from gatejax.data import audr, batching
 from tests.test_train_script import trained_run
@@ -24,7 +24,7 @@ def report(tmp_path_factory):
 def test_json_matches_metrics_recomputed_from_the_checkpoint(report):
     run, out = report
     result = json.loads((out / "r.json").read_text())
-    variables, config, step = _trainloop.restore_for_inference(run)
+    variables, config, step = ck.restore_for_inference(run)
     ds = audr.read_dataset(result["data"], size=config.image_size)
     test = ds.splits["test"]
     pred = jax.jit(model.apply_eval, static_argnums=2)(variables, ds.images[test] / np.float32(255), config.grid)

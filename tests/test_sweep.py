@@ -14,51 +14,68 @@ import numpy as np
 import pytest
 
 from experiments import sweep
-from gatejax import parallel, train
+from gatejax import checkpoint as ck
+from gatejax import cli, parallel, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _spec(**kw):
-    spec = dict(sweep.DEFAULTS)
-    spec.update(kw)
-    return spec
+    spec = sweep.merge(dict(sweep.DEFAULTS), {})
+    return sweep.merge(spec, kw)
 
 
-def test_ablation_varies_one_knob_at_a_time_and_dedups_the_base():
+def test_ablation_varies_one_field_at_a_time_and_dedups_the_base():
     runs = sweep.build_runs(_spec())
     # base + 2 other values for each of coord, dist, ori + 2 other grids = 9
     assert len(runs) == 9
-    base = [r for r in runs if r.varied == "base"]
-    assert len(base) == 1 and base[0].grid == (3, 4) and base[0].weights == sweep.DEFAULT_LAMBDAS
+    base = [r for r in runs if r["varied"] == "base"]
+    assert len(base) == 1 and base[0]["config"].grid == (3, 4) and base[0]["config"].lambdas == train.LossWeights()
     for r in runs:
-        diff = [n for n in sweep.LAMBDA_NAMES if r.weights[n] != sweep.DEFAULT_LAMBDAS[n]]
-        assert len(diff) + (r.grid != (3, 4)) <= 1
-    assert len({r.name for r in runs}) == len(runs)
+        c = r["config"]
+        diff = [n for n in train.LossWeights._fields if getattr(c.lambdas, n) != getattr(train.LossWeights(), n)]
+        assert len(diff) + (c.grid != (3, 4)) <= 1
+        assert c.epochs == 3 and c.patience == 3  # the default sweep's base
+    assert len({r["name"] for r in runs}) == len(runs)
     two_seeds = sweep.build_runs(_spec(seeds=[0, 1]))
-    assert len(two_seeds) == 18
+    assert len(two_seeds) == 18 and {r["config"].seed for r in two_seeds} == {0, 1}
 
 
-def test_grid_mode_is_the_full_product_and_bad_values_are_rejected():
-    runs = sweep.build_runs(_spec(mode="grid", lambda_coord=[1, 5], lambda_dist=[5], lambda_ori=[2, 5, 9], grid=[(3, 4), (2, 3)]))
-    assert len(runs) == 2 * 1 * 3 * 2
-    with pytest.raises(ValueError, match="lambda-coord"):
-        sweep.build_runs(_spec(lambda_coord=[-1]))
-    with pytest.raises(ValueError, match="mode"):
-        sweep.build_runs(_spec(mode="nope"))
+def test_any_field_can_vary_grid_mode_is_the_full_product_and_bad_values_are_rejected():
+    spec = {**_spec(mode="grid"), "vary": {"lambda_coord": [1.0, 5.0], "learning_rate": [1e-3, 1e-2, 3e-2],
+                                           "grid": [(3, 4), (2, 3)]}}
+    runs = sweep.build_runs(spec)
+    assert len(runs) == 2 * 3 * 2
+    assert {r["config"].learning_rate for r in runs} == {1e-3, 1e-2, 3e-2}
+    with pytest.raises(cli.UsageError, match="--lambda-coord"):
+        sweep.build_runs(_spec(vary={"lambda_coord": [-1.0]}))
+    with pytest.raises(cli.UsageError, match="--flip-prob"):
+        sweep.build_runs(_spec(vary={"flip_prob": [0.0, 2.0]}))
 
 
 def test_spec_file_and_cli_errors(tmp_path, capsys):
     f = tmp_path / "s.yaml"
-    f.write_text("lambda-coord: [1, 2]\ngrid: [2x3, 3x4]\nseeds: 3\n")
+    f.write_text("samples: 200\nseeds: 3\nbase: {epochs: 2, learning-rate: 0.01}\n"
+                 "vary: {lambda-coord: [1, 2], grid: [2x3, 3x4]}\nflip_prob: 0.0\nlr_boundaries: [3, 4]\n")
     spec = sweep.load_spec_file(f)
-    assert spec["lambda_coord"] == [1, 2] and spec["grid"] == [(2, 3), (3, 4)] and spec["seeds"] == [3]
-    f.write_text('{"lambda_typo": [1]}')
-    with pytest.raises(ValueError, match="unknown option"):
-        sweep.load_spec_file(f)
-    with pytest.raises(SystemExit):
-        sweep.parse_args(["--epochs", "0"])
-    assert "must be positive" in capsys.readouterr().err
+    assert spec["vary"]["lambda_coord"] == [1.0, 2.0] and spec["vary"]["grid"] == [(2, 3), (3, 4)]
+    assert spec["base"] == {"epochs": 2, "learning_rate": 0.01, "flip_prob": 0.0, "lr_boundaries": (3, 4)}
+    assert spec["seeds"] == [3]
+    for text, message in [('{"lambda_typo": [1]}', "unknown key 'lambda_typo'"),
+                          ("vary: {lambda_cord: [1]}", "unknown configuration field 'lambda_cord'"),
+                          ("vary: {lambda_coord: []}", "non-empty list"),
+                          ("base: {grid: 3x4}\nvary: {grid: [2x3]}", "both in base and vary"),
+                          ("vary: {grid: [3by4]}", "ROWSxCOLS"),
+                          ("vary: {epochs: [1.5]}", "not an integer"),
+                          ("vary: [1, 2", "not valid YAML")]:
+        f.write_text(text)
+        with pytest.raises(cli.UsageError, match=message):
+            sweep.load_spec_file(f)
+    assert sweep.main(["--epochs", "0", "--quiet"]) == 2
+    assert "--epochs must be >= 1" in capsys.readouterr().err
+    assert sweep.main(["--config", str(tmp_path / "missing.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "missing.yaml does not exist" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 SMALL = train.TrainConfig(grid=(2, 2), image_size=(64, 48), batch_size=4, epochs=2)
@@ -153,56 +170,102 @@ def tiny_data(tmp_path_factory):
     from gatejax.data import synthetic
 
     root = tmp_path_factory.mktemp("sweepdata") / "d"
-    synthetic.generate_dataset(root, samples=72, seed=3, workers=1, progress=False)
+    synthetic.generate_dataset(root, samples=72, seed=3, size=(80, 60), workers=1, progress=False)
     return root
+
+
+SWEEP_ARGS = ["--quiet", "--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--bn-recalibration-batches", "2"]
 
 
 def test_end_to_end_outputs_checkpoints_hparams_and_resume(tiny_data, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "sw"
-    argv = ["--data", str(tiny_data), "--out", str(out), "--quiet", "--epochs", "2", "--batch-size", "16",
+    argv = ["--data", str(tiny_data), "--out", str(out), *SWEEP_ARGS,
             "--lambda-coord", "1,5", "--lambda-dist", "5", "--lambda-ori", "5", "--grid", "3x4,2x3", "--seeds", "0,1"]
     assert sweep.main(argv) == 0
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert len(rows) == 6  # (base, coord=1, grid 2x3) x 2 seeds
     assert {r["grid"] for r in rows} == {"3x4", "2x3"}
-    assert {r["params"] for r in rows if r["grid"] == "3x4"} == {"31356"}
+    assert len({r["params"] for r in rows if r["grid"] == "3x4"}) == 1
     md = (out / "results.md").read_text()
     assert "±" in md and "single" in md
     assert (out / "plots" / "lambda_coord.png").stat().st_size > 1000
     assert (out / "plots" / "grid.png").stat().st_size > 1000
 
-    # the checkpoint restores with its own lambdas and reproduces the reported test metrics
-    from experiments import _trainloop as TL
-    from gatejax import metrics as gm
-
-    r = next(x for x in rows if x["lambda_coord"] == "1.0" and x["seed"] == "1")
+    # the checkpoint carries its own lambdas, seed and camera
+    r = next(x for x in rows if x["lambda_coord"] == "1" and x["seed"] == "1")
     result = json.loads((out / "runs" / r["name"] / "result.json").read_text())
-    state, meta = TL.restore_checkpoint(result["checkpoint"])
-    assert state.config.lambdas.coord == 1.0 and state.config.seed == 1
-    data = TL.load_data(tiny_data, state.config)
-    pred, target, _ = TL.predict(state, data, data.test, state.config)
-    found = gm.evaluate(pred, target, data.ds.scene[data.test])
-    assert abs(found["overall"]["e_c"] - result["overall"]["e_c"]) < 1e-5
+    meta = ck.read_meta(result["checkpoint"])
+    config = ck.config_of(meta)
+    assert config.lambdas.coord == 1.0 and config.seed == 1 and meta["camera"]["fx"] > 0
 
     # TensorBoard's own reader sees the HParams plugin and the scalars
     from tensorboard.backend.event_processing import event_accumulator
 
-    acc = event_accumulator.EventAccumulator(str(out / "tb" / r["name"]))
+    tb = out / "runs" / r["name"] / "tb"
+    acc = event_accumulator.EventAccumulator(str(tb))
     acc.Reload()
     assert "train/loss" in acc.Tags()["scalars"] and "val/e_c" in acc.Tags()["scalars"]
     assert len(acc.Scalars("val/loss")) == int(r["epochs"])
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
     plugins = set()
-    for p in (out / "tb" / r["name"]).rglob("events.out.tfevents.*"):
+    for p in tb.rglob("events.out.tfevents.*"):
         for event in EventFileLoader(str(p)).Load():
             for v in event.summary.value:
                 plugins.add((v.metadata.plugin_data.plugin_name, v.tag))
     assert ("hparams", "_hparams_/experiment") in plugins and ("hparams", "_hparams_/session_start_info") in plugins
 
-    # a rerun with the same --out skips every finished run
+    # a rerun with the same --out trains nothing and reports the same table
     capsys.readouterr()
     assert sweep.main(argv) == 0
-    assert "6 runs already finished, 0 to go" in capsys.readouterr().out
-    assert list(csv.DictReader(open(out / "results.csv"))) == rows
+    assert capsys.readouterr().out.count("run already finished") == 6
+    assert list(csv.DictReader(open(out / "results.csv"))) == [
+        {**row, "train_seconds": row["train_seconds"]} for row in rows]
+    # ... and with other settings stops with a message naming what differs (never a stale result)
+    assert sweep.main([*argv[:-1], "0,1", "--learning-rate", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "another config" in err and "learning_rate" in err and "Traceback" not in err
+
+
+def test_one_config_sweep_equals_train_and_reports_what_evaluate_says(tiny_data, tmp_path, monkeypatch):
+    """The issue's acceptance test: same weights as experiments.train, same metrics as experiments.evaluate."""
+    from experiments import evaluate
+    from experiments import train as train_cli
+
+    monkeypatch.chdir(tmp_path)
+    common = ["--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--lambda-coord", "2",
+              "--seed", "4", "--patience", "10", "--bn-recalibration-batches", "2", "--quiet"]
+    assert train_cli.main(["--data", str(tiny_data), "--out", str(tmp_path / "tr"), *common]) == 0
+    assert sweep.main(["--data", str(tiny_data), "--out", str(tmp_path / "sw"), *common[:-1],
+                       "--lambda-dist", "5", "--lambda-ori", "5", "--grid", "3x4", "--quiet"]) == 0
+    run_dir = next((tmp_path / "sw" / "runs").iterdir())
+    a, _ = ck.restore_checkpoint(tmp_path / "tr" / "latest")
+    b, _ = ck.restore_checkpoint(run_dir / "latest")
+    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.batch_stats)), jax.tree_util.tree_leaves((b.params, b.batch_stats))):
+        np.testing.assert_array_equal(x, y)
+    assert evaluate.main(["--checkpoint", str(tmp_path / "tr"), "--json", str(tmp_path / "ev.json"),
+                          "--fps-frames", "5"]) == 0
+    ev = json.loads((tmp_path / "ev.json").read_text())
+    reported = json.loads((run_dir / "result.json").read_text())
+    assert reported["overall"] == ev["overall"] and reported["labels"] == ev["labels"]
+    assert reported["test_loss"] == ev["loss"]["loss"]
+
+
+def test_a_vmap_stack_through_the_driver_trains_what_sequential_trains(tiny_data, tmp_path):
+    from gatejax import driver
+    from gatejax.data import splits
+
+    configs = [train.TrainConfig(image_size=(80, 60), batch_size=16, epochs=1, seed=s, bn_recalibration_batches=2,
+                                 lambdas=train.LossWeights(coord=c), learning_rate=lr)
+               for s, c, lr in ((0, 1.0, 1e-3), (1, 5.0, 3e-3))]
+    data = splits.load_data(tiny_data, (80, 60))
+    seq = driver.train(configs, data, [tmp_path / "a0", tmp_path / "a1"], strategy="sequential", progress=False,
+                       log=lambda s: None)
+    vm = driver.train(configs, data, [tmp_path / "b0", tmp_path / "b1"], strategy="vmap", progress=False,
+                      log=lambda s: None)
+    for m_seq, m_vm in zip(seq, vm):
+        assert m_seq["epoch"] == m_vm["epoch"] == 1
+        np.testing.assert_allclose(m_vm["history"][-1]["train"]["loss"], m_seq["history"][-1]["train"]["loss"], rtol=1e-3)
+        np.testing.assert_allclose(m_vm["history"][-1]["val"]["loss"], m_seq["history"][-1]["val"]["loss"], rtol=1e-2)
+    assert seq[0]["history"][-1]["train"]["loss"] != seq[1]["history"][-1]["train"]["loss"]

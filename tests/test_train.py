@@ -77,7 +77,7 @@ def test_flip_moves_the_labels_with_the_image():
         for g in range(2):
             x, y = batch["center_px"][n, g].astype(int)
             batch["images"][n, y, x] = 255
-    flipped = T.augment(batch, jax.random.PRNGKey(0), T.TrainConfig(image_size=SIZE, flip_prob=1.0))
+    flipped = T.augment(batch, jax.random.PRNGKey(0), 1.0, SIZE[0])
     for n in range(4):
         for g in range(2):
             x, y = np.asarray(flipped["center_px"][n, g]).astype(int)
@@ -86,7 +86,7 @@ def test_flip_moves_the_labels_with_the_image():
     np.testing.assert_array_equal(flipped["yaw_rad"], -batch["yaw_rad"])
     np.testing.assert_array_equal(flipped["distance_m"], batch["distance_m"])
     np.testing.assert_array_equal(flipped["center_px"][..., 1], batch["center_px"][..., 1])
-    kept = T.augment(batch, jax.random.PRNGKey(0), T.TrainConfig(image_size=SIZE, flip_prob=0.0))
+    kept = T.augment(batch, jax.random.PRNGKey(0), 0.0, SIZE[0])
     np.testing.assert_array_equal(kept["images"], batch["images"])
 
 
@@ -170,3 +170,86 @@ def test_recalibrated_batchnorm_statistics_are_the_training_batch_moments(five_b
         np.testing.assert_allclose(a, (b + c) / 2, rtol=1e-5, atol=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(two.params), jax.tree_util.tree_leaves(state.params)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_only_shape_fields_are_static_other_fields_never_recompile_the_step():
+    """Seed, lambdas, rate, schedule, decay, flip, jitter, epochs, patience, threshold are data."""
+    batch = fake_arrays(8, seed=11)
+    base = T.TrainConfig(image_size=SIZE, batch_size=8)
+    variants = [
+        base,
+        T.TrainConfig(image_size=SIZE, batch_size=8, seed=7, epochs=3, patience=1, threshold=0.5,
+                      learning_rate=1e-2, lr_schedule="cosine", warmup_steps=5, weight_decay=0.0,
+                      decoupled_weight_decay=1e-4, flip_prob=0.0, brightness=0.2, contrast=0.1, saturation=0.3,
+                      lambdas=T.LossWeights(1.0, 2.0, 3.0, 4.0, 5.0), lr_boundaries=(1, 2), lr_multipliers=(0.5, 0.2),
+                      bn_recalibration_batches=0, eval_every_steps=9),
+    ]
+    assert variants[0].program == variants[1].program
+    T.train_step(T.create_train_state(jax.random.PRNGKey(0), variants[0], 4), batch)
+    size = T.train_step._cache_size()
+    for i, cfg in enumerate(variants):
+        state = T.create_train_state(jax.random.PRNGKey(i), cfg, 4 + i)  # steps_per_epoch is data too
+        state, m = T.train_step(state, batch)
+        assert np.isfinite(float(m["loss"]))
+    assert T.train_step._cache_size() == size
+    # a shape field does recompile
+    other = T.TrainConfig(image_size=SIZE, batch_size=8, grid=(2, 2))
+    T.train_step(T.create_train_state(jax.random.PRNGKey(0), other, 4), batch)
+    assert T.train_step._cache_size() == size + 1
+
+
+def test_schedules_warmup_and_cosine():
+    cfg = T.TrainConfig(learning_rate=1e-2, lr_schedule="cosine", lr_final_fraction=0.1, warmup_steps=10, epochs=11)
+    sched = T.learning_rate_schedule(cfg, steps_per_epoch=10)  # 110 steps, 100 after warm-up
+    np.testing.assert_allclose([float(sched(s)) for s in (0, 4, 9)], [1e-3, 5e-3, 1e-2], rtol=1e-5)
+    np.testing.assert_allclose(float(sched(60)), 1e-2 * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * 0.5))), rtol=1e-5)
+    np.testing.assert_allclose(float(sched(110)), 1e-3, rtol=1e-5)
+    np.testing.assert_allclose(float(sched(10_000)), 1e-3, rtol=1e-5)
+    warm_piecewise = T.learning_rate_schedule(T.TrainConfig(warmup_steps=4), 10)
+    np.testing.assert_allclose([float(warm_piecewise(s)) for s in (0, 3, 49, 50)], [2.5e-4, 1e-3, 1e-3, 1e-4], rtol=1e-5)
+
+
+def test_decoupled_weight_decay_is_adamw():
+    """With the same gradients, decoupled decay moves each conv/dense weight by -lr * decay * w."""
+    batch = fake_arrays(8, seed=2)
+    plain = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.0, weight_decay=0.0)
+    decayed = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.0, weight_decay=0.0, decoupled_weight_decay=0.05)
+    a0 = T.create_train_state(jax.random.PRNGKey(0), plain, 4)
+    b0 = T.create_train_state(jax.random.PRNGKey(0), decayed, 4)
+    p0 = jax.device_get(a0.params)
+    a, _ = T.train_step(a0, batch)
+    b, _ = T.train_step(b0, batch)
+    for layer in ("conv0", "head"):
+        for leaf in ("kernel", "bias"):
+            diff = np.asarray(b.params[layer][leaf]) - np.asarray(a.params[layer][leaf])
+            np.testing.assert_allclose(diff, -1e-3 * 0.05 * p0[layer][leaf], atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(b.params["bn0"]["scale"]), np.asarray(a.params["bn0"]["scale"]))
+
+
+def test_photometric_jitter_is_identity_at_zero_and_bounded():
+    images = jnp.asarray(fake_arrays(6, seed=4)["images"]).astype(jnp.float32) / 255.0
+    key = jax.random.PRNGKey(1)
+    np.testing.assert_array_equal(np.asarray(T.photometric(images, key, 0.0, 0.0, 0.0)), np.asarray(images))
+    out = np.asarray(T.photometric(images, key, 0.3, 0.3, 0.3))
+    assert out.min() >= 0.0 and out.max() <= 1.0
+    assert np.abs(out - np.asarray(images)).mean() > 0.01
+    # brightness only scales every pixel of an image by one factor
+    bright = np.asarray(T.photometric(images * 0.5, key, 0.3, 0.0, 0.0))
+    ratio = bright / np.maximum(np.asarray(images) * 0.5, 1e-6)
+    for n in range(6):
+        r = ratio[n][np.asarray(images)[n] > 0.1]
+        assert np.ptp(r) < 1e-4 and 0.7 - 1e-6 <= r[0] <= 1.3 + 1e-6
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("lambdas", T.LossWeights(coord=-1.0), "lambda_coord"),
+    ("learning_rate", 0.0, "learning_rate"),
+    ("epochs", 0, "epochs"),
+    ("flip_prob", 1.5, "flip_prob"),
+    ("threshold", 1.0, "threshold"),
+    ("lr_schedule", "linear", "lr_schedule"),
+    ("adam_b2", float("nan"), "adam_b2"),
+])
+def test_config_rejects_bad_values_naming_the_field(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        T.TrainConfig(**{field: value})

@@ -1,4 +1,4 @@
-"""experiments.train: checkpoints (save/restore, errors), resume after SIGKILL, TensorBoard."""
+"""experiments.train / gatejax.driver: checkpoints (save/restore, errors), resume after SIGKILL, TensorBoard."""
 
 import json
 import os
@@ -11,8 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import _trainloop
 from experiments import train as train_cli
+from gatejax import checkpoint as ck
 from gatejax import model
 from gatejax import train as T
 
@@ -56,13 +56,16 @@ def full_run(data, tmp_path_factory):
 
 KILL_SCRIPT = """
 import os, signal, sys
-from experiments import _trainloop
 from experiments import train as cli
+from gatejax import driver
+from gatejax.data import splits
 args = cli.build_parser().parse_args(sys.argv[1:])
-def kill(epoch, step):
+config = cli.config_from_args(args)
+def kill(run, step):
     if step == 5:  # epoch 2 of 3 steps each, mid-epoch; latest checkpoint is step 3
         os.kill(os.getpid(), signal.SIGKILL)
-_trainloop.train_and_evaluate(cli.config_from_args(args), args.data, args.out, progress=False, on_step=kill)
+data = splits.load_data(args.data, config.image_size, seed=config.seed)
+driver.train([config], data, [args.out], progress=False, on_step=kill)
 """
 
 
@@ -72,19 +75,19 @@ def test_sigkilled_run_resumes_and_reproduces_the_uninterrupted_run(data, full_r
     proc = subprocess.run([sys.executable, "-c", KILL_SCRIPT, "--data", str(data), "--out", str(out), *ARGS],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == -9, proc.stderr[-2000:]
-    killed_meta = _trainloop.read_meta(out / "latest")
+    killed_meta = ck.read_meta(out / "latest")
     assert killed_meta["epoch"] == 1 and not killed_meta["finished"]
 
     assert train_cli.main(["--data", str(data), "--out", str(out), *ARGS]) == 0  # the same command again
-    resumed, full = _trainloop.read_meta(out / "latest"), _trainloop.read_meta(full_run / "latest")
+    resumed, full = ck.read_meta(out / "latest"), ck.read_meta(full_run / "latest")
     # What an interrupted run reproduces: everything. The killed epoch is recomputed from its
     # start with the same batch order and augmentation keys, so the per-epoch train and
     # validation losses, the final parameters and the best epoch are bit-identical.
-    assert [h["train"] for h in resumed["history"]] == [h["train"] for h in full["history"]]
+    assert [h.get("train") for h in resumed["history"]] == [h.get("train") for h in full["history"]]
     assert [h["val"] for h in resumed["history"]] == [h["val"] for h in full["history"]]
     assert resumed["best_epoch"] == full["best_epoch"] and resumed["epoch"] == 3
-    a, _ = _trainloop.restore_checkpoint(out / "latest")
-    b, _ = _trainloop.restore_checkpoint(full_run / "latest")
+    a, _ = ck.restore_checkpoint(out / "latest")
+    b, _ = ck.restore_checkpoint(full_run / "latest")
     assert int(a.step) == int(b.step) == 9
     for x, y in zip(jax.tree_util.tree_leaves((a.params, a.batch_stats, a.opt_state)),
                     jax.tree_util.tree_leaves((b.params, b.batch_stats, b.opt_state))):
@@ -100,9 +103,9 @@ def test_sigkilled_run_resumes_and_reproduces_the_uninterrupted_run(data, full_r
 
 
 def test_finished_run_is_not_retrained_and_a_different_config_is_refused(data, full_run):
-    before = _trainloop.read_meta(full_run / "latest")
+    before = ck.read_meta(full_run / "latest")
     assert train_cli.main(["--data", str(data), "--out", str(full_run), *ARGS]) == 0
-    assert _trainloop.read_meta(full_run / "latest")["history"] == before["history"]
+    assert ck.read_meta(full_run / "latest")["history"] == before["history"]
     assert train_cli.main(["--data", str(data), "--out", str(full_run), *ARGS, "--lambda-coord", "1"]) == 2
 
 
@@ -127,10 +130,10 @@ def test_tensorboard_events_read_back_with_tensorboards_reader(full_run):
 
 
 def test_checkpoints_hold_config_camera_and_state(full_run):
-    meta = _trainloop.read_meta(full_run)  # a run folder means its best checkpoint
+    meta = ck.read_meta(full_run)  # a run folder means its best checkpoint
     assert T.TrainConfig.from_dict(meta["config"]) == config_for("x", "y")
     assert meta["camera"] is not None and "fx" in json.dumps(meta["camera"])
-    variables, config, step = _trainloop.restore_for_inference(full_run)
+    variables, config, step = ck.restore_for_inference(full_run)
     assert config.image_size == (80, 60) and step == 3 * meta["best_epoch"]
     assert json.loads((full_run / "config.json").read_text()) == meta["config"]
 
@@ -143,10 +146,10 @@ def test_save_restore_gives_identical_predictions_and_continues_identically(tmp_
     state = T.create_train_state(jax.random.PRNGKey(0), config, steps_per_epoch=3)
     for _ in range(2):
         state, _ = T.train_step(state, batch, config.lambdas)
-    _trainloop.save_checkpoint(tmp_path / "ck", state, {"format": _trainloop.FORMAT, "config": config.to_dict(),
+    ck.save_checkpoint(tmp_path / "ck", state, {"format": ck.FORMAT, "config": config.to_dict(),
                                                          "steps_per_epoch": 3})
-    restored, meta = _trainloop.restore_checkpoint(tmp_path / "ck")
-    assert restored.config == config and int(restored.step) == 2
+    restored, meta = ck.restore_checkpoint(tmp_path / "ck")
+    assert ck.config_of(meta) == config and int(restored.step) == 2 and restored.program == config.program
     images = np.asarray(batch["images"], np.float32) / 255.0
     apply_eval = jax.jit(model.apply_eval, static_argnums=2)
     np.testing.assert_array_equal(apply_eval(restored.variables, images, config.grid),
@@ -158,11 +161,11 @@ def test_save_restore_gives_identical_predictions_and_continues_identically(tmp_
 
 
 def test_missing_and_corrupted_checkpoints_give_clear_errors(full_run, tmp_path):
-    with pytest.raises(_trainloop.CheckpointError, match="does not exist"):
-        _trainloop.restore_checkpoint(tmp_path / "nope")
+    with pytest.raises(ck.CheckpointError, match="does not exist"):
+        ck.restore_checkpoint(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(_trainloop.CheckpointError, match="no checkpoint under"):
-        _trainloop.restore_checkpoint(tmp_path / "empty")
+    with pytest.raises(ck.CheckpointError, match="no checkpoint under"):
+        ck.restore_checkpoint(tmp_path / "empty")
 
     broken = tmp_path / "broken"
     shutil.copytree(full_run, broken)
@@ -170,12 +173,12 @@ def test_missing_and_corrupted_checkpoints_give_clear_errors(full_run, tmp_path)
     for f in (step_dir / "state").rglob("*"):
         if f.is_file():
             f.write_bytes(b"\x00garbage" * 7)
-    with pytest.raises(_trainloop.CheckpointError, match="could not be restored"):
-        _trainloop.restore_checkpoint(broken)
+    with pytest.raises(ck.CheckpointError, match="could not be restored"):
+        ck.restore_checkpoint(broken)
 
     (step_dir / "meta" / "metadata").write_text("{not json")
-    with pytest.raises(_trainloop.CheckpointError, match="corrupted"):
-        _trainloop.restore_checkpoint(broken)
+    with pytest.raises(ck.CheckpointError, match="corrupted"):
+        ck.restore_checkpoint(broken)
     (step_dir / "meta" / "metadata").unlink()
-    with pytest.raises(_trainloop.CheckpointError, match="no metadata"):
-        _trainloop.restore_checkpoint(step_dir)
+    with pytest.raises(ck.CheckpointError, match="no metadata"):
+        ck.restore_checkpoint(step_dir)
