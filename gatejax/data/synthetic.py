@@ -188,7 +188,10 @@ def generate_dataset(
 
     The output depends only on ``(samples, seed, size, supersample, camera)``: every
     sample draws from its own generator ``default_rng([seed, index])``, so the number of
-    worker processes does not change a byte.
+    worker processes does not change a byte. ``camera`` (default: the authors'
+    calibration) may have any size; it is scaled to ``size`` by ``fisheye.scaled``'s
+    default (nearest) convention and written as ``camera.json``; the labels are projections
+    through that very camera.
     """
     import multiprocessing as mp
     from pathlib import Path
