@@ -68,6 +68,8 @@ def guard(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str
     def wrapped(argv: Sequence[str] | None = None) -> int:
         try:
             return main(argv)
+        except SystemExit as e:  # argparse: --help (0) or a bad flag (2, message already printed)
+            return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
@@ -127,8 +129,9 @@ def _scalar_parser(name: str, kind: str):
             if kind == "floats":
                 return tuple(float(v) for v in text.split(",") if v.strip())
         except ValueError:
-            raise argparse.ArgumentTypeError(f"--{name.replace('_', '-')}: not a valid {kind[:-1] if kind.endswith('s') else kind} "
-                                             f"{'list ' if kind.endswith('s') else ''}{text!r}") from None
+            what = {"int": "integer", "float": "number", "ints": "comma-separated list of integers",
+                    "floats": "comma-separated list of numbers"}[kind]
+            raise argparse.ArgumentTypeError(f"expected a {what}, got {text!r}") from None
         if kind == "grid":
             return parse_grid(text)
         if kind == "size":

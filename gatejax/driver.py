@@ -390,8 +390,6 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                     pending = []
                 if on_step is not None:
                     on_step(0, step)
-                if not stacked and not live[0].active:
-                    break  # early-stopped by a mid-epoch validation
                 every = [r.config.eval_every_steps for r in live]
                 if not last and any(e and step % e == 0 for e in every):
                     if stacked:
@@ -406,6 +404,8 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                                 frozen[j] = r.state
                     if stacked:
                         states = parallel.stack([r.state for r in live])
+                if not stacked and not live[0].active:
+                    break  # early-stopped by a mid-epoch validation
             bar.close()
             if stacked:
                 for j, st in enumerate(parallel.unstack(states, len(live))):

@@ -1,0 +1,110 @@
+"""gatejax.driver: validation every N steps, early stopping, the flip check, inference checkpoints."""
+
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from gatejax import checkpoint as ck
+from gatejax import driver
+from gatejax import train as T
+from gatejax.data import splits
+
+QUIET = dict(progress=False, log=lambda s: None)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    from gatejax.data import synthetic
+
+    root = tmp_path_factory.mktemp("driver") / "d"
+    synthetic.generate_dataset(root, samples=40, seed=6, size=(80, 60), workers=1, progress=False)
+    return root
+
+
+def _config(**kw):
+    return T.TrainConfig(**{"image_size": (80, 60), "batch_size": 8, "epochs": 2, "bn_recalibration_batches": 2, **kw})
+
+
+def test_validation_every_n_steps_feeds_history_callback_and_best(data_root, tmp_path):
+    data = splits.load_data(data_root, (80, 60))
+    steps = len(data.train) // 8  # 3 per epoch
+    seen = []
+    meta, = driver.train([_config(eval_every_steps=2)], data, [tmp_path / "r"],
+                         on_validate=lambda i, rec: seen.append((i, rec["step"])), **QUIET)
+    # every 2 steps and at each epoch end (steps 3 and 6), once each
+    assert [s for _, s in seen] == [2, 3, 4, 6] and {i for i, _ in seen} == {0}
+    assert [h["step"] for h in meta["history"]] == [2, 3, 4, 6]
+    assert [h["epoch_end"] for h in meta["history"]] == [False, True, False, True]
+    for h in meta["history"]:
+        assert h["images"] == h["step"] * 8 and h["wall_seconds"] > 0 and h["cpu_seconds"] > 0
+    best = min(meta["history"], key=lambda h: h["val"]["loss"])
+    assert meta["best_step"] == best["step"] and steps == 3
+    state, _ = ck.restore_checkpoint(tmp_path / "r" / "best")
+    assert int(state.step) == best["step"]
+    # the best checkpoint reproduces the validation loss recorded for it (same statistics, same data)
+    result, _, _ = driver.assess(state, data, data.val, 0.7)
+    assert result["loss"]["loss"] == pytest.approx(best["val"]["loss"], rel=1e-6)
+
+
+def test_early_stopping_counts_validations(data_root, tmp_path):
+    data = splits.load_data(data_root, (80, 60))
+    # a rate this large makes the validation loss explode: no improvement after the first validation
+    meta, = driver.train([_config(epochs=5, patience=2, learning_rate=0.5, eval_every_steps=1)], data,
+                         [tmp_path / "r"], **QUIET)
+    assert meta["finished"].startswith("early stop")
+    assert meta["bad_validations"] == 2
+    assert len(meta["history"]) < 15
+    latest, lmeta = ck.restore_checkpoint(tmp_path / "r" / "latest")
+    assert int(latest.step) == meta["history"][-1]["step"]  # stopped where it stopped, not at the epoch end
+
+
+def test_flip_is_turned_off_with_a_warning_for_an_off_centre_principal_point(data_root, tmp_path):
+    shifted = tmp_path / "shifted"
+    shutil.copytree(data_root, shifted, ignore=shutil.ignore_patterns(".cache"))
+    cam = json.loads((shifted / "camera.json").read_text())
+    cam["cx"] += 1.0  # 1 px off the centre line of the 160-px stored image (0.5 px at 80 px)
+    (shifted / "camera.json").write_text(json.dumps(cam))
+    data = splits.load_data(shifted, (80, 60))
+    logs = []
+    meta, = driver.train([_config(epochs=1)], data, [tmp_path / "r"], progress=False, log=logs.append)
+    assert any("flip turned off" in line for line in logs)
+    assert meta["flip_applied"] is False and meta["config"]["flip_prob"] == 0.5  # the config is kept as asked
+    # on the centred camera nothing is said and the flip is applied
+    logs = []
+    meta, = driver.train([_config(epochs=1)], splits.load_data(data_root, (80, 60)), [tmp_path / "c"],
+                         progress=False, log=logs.append)
+    assert not any("flip turned off" in line for line in logs) and meta["flip_applied"] is True
+
+
+def test_dataset_without_a_camera_says_so_and_records_the_default(data_root, tmp_path):
+    bare = tmp_path / "bare"
+    shutil.copytree(data_root, bare, ignore=shutil.ignore_patterns(".cache"))
+    (bare / "camera.json").unlink()
+    logs = []
+    meta, = driver.train([_config(epochs=1)], splits.load_data(bare, (80, 60)), [tmp_path / "r"],
+                         progress=False, log=logs.append)
+    assert any("no camera.json" in line for line in logs)
+    assert meta["camera_source"].startswith("authors") and meta["camera"]["width"] == 80
+
+
+def test_inference_checkpoint_round_trip_and_refuses_resume(data_root, tmp_path):
+    data = splits.load_data(data_root, (80, 60))
+    meta, = driver.train([_config(epochs=1)], data, [tmp_path / "r"], **QUIET)
+    state, config, _ = driver.best_state(tmp_path / "r")
+    ck.save_inference(tmp_path / "inf", state.variables, int(state.step),
+                      {"config": config.to_dict(), "camera": meta["camera"], "data": meta["data"]})
+    variables, config2, step = ck.restore_for_inference(tmp_path / "inf")
+    assert config2 == config and step == int(state.step)
+    for a, b in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(state.variables)):
+        np.testing.assert_array_equal(a, b)
+    size = sum(p.stat().st_size for p in (tmp_path / "inf").rglob("*") if p.is_file())
+    assert size < 1_000_000
+    with pytest.raises(ck.CheckpointError, match="inference checkpoint"):
+        ck.restore_checkpoint(tmp_path / "inf")
+    loaded, _, lmeta = driver.load_for_eval(tmp_path / "inf")
+    a, _, _ = driver.assess(loaded, data, data.test, 0.7)
+    b, _, _ = driver.assess(state, data, data.test, 0.7)
+    assert a["overall"] == b["overall"] and lmeta["format"] == ck.INFERENCE_FORMAT
