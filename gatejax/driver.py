@@ -126,12 +126,14 @@ def validate(state: T.TrainState, config: T.TrainConfig, data: Data, indices: np
     """Re-estimate BatchNorm statistics, then :func:`assess` the validation split.
 
     Returns ``(state, summary, pred, target)``: the state with the new statistics (training
-    continues from it), and ``summary`` = the Eq. 1 terms and the overall Table I metrics.
+    continues from it), and ``summary`` = the Eq. 1 terms, the overall Table I metrics, and
+    ``summary["labels"][label]`` the same metrics per scene label.
     """
     state = recalibrate(state, config, data)
     indices = data.val if indices is None else indices
     result, pred, target = assess(state, data, indices, config.threshold, config.lambdas)
-    summary = {**result["loss"], **{k: result["overall"][k] for k in SUMMARY_KEYS}}
+    summary = {**result["loss"], **{k: result["overall"][k] for k in SUMMARY_KEYS},
+               "labels": {label: {k: m[k] for k in SUMMARY_KEYS} for label, m in result["labels"].items()}}
     return state, summary, pred, target
 
 
@@ -326,7 +328,8 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
         r.state, val, pred, target = validate(r.state, r.train_config, data)
         step = int(r.state.step)
         for k, v in val.items():
-            r.writer.add_scalar(f"val/{k}", v, step)
+            if k != "labels":
+                r.writer.add_scalar(f"val/{k}", v, step)
         if len(preview):
             k = len(preview)
             r.writer.add_image("val/centres", draw_centres(data.arrays["images"][preview], pred[:k], target[:k],
