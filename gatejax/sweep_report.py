@@ -1,0 +1,150 @@
+"""Sweep reports: CSV rows, the Markdown table (mean +- std over seeds, Table I per label), plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gatejax.sweep import METRIC_KEYS
+
+
+def flatten(result: dict[str, Any], keys: list[str]) -> dict[str, Any]:
+    """One CSV row: identity, varied values, overall metrics, then E_c/E_d/E_theta per scene label."""
+    row = {k: result.get(k) for k in ("name", "config", "varied", *keys, "seed", "params", "epochs", "best_epoch",
+                                      "train_seconds", "strategy")}
+    for k in METRIC_KEYS:
+        row[k] = result["overall"].get(k)
+    for label, m in result["labels"].items():
+        for k in ("e_c", "e_d", "e_theta"):
+            row[f"{label}_{k}"] = m.get(k)
+    return row
+
+
+def _num(v) -> float:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return math.nan
+    return v
+
+
+def aggregate(results: list[dict[str, Any]], keys: list[str]) -> list[dict[str, Any]]:
+    """Mean and standard deviation over seeds per configuration (std = 0 with one seed)."""
+    groups: dict[str, list[dict]] = {}
+    for r in results:
+        groups.setdefault(r["config"], []).append(flatten(r, keys))
+    out = []
+    for name, rows in groups.items():
+        agg = {k: rows[0][k] for k in ("config", "varied", *keys, "params")}
+        agg["seeds"] = len(rows)
+        numeric = [k for k in rows[0] if k not in agg and k not in ("name", "seed", "strategy")]
+        for k in numeric:
+            vals = np.array([_num(r.get(k)) for r in rows], np.float64)
+            finite = np.isfinite(vals)
+            agg[k] = float(np.mean(vals[finite])) if finite.any() else math.nan
+            agg[k + "_std"] = float(np.std(vals[finite])) if finite.any() else math.nan
+        out.append(agg)
+    return out
+
+
+def write_csv(path: Path, results: list[dict[str, Any]], keys: list[str]) -> None:
+    rows = [flatten(r, keys) for r in results]
+    names = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=names)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _pm(agg, key, fmt="{:.3f}"):
+    v, s = agg.get(key, math.nan), agg.get(key + "_std", math.nan)
+    if v is None or not math.isfinite(v):
+        return "-"
+    return fmt.format(v) + (f" ± {fmt.format(s)}" if agg["seeds"] > 1 and math.isfinite(s) else "")
+
+
+def write_markdown(path: Path, results: list[dict[str, Any]], spec: dict[str, Any], info: dict[str, Any],
+                   keys: list[str]) -> str:
+    from gatejax import metrics as gm
+
+    aggs = aggregate(results, keys)
+    labels = gm.label_order(label for r in results for label in r["labels"])
+    base = {k: v for k, v in spec["base"].items()}
+    lines = [
+        "# GateNet sweep", "",
+        f"Data: {info['data']} ({info['n_train']} train / {info['n_val']} val / {info['n_test']} test). "
+        f"Recipe {spec['recipe']}, base {json.dumps({k: _fmt(v) for k, v in base.items()})}, mode {spec['mode']}, "
+        f"seeds {list(spec['seeds'])}. Strategy: {info['strategy']} on {info['machine']}. "
+        "Metrics on the test split of each run's best-validation checkpoint (Eq. 2 on gate cells; "
+        "precision/recall of cells at the run's confidence threshold). Values are mean ± std over seeds.", "",
+        "| config | varied | params | epochs | train s | E_c | E_d (m) | E_θ (rad) | precision | recall | FN % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in aggs:
+        lines.append(
+            f"| {a['config']} | {a['varied']} | {a['params']:,} | {_pm(a, 'epochs', '{:.1f}')} | "
+            f"{_pm(a, 'train_seconds', '{:.0f}')} | {_pm(a, 'e_c')} | {_pm(a, 'e_d')} | {_pm(a, 'e_theta')} | "
+            f"{_pm(a, 'precision', '{:.2f}')} | {_pm(a, 'recall', '{:.2f}')} | {_pm(a, 'false_negative_pct', '{:.1f}')} |")
+    lines += ["", "Per scene label, E_c / E_d / E_θ (Table I layout):", "",
+              "| config | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    for a in aggs:
+        cells = [f"{_pm(a, l + '_e_c', '{:.2f}')} / {_pm(a, l + '_e_d', '{:.2f}')} / {_pm(a, l + '_e_theta', '{:.2f}')}"
+                 for l in labels]
+        lines.append(f"| {a['config']} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    path.write_text(text)
+    return text
+
+
+def _order_key(value: str):
+    parts = value.replace("x", ",").split(",")
+    try:
+        return (0, float(np.prod([float(p) for p in parts])))
+    except ValueError:
+        return (1, value)
+
+
+def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str]) -> list[Path]:
+    """PNG plots: each metric against each varied field (the others at the base)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    aggs = aggregate(results, keys)
+    written = []
+    for key in keys:
+        pts = [a for a in aggs if a["varied"] in (key, "base", "grid")]
+        if len({a[key] for a in pts}) < 2:
+            continue
+        if any(a["varied"] == "grid" for a in pts):  # full product: the others at their first values
+            others = {k: min((a[k] for a in pts), key=_order_key) for k in keys if k != key}
+            pts = [a for a in pts if all(a[k] == v for k, v in others.items())]
+        xs = sorted({a[key] for a in pts}, key=_order_key)
+        numeric = all(_order_key(x)[0] == 0 and "x" not in x and "," not in x for x in xs)
+        fig, axs = plt.subplots(1, len(METRIC_KEYS), figsize=(3.2 * len(METRIC_KEYS), 3.0))
+        for ax, metric in zip(axs, METRIC_KEYS):
+            by = {a[key]: a for a in pts}
+            ys = [by[x].get(metric, math.nan) for x in xs]
+            es = [by[x].get(metric + "_std", 0.0) for x in xs]
+            pos = np.asarray([float(x) for x in xs]) if numeric else np.arange(len(xs))
+            ax.errorbar(pos, ys, yerr=es, marker="o", capsize=3)
+            if not numeric:
+                ax.set_xticks(pos, xs)
+            elif pos.min() > 0 and pos.max() / pos.min() >= 10:
+                ax.set_xscale("log")
+            ax.set_title(metric)
+            ax.set_xlabel(key)
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = plot_dir / f"{key}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+    return written
