@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from gatejax import calibration as cal
+from gatejax import calibration_scenes as scenes
 from gatejax import fisheye as fe
+from tests._checkpoints import assert_clear_error, run_cli, write_checkpoint
 
 SIZE = (1440, 1080)
-BOARD = cal.checkerboard_points(9, 6, 0.08)
+BOARD = scenes.checkerboard_points(9, 6, 0.08)
 NUM_VIEWS = 12
 
 
@@ -28,7 +30,7 @@ def planar():
     the board poses R (V, 3, 3), t (V, 3)."""
     with jax.enable_x64(True):
         camera = fe.authors_camera(SIZE)
-        R, t, pixels = cal.synthetic_board_views(camera, BOARD, NUM_VIEWS,
+        R, t, pixels = scenes.synthetic_board_views(camera, BOARD, NUM_VIEWS,
                                                  np.random.default_rng(3))
         return np.asarray(cal.camera_to_vector(camera)), pixels, R, t
 
@@ -90,9 +92,9 @@ def flight():
 
 
 def _flight_problem(num_frames=60):
-    centres, yaws, coef = cal.circle_track()
-    points = jnp.asarray(cal.gate_points(centres, yaws))
-    poses = jax.tree.map(jnp.asarray, cal.circle_flight(num_frames, np.random.default_rng(1),
+    centres, yaws, coef = scenes.circle_track()
+    points = jnp.asarray(scenes.gate_points(centres, yaws))
+    poses = jax.tree.map(jnp.asarray, scenes.circle_flight(num_frames, np.random.default_rng(1),
                                                         height_coef=coef))
     truth = jnp.concatenate([cal.camera_to_vector(fe.authors_camera(SIZE)),
                              cal.mount_to_vector(fe.Mount())])
@@ -212,12 +214,70 @@ def test_posterior_covariance_of_linear_least_squares():
 def test_cli_help_and_unknown_study(capsys, tmp_path):
     from experiments import calibrate
 
-    with pytest.raises(SystemExit) as e:
-        calibrate.main(["--help"])
-    assert e.value.code == 0 and "--study" in capsys.readouterr().out
-    with pytest.raises(SystemExit) as e:
-        calibrate.main(["--study", "nope", "--out", str(tmp_path)])
-    assert e.value.code == 2 and "unknown study 'nope'" in capsys.readouterr().err
+    assert calibrate.main(["--help"]) == 0 and "--study" in capsys.readouterr().out
+    code = calibrate.main(["--study", "nope", "--out", str(tmp_path)])
+    assert_clear_error(code, capsys.readouterr().err, "unknown study 'nope'")
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--study", "intrinsics", "--noise-px", "-0.5"], "--noise-px must be >= 0, got -0.5"),
+    (["--study", "mount", "--noise-px", "nan"], "--noise-px must be >= 0, got nan"),
+    (["--study", "intrinsics", "--trials", "1"], "--trials must be >= 2"),
+    (["--study", "mount", "--checkpoint", "x"], "--checkpoint is used by the pipeline study only"),
+])
+def test_cli_bad_arguments(capsys, tmp_path, argv, fragment):
+    from experiments import calibrate
+
+    code = calibrate.main(argv + ["--out", str(tmp_path / "o")])
+    assert_clear_error(code, capsys.readouterr().err, fragment)
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_checkpoint_errors_are_one_line(capsys, tmp_path):
+    from experiments import calibrate
+
+    (tmp_path / "empty").mkdir()
+    for ckpt, fragment in ((tmp_path / "nope", "does not exist"), (tmp_path / "empty", "no checkpoint under")):
+        code = calibrate.main(["--study", "pipeline", "--checkpoint", str(ckpt), "--out", str(tmp_path / "o")])
+        assert_clear_error(code, capsys.readouterr().err, fragment)
+    proc = run_cli("experiments.calibrate", "--study", "pipeline", "--checkpoint", tmp_path / "empty",
+                   "--out", tmp_path / "o")
+    assert_clear_error(proc, proc.stderr, "no checkpoint under")
+
+
+def test_pipeline_says_when_the_checkpoint_has_no_camera(capsys, tmp_path):
+    from experiments import calibrate
+
+    write_checkpoint(tmp_path / "run", grid=(2, 2))
+    args = calibrate.parse_args(["--study", "pipeline", "--checkpoint", str(tmp_path / "run"),
+                                 "--out", str(tmp_path / "o"), "--quiet"])
+    detector = calibrate.pipeline_detector(args)
+    assert capsys.readouterr().out == (f"note: checkpoint {tmp_path / 'run'} has no camera: using the "
+                                       "authors' calibration scaled to 160x120\n")
+    assert fe.camera_to_dict(detector.camera) == fe.camera_to_dict(fe.authors_camera((160, 120)))
+    assert detector.grid == (2, 2)
+    camera = fe.camera_to_dict(fe.authors_camera((320, 240)))
+    write_checkpoint(tmp_path / "cam", grid=(2, 2), camera=camera)
+    args.checkpoint = tmp_path / "cam"
+    calibrate.pipeline_detector(args)
+    assert capsys.readouterr().out == "pipeline camera: the checkpoint's, 160x120\n"
+
+
+def test_mount_study_end_to_end(tmp_path, capsys):
+    """A small mount study through the CLI: JSON, plot, and an estimate within its std."""
+    import json
+
+    from experiments import calibrate
+
+    assert calibrate.main(["--study", "mount", "--out", str(tmp_path), "--frames", "60", "--trials", "2",
+                           "--repeats", "1", "--quiet"]) == 0
+    out = json.loads((tmp_path / "mount.json").read_text())
+    assert out["names"] == list(cal.CALIBRATION_NAMES) and out["converged"]
+    truth, est, std = (np.asarray(out[k]) for k in ("truth", "estimate", "posterior_std"))
+    assert np.all(np.abs(est - truth) < 5 * std)
+    np.testing.assert_allclose(out["noise_free_estimate"], truth, rtol=1e-6, atol=1e-9)
+    assert (tmp_path / "mount_flight.png").stat().st_size > 20_000
+    assert "=== mount" in capsys.readouterr().out
 
 
 def test_world_covariance_is_jacobian_sandwich():
