@@ -28,6 +28,8 @@ import time
 
 import numpy as np
 
+from gatejax.cli import Parser, guard
+
 CONFIGS = [  # (G, F, T)
     (4, 1, 500),
     (4, 16, 500),
@@ -126,6 +128,61 @@ def bench_map(G, F, T, repeats):
     return G * F * T / wall
 
 
+def filterpy_run(mean0, cov0, z, R, mask, Q, n, G):
+    """filterpy's EKF (float64) on the first ``n`` filters of ``problem``: means (n, T, 4), covs (n, T, 4, 4)."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    T = z.shape[2]
+    eye = np.eye(4)
+
+    def residual(a, b):
+        y = a - b
+        y[3] = -((-y[3] + math.pi / 2) % math.pi - math.pi / 2)
+        return y
+
+    means, covs = np.zeros((n, T, 4)), np.zeros((n, T, 4, 4))
+    for i in range(n):
+        f, g = divmod(i, G)
+        kf = ExtendedKalmanFilter(dim_x=4, dim_z=4)
+        kf.x = mean0[f, g].reshape(4, 1).copy()
+        kf.P = cov0[f, g].copy()
+        kf.Q = Q
+        for t in range(T):
+            kf.predict()
+            if mask[f, g, t]:
+                kf.update(z[f, g, t].reshape(4, 1), lambda x: eye, lambda x: x, R=R[f, g, t], residual=residual)
+            means[i, t], covs[i, t] = kf.x[:, 0], kf.P
+    return means, covs
+
+
+def agreement(G=4, F=4, T=500, x64=False) -> dict:
+    """Largest difference between ``jit(ekf.filter_sequence)`` (float32, or float64 with
+    ``x64``) and filterpy (float64) on every filter of a (G, F, T) world-model problem:
+    mean position (m), yaw (rad, modulo pi), covariance entries relative to
+    sqrt(P_ii P_jj)."""
+    import jax
+    import jax.numpy as jnp
+
+    from gatejax import ekf
+
+    mean0, cov0, z, R, mask, Q = problem(G, F, T, seed=1)
+    with jax.enable_x64(x64):
+        run = jax.jit(lambda m, P, z_t, R_t, mask_t, Q_: ekf.filter_sequence(
+            ekf.GaussState(m, P), z_t, R_t, mask_t, Q_, "world", (), math.pi))
+        out = run(*(jnp.asarray(a) for a in (mean0, cov0, np.moveaxis(z, 2, 0), np.moveaxis(R, 2, 0),
+                                             np.moveaxis(mask, 2, 0), Q)))
+        dtype = str(out.mean.dtype)
+        mean = np.moveaxis(np.asarray(out.mean, np.float64), 0, 2).reshape(G * F, T, 4)
+        cov = np.moveaxis(np.asarray(out.cov, np.float64), 0, 2).reshape(G * F, T, 4, 4)
+    ref_mean, ref_cov = filterpy_run(mean0, cov0, z, R, mask, Q, G * F, G)
+    d_yaw = -((-(mean[..., 3] - ref_mean[..., 3]) + math.pi / 2) % math.pi - math.pi / 2)
+    scale = np.sqrt(np.einsum("...ii,...jj->...ij", ref_cov, ref_cov))
+    return {"dtype": dtype, "filters": G * F, "steps": T, "updates": int(mask.sum()),
+            "max_abs_mean_position_m": float(np.abs(mean[..., :3] - ref_mean[..., :3]).max()),
+            "max_abs_mean_yaw_rad": float(np.abs(d_yaw).max()),
+            "max_rel_cov": float((np.abs(cov - ref_cov) / scale).max())}
+
+
 def bench_filterpy(G, F, T, max_filters):
     from filterpy.kalman import ExtendedKalmanFilter
 
@@ -157,8 +214,9 @@ def bench_filterpy(G, F, T, max_filters):
     return n * T / wall, n * T / cpu, n
 
 
+@guard
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.ekf", description=__doc__.split("\n")[0])
+    p = Parser(prog="python -m benchmarks.ekf", description=__doc__.split("\n")[0])
     p.add_argument("--json", type=str, default=None, help="write the results here")
     p.add_argument("--quick", action="store_true", help="two small configurations only")
     p.add_argument("--repeats", type=int, default=3)
@@ -179,6 +237,11 @@ def main(argv=None) -> int:
                    load_average_1min_at_start=os.getloadavg()[0])
     print(f"machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']} "
           f"({machine['backend']}), jnp {machine['dtype']}, filterpy float64", flush=True)
+    agree = [agreement(x64=False), agreement(x64=True)]
+    print("agreement with filterpy (float64), every filter of G=4 x F=4, T=500 (world model):")
+    for a in agree:
+        print(f"  jnp {a['dtype']}: max |mean - filterpy| {a['max_abs_mean_position_m']:.1e} m, "
+              f"{a['max_abs_mean_yaw_rad']:.1e} rad; max |cov - filterpy| / sqrt(P_ii P_jj) {a['max_rel_cov']:.1e}")
     rows = []
     configs = QUICK if args.quick else CONFIGS
     head = (f"{'G':>3} {'F':>5} {'T':>4} {'GxF':>6} | {'jnp':>9} {'filterpy':>9} {'ratio':>6} | "
@@ -210,7 +273,7 @@ def main(argv=None) -> int:
               f"per CPU-second (goal >= 100x)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"machine": machine, "rows": rows}, f, indent=1)
+            json.dump({"machine": machine, "agreement_with_filterpy": agree, "rows": rows}, f, indent=1)
         print(f"wrote {args.json}")
     return 0
 

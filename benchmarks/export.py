@@ -30,7 +30,7 @@ import numpy as np
 from gatejax import export as gx
 from gatejax import inference, model
 from gatejax import onnx_export as ox
-from gatejax.cli import guard, parse_grid
+from gatejax.cli import Parser, guard, parse_grid
 from gatejax.machine import describe
 from gatejax.train import TrainConfig
 
@@ -91,7 +91,7 @@ def positive_ints(text: str) -> list[int]:
 
 @guard
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.export", description=__doc__.splitlines()[0])
+    ap = Parser(prog="python -m benchmarks.export", description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=str, default=None, help="write the results here")
     ap.add_argument("--grid", type=parse_grid, default=(3, 4), help="grid RxC (default 3x4; ignored with --checkpoint)")
     ap.add_argument("--checkpoint", type=Path, default=None, help="export this checkpoint (default: random weights; "

@@ -12,6 +12,13 @@ For each N: points/s of
 Each number is the median of ``--repeats`` timed calls after a warm-up (compile) call;
 the methods take turns within each repeat (fair on a shared, busy machine).
 Ratio = points/s / cv2's points/s at the same N (> 1 is faster than cv2).
+
+Before the timings it prints (and saves) the agreement with OpenCV, float64 and float32,
+on ``--agreement-points`` pixels uniform over the whole image plus its four corners
+(``-0.5``/``W - 0.5``: about 80 degrees off axis for the authors' camera): ``project`` vs
+``cv2.fisheye.projectPoints`` (px) on the rays of those pixels, and ``pixel_rays`` vs
+``cv2.fisheye.undistortPoints`` (angle between the rays, rad; and the normalised
+coordinates x/z, y/z).
 """
 
 from __future__ import annotations
@@ -20,7 +27,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -31,20 +37,47 @@ import jax.numpy as jnp
 import numpy as np
 
 from gatejax import fisheye as fe
+from gatejax.cli import Parser, guard
 
 
 def machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f
-                       if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "load_avg_1m": os.getloadavg()[0],
-            "jax": jax.__version__, "backend": jax.default_backend(),
-            "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(),
-            "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    from gatejax.machine import describe
+
+    return {**describe(), "load_avg_1m": os.getloadavg()[0], "opencv": cv2.__version__,
+            "opencv_threads": cv2.getNumThreads()}
+
+
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-15)
+
+
+def agreement(camera, n: int, seed: int = 0) -> dict:
+    """Largest differences from cv2.fisheye on ``n`` pixels uniform over the whole image and
+    its four outer corners, in float64 and float32 (see the module docstring)."""
+    K, D = fe.to_k_d(camera)
+    w, h = camera.size
+    rng = np.random.default_rng(seed)
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    pixels = np.concatenate([corners, rng.uniform([-0.5, -0.5], [w - 0.5, h - 0.5], (n, 2))])
+    normalised = cv2.fisheye.undistortPoints(pixels[:, None], K, D, criteria=UNDISTORT_CRITERIA)[:, 0]
+    rays_cv = np.concatenate([normalised, np.ones((len(pixels), 1))], 1)
+    rays_cv /= np.linalg.norm(rays_cv, axis=1, keepdims=True)
+    points = rays_cv * rng.uniform(0.2, 30.0, (len(pixels), 1))
+    projected_cv = cv2.fisheye.projectPoints(points[:, None], np.zeros(3), np.zeros(3), K, D)[0][:, 0]
+    out = {"points": len(pixels), "max_off_axis_deg": float(np.degrees(np.arccos(rays_cv[:, 2].min()))),
+           "corner_off_axis_deg": np.degrees(np.arccos(rays_cv[:4, 2])).round(3).tolist()}
+    for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+        projected = np.asarray(fe.project(camera, jnp.asarray(points, dtype)), np.float64)
+        rays, valid = fe.pixel_rays(camera, jnp.asarray(pixels, dtype))
+        rays = np.asarray(rays, np.float64)
+        # atan2(|a x b|, a . b): accurate for tiny angles, unlike arccos
+        angle = np.arctan2(np.linalg.norm(np.cross(rays, rays_cv), axis=1), np.sum(rays * rays_cv, 1))
+        out[name] = {
+            "project_max_abs_px": float(np.abs(projected - projected_cv).max()),
+            "backproject_max_angle_rad": float(angle.max()),
+            "backproject_max_abs_normalised": float(np.abs(rays[:, :2] / rays[:, 2:] - normalised).max()),
+            "all_valid": bool(np.all(valid)),
+        }
+    return out
 
 
 def authors_backproject_point(u, v, distance_m, fx, fy, cx, cy, k1, k2, k3, k4):
@@ -156,28 +189,53 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+def positive_ints(text: str) -> list[int]:
+    """``'1,100,1e6'`` -> ``[1, 100, 1000000]``; every value a positive integer."""
+    try:
+        values = [int(float(v)) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated sizes such as 1,100,1e6, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be >= 1, got {text!r}")
+    return values
+
+
+@guard
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m benchmarks.fisheye", description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write results to this JSON file")
-    parser.add_argument("--sizes", default="1,100,10000,1000000")
+    parser.add_argument("--sizes", type=positive_ints, default=[1, 100, 10000, 1000000])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--python-max", type=int, default=10_000,
                         help="largest N run through the Python loop; above: extrapolated")
+    parser.add_argument("--agreement-points", type=int, default=100_000,
+                        help="pixels for the agreement with OpenCV (plus the four corners)")
     args = parser.parse_args(argv)
+    if args.repeats < 1 or args.python_max < 1 or args.agreement_points < 0:
+        parser.error("--repeats and --python-max must be >= 1, --agreement-points >= 0")
     # float64 available for the jnp-f64 column; float32 inputs still compute in float32
     # (gatejax.fisheye follows the input dtype). Set once: toggling per call is slow.
     jax.config.update("jax_enable_x64", True)
-    sizes = [int(float(s)) for s in args.sizes.split(",")]
+    sizes = args.sizes
     info = machine()
     print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_avg_1m']:.1f}, "
           f"jax {info['jax']} ({info['backend']}), opencv {info['opencv']} "
           f"({info['opencv_threads']} threads)")
+    agree = agreement(fe.authors_camera(), args.agreement_points)
+    print(f"agreement with cv2.fisheye, authors' camera 160x120, {agree['points']} pixels over the whole "
+          f"image (corners {', '.join(f'{a:.1f}' for a in agree['corner_off_axis_deg'])} deg off axis):")
+    for name in ("float64", "float32"):
+        a = agree[name]
+        print(f"  {name}: project vs projectPoints max {a['project_max_abs_px']:.1e} px; pixel_rays vs "
+              f"undistortPoints max {a['backproject_max_angle_rad']:.1e} rad "
+              f"({a['backproject_max_abs_normalised']:.1e} in x/z, y/z); all valid: {a['all_valid']}")
     rows = run(sizes, args.repeats, args.python_max)
     print(table(rows))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"benchmark": "fisheye-backproject", "machine": info,
                        "repeats": args.repeats, "camera": "gatenet-authors 160x120",
+                       "agreement_with_cv2": agree,
                        "results": rows}, f, indent=2)
     return 0
 

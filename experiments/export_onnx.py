@@ -26,7 +26,7 @@ import numpy as np
 
 from gatejax import fisheye, inference
 from gatejax import onnx_export as ox
-from gatejax.cli import UsageError, guard, parse_grid
+from gatejax.cli import UsageError, Parser, guard, parse_grid
 from gatejax.train import TrainConfig
 
 
@@ -69,7 +69,7 @@ def read_camera(path: Path, size) -> fisheye.Camera:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m experiments.export_onnx", description=__doc__.splitlines()[0])
+    ap = Parser(prog="python -m experiments.export_onnx", description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, help="training checkpoint to export")
     src.add_argument("--init-steps", type=int, metavar="K",

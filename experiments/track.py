@@ -56,12 +56,12 @@ import numpy as np
 from gatejax import fisheye, inference
 from gatejax import flight as fl
 from gatejax import track as tr
-from gatejax.cli import guard
+from gatejax.cli import Parser, guard
 from gatejax.track import ORIENTATION_CHANGES_DEG, POSITION_CHANGES_M
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="python -m experiments.track",
         description="Gate mapping (per-gate EKF) on a simulated flight through a 4-gate track.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -58,17 +58,12 @@ def run_cli(module: str, *argv: str, timeout: float = 300) -> subprocess.Complet
 
 
 def assert_clear_error(proc_or_code, err: str, *fragments: str) -> None:
-    """Exit code 2, no traceback, one ``error:`` line naming every fragment.
-
-    A guard error is the only stderr line; an argparse error is its usage (which may wrap)
-    followed by the ``prog: error: ...`` line.
-    """
+    """Exit code 2, no traceback, and stderr exactly one ``error:`` line naming every fragment
+    (the guard's ``error: ...`` or the parser's ``prog: error: ... (see --help)``)."""
     code = proc_or_code if isinstance(proc_or_code, int) else proc_or_code.returncode
     assert code == 2, (code, err)
     assert "Traceback" not in err, err
     lines = [line for line in err.splitlines() if line.strip()]
-    errors = [line for line in lines if "error:" in line]
-    assert len(errors) == 1, err
-    assert errors[0] == lines[-1] and (len(lines) == 1 or lines[0].startswith("usage:")), err
+    assert len(lines) == 1 and "error: " in lines[0], err
     for f in fragments:
-        assert f in errors[0], (f, err)
+        assert f in lines[0], (f, err)

@@ -339,3 +339,103 @@ def test_batched_filter_equals_per_gate_and_vmap(model):
             jnp.asarray(R[:, f]), jnp.asarray(mask[:, f]))
         np.testing.assert_allclose(out.mean[:, f], vm.mean, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(out.cov[:, f], vm.cov, rtol=1e-12, atol=1e-14)
+        # and filter (f, g) run on its own (no batch axes)
+        one = run(ekf.GaussState(jnp.asarray(mean0[f, g]), jnp.asarray(cov0[f, g])), jnp.asarray(z[:, f, g]),
+                  jnp.asarray(R[:, f, g]), jnp.asarray(mask[:, f, g]), jnp.asarray(Q), model=model, h_args=h_args)
+        np.testing.assert_allclose(out.mean[:, f, g], one.mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out.cov[:, f, g], one.cov, rtol=1e-12, atol=1e-14)
+
+
+def np_camera_measurement(x, pose, camera):
+    """Independent float64 h(x) of the camera model: numpy frames and cv2.fisheye.projectPoints."""
+    p_cam = np_world_to_camera(np.asarray(x[:3])[None], pose)
+    px = cv2.fisheye.projectPoints(p_cam[:, None], np.zeros(3), np.zeros(3), *fe.to_k_d(camera))[0][0, 0]
+    return np.array([px[0], px[1], np.linalg.norm(p_cam), x[3] - float(pose.yaw_rad)])
+
+
+def np_jacobian(fn, x, rel_step=1e-6):
+    """Central differences, float64."""
+    cols = []
+    for j in range(len(x)):
+        h = rel_step * max(1.0, abs(x[j]))
+        e = np.zeros(len(x))
+        e[j] = h
+        cols.append((fn(x + e) - fn(x - e)) / (2 * h))
+    return np.stack(cols, -1)
+
+
+def _filterpy_map(init_mean, init_cov, Q, out, raw, poses, model, camera, period):
+    """filterpy (float64), gate by gate, fed the detections the run fused into each gate;
+    the camera model's h is numpy + cv2 and its H central differences (no JAX)."""
+    G, T = init_mean.shape[0], out.association.gate_mask.shape[0]
+    noise = ekf.default_noise()
+    means, covs = [], []
+    for g in range(G):
+        k = out.association.det_of_gate[:, g]
+        z_world = out.det_world[np.arange(T), k].astype(np.float64)
+        z_raw = raw[np.arange(T), k].astype(np.float64)
+        R = np.asarray(ekf.measurement_noise(jnp.asarray(z_raw[:, 2], jnp.float32), noise, model), np.float64)
+        if model == "world":
+            z, hx, hjac = z_world, (lambda x, i: x), (lambda x, i: np.eye(4))
+        else:
+            z = z_raw
+            hx = lambda x, i: np_camera_measurement(x, pose_at(poses, i), camera)
+            hjac = lambda x, i: np_jacobian(lambda y: hx(y, i), x)
+        init = ekf.GaussState(init_mean[g].astype(np.float64), init_cov[g].astype(np.float64))
+        m, P = run_filterpy(init, Q.astype(np.float64), z, R, out.association.gate_mask[:, g], hx, hjac, period)
+        means.append(m)
+        covs.append(P)
+    return np.stack(means, 1), np.stack(covs, 1)
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+def test_float32_map_as_experiments_track_runs_it_matches_filterpy(model):
+    """The float32 filter of experiments.track (``gatejax.track.run_flights``: jit(vmap(run_map)),
+    oracle detections on the 4-gate flight) against filterpy in float64, gate by gate, with
+    the detections the float32 run associated to each gate."""
+    from gatejax import flight as fl
+    from gatejax import track as tr
+
+    rate, seed = 50.0, 0
+    gates = fl.default_track()
+    flight = fl.fly(gates, 1, 2.0, rate)
+    cmap = fl.coarse_map(np.random.default_rng(seed), gates, 0.4, 0.15)
+    detector = tr.oracle_detector(fe.authors_camera(), 1.0)
+    out, _ = tr.run_flights([flight], [cmap], detector, rate_hz=rate, model=model, position_std_m=0.4,
+                            yaw_std_rad=0.15, seed=seed)
+    out = jax.tree_util.tree_map(lambda a: a[0], out)
+    assert out.posterior.mean.dtype == np.float32
+    fused = out.association.gate_mask
+    assert fused.sum() > 500 and fused.any(axis=0).all()
+    # the same detections (run_flights' key for flight 0) and the float32 prior it started from
+    poses = fe.Pose(*(jnp.asarray(a, jnp.float32) for a in
+                      (flight.position_m, *flight.ypr_rad.T)))
+    raw = np.asarray(detector(jax.random.split(jax.random.PRNGKey(seed), 1)[0], flight.gates_true, poses).raw)
+    init = ekf.initial_map(jnp.asarray(cmap, jnp.float32), 0.4, 0.15)
+    config = ekf.default_config(rate)
+    ref_mean, ref_cov = _filterpy_map(np.asarray(init.mean), np.asarray(init.cov), np.asarray(config.Q), out, raw,
+                                      poses, model, detector.camera, math.pi)
+    mean, cov = out.posterior.mean.astype(np.float64), out.posterior.cov.astype(np.float64)
+    err_pos = np.abs(mean[..., :3] - ref_mean[..., :3]).max()
+    err_yaw = np.abs(np_wrap(mean[..., 3] - ref_mean[..., 3], math.pi)).max()
+    err_cov = (np.abs(cov - ref_cov) / np.sqrt(np.einsum("...ii,...jj->...ij", ref_cov, ref_cov))).max()
+    print(f"{model}: float32 vs filterpy float64: max |mean| {err_pos:.2e} m, yaw {err_yaw:.2e} rad, "
+          f"cov (relative to sqrt(P_ii P_jj)) {err_cov:.2e}")
+    assert err_pos < 5e-6 and err_yaw < 5e-6 and err_cov < 5e-5
+    # the bound discriminates: 2 % more process noise moves filterpy's estimate far more
+    other_mean, _ = _filterpy_map(np.asarray(init.mean), np.asarray(init.cov), 1.02 * np.asarray(config.Q),
+                                  out, raw, poses, model, detector.camera, math.pi)
+    assert np.abs(other_mean[..., :3] - ref_mean[..., :3]).max() > 20 * err_pos
+
+
+def test_benchmark_prints_the_agreement_with_filterpy(capsys):
+    """``python -m benchmarks.ekf`` reports these figures (README), float32 and float64."""
+    from benchmarks import ekf as bench
+
+    f32, f64 = bench.agreement(G=2, F=2, T=100, x64=False), bench.agreement(G=2, F=2, T=100, x64=True)
+    assert (f32["dtype"], f64["dtype"]) == ("float32", "float64") and f32["updates"] > 200
+    assert f64["max_abs_mean_position_m"] < 1e-12 and f64["max_rel_cov"] < 1e-12
+    assert 1e-9 < f32["max_abs_mean_position_m"] < 1e-5 and 1e-9 < f32["max_rel_cov"] < 1e-5
+    assert bench.main(["--repeats", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--repeats" in err and "Traceback" not in err

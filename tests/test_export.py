@@ -242,9 +242,8 @@ def test_export_cli_errors_are_one_line(tmp_path, capsys, case):
 def test_export_cli_bad_arguments(tmp_path, capsys, argv, fragment):
     from experiments import export_onnx as cli
 
-    with pytest.raises(SystemExit) as e:
-        cli.main(argv + ["--out", str(tmp_path / "m.onnx")])
-    assert_clear_error(e.value.code, capsys.readouterr().err, fragment)
+    code = cli.main(argv + ["--out", str(tmp_path / "m.onnx")])
+    assert_clear_error(code, capsys.readouterr().err, fragment)
 
 
 def test_console_errors_have_no_traceback(tmp_path):

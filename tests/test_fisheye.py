@@ -11,7 +11,7 @@ import pytest
 
 from gatejax import fisheye as fe
 
-FOV_HALF_RAD = math.radians(70.0)  # the full 140-degree field of view
+FOV_HALF_RAD = math.radians(70.0)  # a cone well inside the image (the corners are ~80 deg off axis)
 
 
 def random_points(rng, n, half_fov_rad=FOV_HALF_RAD, dist_range=(0.2, 30.0)):
@@ -48,16 +48,51 @@ CAMERAS = {
 }
 
 
+def image_points(camera, rng, n):
+    """Pixels uniform over the whole image plus its four outer corners and edge midpoints
+    (``-0.5`` / ``W - 0.5``), their rays by cv2.fisheye.undistortPoints (independent of
+    gatejax), points on them at 0.2-30 m, and each ray's angle off the optical axis."""
+    w, h = camera.size
+    lo, hi = -0.5, np.array([w - 0.5, h - 0.5])
+    rim = np.array([[lo, lo], [hi[0], lo], [lo, hi[1]], hi, [w / 2 - 0.5, lo], [w / 2 - 0.5, hi[1]],
+                    [lo, h / 2 - 0.5], [hi[0], h / 2 - 0.5]])
+    pixels = np.concatenate([rim, rng.uniform([lo, lo], hi, (n, 2))])
+    normalised = cv2_undistort(camera, pixels)
+    rays = np.concatenate([normalised, np.ones((len(pixels), 1))], 1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    dist = rng.uniform(0.2, 30.0, len(pixels))
+    return pixels, rays * dist[:, None], dist, np.degrees(np.arccos(rays[:, 2]))
+
+
+def test_samples_reach_the_image_corners():
+    """The comparisons below cover the whole image: the authors' corners are ~80 deg off axis."""
+    for name, make in CAMERAS.items():
+        camera = make()
+        pixels, _, _, angle = image_points(camera, np.random.default_rng(0), 1000)
+        corner = angle[:4]
+        assert angle.max() == corner.max() and np.all(corner >= np.percentile(angle, 99)), name
+        if name.startswith("authors"):
+            assert 79.5 < corner.min() and corner.max() < 81.0, (name, corner)
+        w, h = camera.size
+        for cx, cy in ((0, 0), (w, 0), (0, h), (w, h)):  # random samples near every corner too
+            assert np.sum(np.hypot(pixels[8:, 0] - cx, pixels[8:, 1] - cy) < 0.1 * h) > 0, (name, cx, cy)
+
+
 @pytest.mark.parametrize("name", sorted(CAMERAS))
 def test_project_matches_cv2(name):
     rng = np.random.default_rng(1)
     with jax.enable_x64(True):
         camera = CAMERAS[name]()
-        points, _ = random_points(rng, 10_000)
+        pixels, points, _, _ = image_points(camera, rng, 10_000)
+        want = cv2_project(camera, points)
+        np.testing.assert_allclose(want, pixels, atol=1e-9)  # cv2's own round trip
         ours = np.asarray(fe.project(camera, jnp.asarray(points)))
         assert ours.dtype == np.float64
-        np.testing.assert_allclose(ours, cv2_project(camera, points), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(ours, want, rtol=0, atol=1e-9)
         assert bool(jnp.all(fe.project_valid(camera, points)))
+        # float32, as the network pipeline runs it: round-off of the pixel coordinates
+        ours32 = np.asarray(fe.project(camera, jnp.asarray(points, jnp.float32)), np.float64)
+        assert np.abs(ours32 - want).max() < 4e-7 * max(camera.size)
 
 
 @pytest.mark.parametrize("name", sorted(CAMERAS))
@@ -65,16 +100,20 @@ def test_backproject_matches_cv2_undistort(name):
     rng = np.random.default_rng(2)
     with jax.enable_x64(True):
         camera = CAMERAS[name]()
-        points, dist = random_points(rng, 10_000)
-        pixels = cv2_project(camera, points)
+        pixels, points, dist, _ = image_points(camera, rng, 10_000)
         rays, valid = fe.pixel_rays(camera, jnp.asarray(pixels))
         rays = np.asarray(rays)
         assert bool(jnp.all(valid))
         np.testing.assert_allclose(rays[:, :2] / rays[:, 2:], cv2_undistort(camera, pixels),
-                                   rtol=0, atol=1e-6)
+                                   rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.linalg.norm(rays, axis=-1), 1.0, atol=1e-12)
         back, _ = fe.backproject(camera, pixels, dist)
         np.testing.assert_allclose(np.asarray(back), points, rtol=0, atol=1e-9)
+        rays32, valid32 = fe.pixel_rays(camera, jnp.asarray(pixels, jnp.float32))
+        assert bool(jnp.all(valid32))
+        rays32 = np.asarray(rays32, np.float64)
+        angle = np.arctan2(np.linalg.norm(np.cross(rays32, rays), axis=1), np.sum(rays32 * rays, 1))
+        assert angle.max() < 1e-6
 
 
 def test_roundtrip_float32():
@@ -240,3 +279,21 @@ def test_default_mount_works_in_float32_and_then_under_x64():
         b = np.asarray(fe.world_to_camera(p, pose))
         assert b.dtype == np.float64
     np.testing.assert_allclose(a, b, rtol=1e-5)
+
+
+def test_benchmark_prints_the_agreement_with_cv2(capsys):
+    """``python -m benchmarks.fisheye`` reports these figures (README); corners included."""
+    from benchmarks import fisheye as bench
+
+    with jax.enable_x64(True):
+        a = bench.agreement(fe.authors_camera(), 2000)
+    assert a["points"] == 2004 and min(a["corner_off_axis_deg"]) > 79.5
+    assert a["max_off_axis_deg"] == pytest.approx(max(a["corner_off_axis_deg"]), abs=1e-3)
+    f64, f32 = a["float64"], a["float32"]
+    assert f64["all_valid"] and f32["all_valid"]
+    assert f64["project_max_abs_px"] < 1e-12 and f64["backproject_max_angle_rad"] < 1e-14
+    assert f64["backproject_max_abs_normalised"] < 1e-12
+    assert 1e-7 < f32["project_max_abs_px"] < 1e-4 and 1e-8 < f32["backproject_max_angle_rad"] < 1e-6
+    assert bench.main(["--sizes", "0,10"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "sizes must be >= 1" in err and "Traceback" not in err

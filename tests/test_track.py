@@ -5,7 +5,6 @@ import json
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -94,9 +93,7 @@ def test_track_end_to_end(tmp_path, capsys):
     ["--oracle-noise", "1", "--checkpoint", "x"],
 ])
 def test_bad_arguments_are_clear_errors(argv, capsys):
-    with pytest.raises(SystemExit) as e:
-        track.main(argv)
-    assert_clear_error(e.value.code, capsys.readouterr().err)
+    assert_clear_error(track.main(argv), capsys.readouterr().err)
 
 
 def test_padded_flights_have_no_detections_after_their_end():
@@ -169,6 +166,4 @@ def test_console_error_has_no_traceback(tmp_path):
 
 
 def test_help():
-    with pytest.raises(SystemExit) as e:
-        track.parse_args(["--help"])
-    assert e.value.code == 0
+    assert track.main(["--help"]) == 0
