@@ -49,7 +49,7 @@ def _short(option: str) -> str:
     return option[len("lambda_"):] if option.startswith("lambda_") else option
 
 
-def _fmt(value: Any) -> str:
+def fmt(value: Any) -> str:
     if isinstance(value, (tuple, list)):
         return "x".join(map(str, value)) if len(value) == 2 and all(isinstance(v, int) for v in value) \
             else ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
@@ -177,15 +177,15 @@ def build_runs(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 combos.append((k, {**centre, k: v}))
     runs, seen = [], set()
     for varied, values in combos:
-        key = tuple((k, _fmt(v)) for k, v in values.items())
+        key = tuple((k, fmt(v)) for k, v in values.items())
         if key in seen:
             continue
         seen.add(key)
-        config_name = "-".join(f"{_short(k)}{_fmt(v)}" for k, v in values.items()) or "base"
+        config_name = "-".join(f"{_short(k)}{fmt(v)}" for k, v in values.items()) or "base"
         for seed in spec["seeds"]:
             config = cli.make_config(**{**base_options, **values, "seed": int(seed)})
             runs.append({"name": f"{config_name}-s{seed}", "config_name": config_name, "varied": varied,
-                         "values": {k: _fmt(v) for k, v in values.items()}, "seed": int(seed), "config": config})
+                         "values": {k: fmt(v) for k, v in values.items()}, "seed": int(seed), "config": config})
     return runs
 
 

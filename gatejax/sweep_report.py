@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from gatejax.sweep import METRIC_KEYS
+from gatejax.sweep import METRIC_KEYS, fmt
 
 
 def flatten(result: dict[str, Any], keys: list[str]) -> dict[str, Any]:
@@ -78,7 +78,7 @@ def write_markdown(path: Path, results: list[dict[str, Any]], spec: dict[str, An
     lines = [
         "# GateNet sweep", "",
         f"Data: {info['data']} ({info['n_train']} train / {info['n_val']} val / {info['n_test']} test). "
-        f"Recipe {spec['recipe']}, base {json.dumps({k: _fmt(v) for k, v in base.items()})}, mode {spec['mode']}, "
+        f"Recipe {spec['recipe']}, base {json.dumps({k: fmt(v) for k, v in base.items()})}, mode {spec['mode']}, "
         f"seeds {list(spec['seeds'])}. Strategy: {info['strategy']} on {info['machine']}. "
         "Metrics on the test split of each run's best-validation checkpoint (Eq. 2 on gate cells; "
         "precision/recall of cells at the run's confidence threshold). Values are mean ± std over seeds.", "",
