@@ -61,13 +61,12 @@ def _point(record: dict, t0: float, c0: float) -> dict:
             "precision": val["precision"], "recall": val["recall"], "met": target_met(val)}
 
 
-def run_recipe(name: str, overrides: dict, data, minutes: float, eval_every: int, max_steps: int | None,
-               workdir: Path, log) -> dict:
-    """Train one recipe until the target is met, the time is up or ``max_steps``; its curve."""
+def run_recipe(name: str, recipe: dict, overrides: dict, data, minutes: float, eval_every: int,
+               max_steps: int | None, workdir: Path, log) -> dict:
+    """Train one recipe (flat options) until the target is met, the time is up or ``max_steps``; its curve."""
     from gatejax import driver
-    from gatejax.train import RECIPES
 
-    options = {**RECIPES[name], **overrides, "eval_every_steps": eval_every, "patience": 10_000,
+    options = {**recipe, **overrides, "eval_every_steps": eval_every, "patience": 10_000,
                "threshold": THRESHOLD}
     config = cli.make_config(**options)
     curve: list[dict] = []
@@ -168,16 +167,34 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="also stop a recipe after this many steps")
     ap.add_argument("--epochs", type=int, default=None,
                     help="epochs of each recipe's schedule (default: the recipe's own)")
+    ap.add_argument("--candidates", type=Path, default=None,
+                    help="YAML file {name: {option: value}} of extra recipes (flat TrainConfig options over the "
+                         "defaults) to measure beside gatejax.train.RECIPES")
     ap.add_argument("--data", type=Path, default=None, help="dataset (default: the cached 10,000-sample synthetic set)")
     ap.add_argument("--samples", type=int, default=10_000, help="size of the default synthetic set (default 10000)")
     ap.add_argument("--json", type=Path, default=None, help="write the results (with the curves) here")
     ap.add_argument("--plot", type=Path, default=None, help="write the curves as PNG here")
     ap.add_argument("--workdir", type=Path, default=None, help="run folders (default: a temporary folder)")
     args = ap.parse_args(argv)
+    recipes = dict(RECIPES)
+    if args.candidates is not None:
+        import yaml
+
+        if not args.candidates.exists():
+            raise cli.UsageError(f"--candidates: {args.candidates} does not exist")
+        try:
+            extra = yaml.safe_load(args.candidates.read_text())
+        except yaml.YAMLError as e:
+            raise cli.UsageError(f"{args.candidates}: not valid YAML: {' '.join(str(e).split())}") from None
+        if not isinstance(extra, dict) or not all(isinstance(v, dict) for v in extra.values()):
+            raise cli.UsageError(f"{args.candidates}: expected {{name: {{option: value}}}}")
+        for name, options in extra.items():
+            cli.make_config(**options)  # every candidate is a valid configuration before anything runs
+        recipes.update(extra)
     names = [n for n in args.recipes.split(",") if n]
-    unknown = [n for n in names if n not in RECIPES]
+    unknown = [n for n in names if n not in recipes]
     if unknown or not names:
-        raise cli.UsageError(f"--recipes: unknown {unknown or 'empty'}; known: {sorted(RECIPES)}")
+        raise cli.UsageError(f"--recipes: unknown {unknown or 'empty'}; known: {sorted(recipes)}")
     if not args.minutes > 0 or args.eval_every < 1:
         raise cli.UsageError("--minutes must be positive and --eval-every >= 1")
 
@@ -195,9 +212,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         work = args.workdir or Path(tmp)
         for name in names:
-            print(f"recipe {name}: {json.dumps({**RECIPES[name], **overrides})}", flush=True)
-            results.append(run_recipe(name, overrides, data, args.minutes, args.eval_every, args.max_steps, work,
-                                      log=lambda s: print(s, flush=True)))
+            print(f"recipe {name}: {json.dumps({**recipes[name], **overrides})}", flush=True)
+            results.append(run_recipe(name, recipes[name], overrides, data, args.minutes, args.eval_every,
+                                      args.max_steps, work, log=lambda s: print(s, flush=True)))
     print()
     print(_table(results))
     out = {"machine": machine, "data": str(root), "target": TARGET, "threshold": THRESHOLD,
