@@ -139,7 +139,7 @@ def main(argv=None) -> int:
         if not data_root.exists():
             raise cli.UsageError(f"the dataset {data_root} that {args.checkpoint} was trained on does not exist "
                                  "(here); pass --data DIR to evaluate on another copy")
-    data = splits.load_data(data_root, config.image_size, seed=config.seed)
+    data = splits.load_data(data_root, config.image_size)
     if args.data is None and meta.get("data_fingerprint") not in (None, data.fingerprint):
         print(f"warning: {data_root} changed since training (fingerprint {meta['data_fingerprint']} then, "
               f"{data.fingerprint} now)", file=sys.stderr)

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
 
         data_root = default_dataset(samples=args.samples or DEFAULT_SAMPLES, size=tuple(config.image_size),
                                     progress=not args.quiet)
-    data = splits.load_data(data_root, config.image_size, seed=config.seed)
+    data = splits.load_data(data_root, config.image_size)
     if len(data.train) < config.batch_size:
         raise cli.UsageError(f"--batch-size {config.batch_size} is larger than the training split of "
                              f"{data_root} ({len(data.train)} samples)")

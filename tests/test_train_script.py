@@ -64,7 +64,7 @@ config = cli.config_from_args(args)
 def kill(run, step):
     if step == 5:  # epoch 2 of 3 steps each, mid-epoch; latest checkpoint is step 3
         os.kill(os.getpid(), signal.SIGKILL)
-data = splits.load_data(args.data, config.image_size, seed=config.seed)
+data = splits.load_data(args.data, config.image_size)
 driver.train([config], data, [args.out], progress=False, on_step=kill)
 """
 

@@ -76,6 +76,8 @@ def load_data(root: str | Path, image_size: tuple[int, int], seed: int = 0,
 
     The authors' format has only train and test indices; then the last 10% of a
     permutation (seeded by ``seed``) of the training indices becomes the validation split.
+    The carve is a property of the data, not of a run: every script uses the default seed,
+    so runs of any training seed, the sweep and ``experiments.evaluate`` see the same splits.
 
     Raises:
       DatasetError: a missing folder or bad files (from :func:`gatejax.data.audr.read_dataset`),
