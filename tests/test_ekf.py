@@ -66,7 +66,7 @@ def run_filterpy(init, Q, z, R, mask, hx, hjac, period):
 @pytest.mark.parametrize("model", ["world", "camera"])
 @pytest.mark.parametrize("period", [math.pi, 2 * math.pi])
 def test_matches_filterpy(model, period):
-    rng = np.random.default_rng(hash((model, period)) % 2**32)
+    rng = np.random.default_rng([["world", "camera"].index(model), round(period / math.pi)])  # not hash(): it changes per process
     with jax.enable_x64(True):
         camera = fe.authors_camera()
         mount = fe.Mount()
