@@ -312,3 +312,70 @@ def test_batches_are_deterministic_and_cover_the_epoch():
     assert not all((x == y).all() for x, y in zip(a, c))
     full = np.concatenate(list(batching.batches(100, 32, seed=3, epoch=1, drop_last=False)))
     assert sorted(full.tolist()) == list(range(100))
+
+
+# ----------------------------------------------------------------------------- gate corners
+
+
+def _corner_folder(tmp_path):
+    """A 320x240 dataset whose gates carry the corner keys (one gate without them)."""
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(3)]
+    corners = np.array([[10.0, 20.0], [90.5, 21.0], [91.0, 100.25], [-4.0, 99.0]])
+    vis = [True, True, False, False]
+    g0 = {**audr.gate_record((50.0, 60.0), 3.0, 0.1, (0, 0, 90, 100)), **audr.corner_record(corners, vis)}
+    g1 = {**audr.gate_record((200.0, 30.0), 5.0, -0.2, (150, 0, 250, 80)), **audr.corner_record(corners + 100, [True] * 4)}
+    plain = audr.gate_record((300.0, 200.0), 9.0, 0.0, (280, 180, 319, 239))
+    samples = [{"image": "a.png", "annotations": [g0, plain]}, {"image": "b.png", "annotations": []},
+               {"image": "c.png", "annotations": [plain, g1]}]
+    audr.write_dataset(tmp_path / "ds", images, samples, audr.split_indices(3, 0), fisheye.authors_camera((320, 240)))
+    return tmp_path / "ds", corners, vis
+
+
+@pytest.mark.parametrize("interpolation", ["nearest", "linear"])
+def test_corners_are_read_and_moved_like_the_centres(tmp_path, interpolation):
+    """corners_px (N, G, 4, 2) moves by the resize's point map exactly as the centres do (a
+    corner at a centre's pixel reads as that centre); gates without corners read as zeros,
+    not visible; subset keeps them."""
+    root, corners, vis = _corner_folder(tmp_path)
+    ds = audr.read_dataset(root, size=(160, 120), interpolation=interpolation, cache=False)
+    assert ds.corners_px.shape == (3, 2, 4, 2) and ds.corners_px.dtype == np.float32
+    assert ds.corner_visible.shape == (3, 2, 4) and ds.corner_visible.dtype == bool
+    b = 0.0 if interpolation == "nearest" else 0.5 * 0.5 - 0.5  # x' = x/2 or (x + 0.5)/2 - 0.5
+    np.testing.assert_allclose(ds.corners_px[0, 0], corners / 2 + b, rtol=1e-6)
+    np.testing.assert_allclose(ds.corners_px[2, 1], (corners + 100) / 2 + b, rtol=1e-6)
+    assert ds.corner_visible[0, 0].tolist() == vis and ds.corner_visible[2, 1].all()
+    assert not ds.corner_visible[0, 1].any() and not ds.corners_px[0, 1].any()  # no corner keys
+    assert not ds.corner_visible[1].any()  # no gates
+    # a corner at the centre's pixel lands on the read centre
+    doc = json.loads((root / "annotations.json").read_text())
+    doc["annotations"][0]["annotations"][0]["corners"][0] = [50.0, 60.0]
+    (root / "annotations.json").write_text(json.dumps(doc))
+    again = audr.read_dataset(root, size=(160, 120), interpolation=interpolation, cache=False)
+    np.testing.assert_array_equal(again.corners_px[0, 0, 0], again.center_px[0, 0])
+    sub = ds.subset(np.array([2]))
+    np.testing.assert_array_equal(sub.corners_px[0], ds.corners_px[2])
+    np.testing.assert_array_equal(sub.corner_visible[0], ds.corner_visible[2])
+
+
+def test_the_authors_format_reads_without_corners(tmp_path):
+    ds = audr.read_dataset(_authors_folder(tmp_path), cache=False)
+    assert ds.corners_px.shape == (3, 2, 4, 2) and not ds.corners_px.any() and not ds.corner_visible.any()
+
+
+@pytest.mark.parametrize(
+    "mutate, pattern",
+    [
+        (lambda g: g.update(corners=g["corners"][:3]), r"gate 0: key 'corners' must be 4 \[x, y\] pairs"),
+        (lambda g: g["corners"][1].__setitem__(0, "12"), r"gate 0: key 'corners' must be a number"),
+        (lambda g: g.update(corners_visible=[1, 1, 0, 0]), r"gate 0: key 'corners_visible' must be 4 booleans"),
+        (lambda g: g.pop("corners"), r"gate 0: key 'corners_visible' without 'corners'"),
+    ],
+)
+def test_bad_corner_keys_name_the_sample_and_gate(tmp_path, mutate, pattern):
+    root, _, _ = _corner_folder(tmp_path)
+    doc = json.loads((root / "annotations.json").read_text())
+    mutate(doc["annotations"][0]["annotations"][0])
+    (root / "annotations.json").write_text(json.dumps(doc))
+    with pytest.raises(audr.DatasetError, match=r"sample 0 \(a.png\), " + pattern):
+        audr.read_dataset(root, cache=False)

@@ -254,3 +254,84 @@ def test_occlusion_fraction_is_the_hidden_share_of_the_frame_pixels(dataset):
         assert hidden.sum() == total - seen
         assert np.mean(view.hits.owner[hidden] == scene.num_gates) > 0.9
         assert scene.panels[scene.num_gates].kind in ("occluder", "person")
+
+
+# ----------------------------------------------------------------------------- gate corners
+
+
+def test_stored_corners_equal_cv2_projection_of_the_stored_3d_corners(dataset):
+    """Every gate record holds its 4 inner corners: pixels = cv2.fisheye.projectPoints of
+    the stored optical-frame corners (in the lens's valid field); those form the 1.5 m opening around the stored centre,
+    ordered TL, TR, BR, BL as the camera sees them ((TR - TL) x (BL - TL) points away from
+    the camera, as x right x y down = z forward); visibility includes "inside the image"."""
+    cam = fisheye.camera_from_dict(json.loads((dataset / "camera.json").read_text()))
+    K, D = fisheye.to_k_d(cam)
+    doc = json.loads((dataset / "annotations.json").read_text())["annotations"]
+    n = worst = 0
+    for rec in doc:
+        for g in rec["annotations"]:
+            c = np.array(g["corners_cam"], np.float64)
+            px, _ = cv2.fisheye.projectPoints(c[None], np.zeros(3), np.zeros(3), K, D)
+            px = px.reshape(4, 2)
+            valid = np.asarray(fisheye.project_valid(cam, c))  # beyond it: clamped, never visible
+            assert not np.any(np.array(g["corners_visible"]) & ~valid)
+            worst = max(worst, float(np.abs(px - np.array(g["corners"]))[valid].max(initial=0)))
+            np.testing.assert_allclose(c.mean(0), [g["gx"], g["gy"], g["gz"]], atol=1e-5)  # float32 camera axes
+            sides = np.linalg.norm(c - np.roll(c, -1, 0), axis=1)
+            np.testing.assert_allclose(sides, synthetic.GATE_INNER_M, atol=1e-5)
+            np.testing.assert_allclose(np.linalg.norm(c[2] - c[0]), synthetic.GATE_INNER_M * math.sqrt(2), atol=1e-5)
+            assert np.cross(c[1] - c[0], c[3] - c[0]) @ c.mean(0) > 0
+            inside = (px[:, 0] >= -0.5) & (px[:, 0] <= 159.5) & (px[:, 1] >= -0.5) & (px[:, 1] <= 119.5)
+            assert not np.any(np.array(g["corners_visible"]) & ~inside)
+            n += 1
+    assert n >= N and worst < 2e-3, worst  # float32 projection in the renderer
+
+
+def test_corner_order_and_visibility_against_the_scene_and_the_rendered_rays(dataset):
+    """From the scene itself: TL, TR are the upper corners (world z) and TL is left of TR
+    for a viewer on the camera's side looking along the line of sight; a visible corner has rays of its own gate next to it in the rendered owner
+    mask, a hidden corner inside the image has none (another panel covers it)."""
+    doc = json.loads((dataset / "annotations.json").read_text())["annotations"]
+    geo = synthetic.Geometry(fisheye.authors_camera((160, 120)), S)
+    checked = {"visible": 0, "hidden": 0}
+    for i in [i for i, r in enumerate(doc) if r["scene"] in ("occlusion", "multiple", "close")][:9]:
+        view = synthetic.sample_view(np.random.default_rng([5, i]), doc[i]["scene"], geo)
+        assert [rec for _, rec in view.gates] == doc[i]["annotations"]
+        pl = view.placement
+        owner = view.hits.owner.reshape(120 * S, 160 * S)
+        for k, rec in view.gates:
+            # inverse of Placement.to_cam (its float32-built axes are orthonormal to ~1e-6 only)
+            world = pl.origin + np.linalg.solve(pl.cam_to_world.T, np.array(rec["corners_cam"]).T).T
+            panel = view.scene.panels[k]
+            np.testing.assert_allclose(world.mean(0), panel.center, atol=1e-9)
+            assert world[0, 2] == pytest.approx(world[1, 2]) and world[0, 2] > world[3, 2] + 1.4
+            right = np.cross(panel.center - pl.origin, [0.0, 0.0, 1.0])  # of the line of sight
+            assert (world[1] - world[0]) @ right > 0 and (world[2] - world[3]) @ right > 0
+            for (x, y), vis in zip(rec["corners"], rec["corners_visible"]):
+                ix, iy = int(round(_sub(x))), int(round(_sub(y)))
+                if not (0 <= ix < 160 * S and 0 <= iy < 120 * S):
+                    continue
+                near = owner[max(iy - 1, 0) : iy + 2, max(ix - 1, 0) : ix + 2]
+                assert bool((near == k).any()) == vis, (i, k, x, y, np.unique(near))
+                checked["visible" if vis else "hidden"] += 1
+    assert checked["visible"] >= 40 and checked["hidden"] >= 1, checked
+
+
+def test_corner_occlusion_by_a_panel_in_front(view_renderer):
+    """A panel put in front of the top-left corner hides that corner alone (its ray is cast
+    and hits the panel); moving the panel away shows it again; the other corners stay seen."""
+    pos, psi = np.array([0.0, 0.0, 1.5]), 0.3
+    forward, left = _heading(psi)
+    center = pos + 5.0 * forward + np.array([0.0, 0.0, 0.3])
+    world = synthetic.gate_corners(center, psi, pos)
+    tl = world[0]
+    blocker = synthetic.Panel(center=pos + 0.5 * (tl - pos), yaw=psi + math.pi, width=0.2, height=0.2, kind="box")
+    _, vis, _ = view_renderer.corners(pos, [psi, 0.0, 0.0], [(center, psi)], distractors=[blocker])
+    assert vis.tolist() == [[False, True, True, True]]
+    moved = dataclasses.replace(blocker, center=blocker.center + 0.5 * left)
+    _, vis, _ = view_renderer.corners(pos, [psi, 0.0, 0.0], [(center, psi)], distractors=[moved])
+    assert vis.tolist() == [[True, True, True, True]]
+    # the same gate from behind: left and right exchange, top stays top
+    behind = center + 5.0 * forward
+    w2 = synthetic.gate_corners(center, psi, behind)
+    np.testing.assert_allclose(w2, world[[1, 0, 3, 2]], atol=1e-12)

@@ -6,7 +6,9 @@ Layout of a dataset folder (the authors' loader reads the first four)::
                                            "annotations": [{"class_id": 1, "xmin", "ymin",
                                                             "xmax", "ymax", "center_x",
                                                             "center_y", "distance",
-                                                            "yaw_relative", "gx", "gy", "gz"},
+                                                            "yaw_relative", "gx", "gy", "gz",
+                                                            "corners", "corners_visible",
+                                                            "corners_cam"},   # ours, optional
                                                            ...],
                                            "scene": "single"},      # ours, optional
                                           ...]}
@@ -24,6 +26,12 @@ nearest with an integer factor, ``x' = (x + 0.5) W'/W - 0.5`` for the others. Th
 file is scaled by the same map (``fisheye.scaled(camera, size, interpolation)``), so a
 point projected by the returned camera lands on its label.
 Keys the reader does not need (``class_id``, the bbox, ``gx, gy, gz``) are optional.
+
+Corner keys (ours; the authors' reader ignores them): ``corners`` ``[[x, y] x 4]`` pixels of
+the inner opening's corners, top-left, top-right, bottom-right, bottom-left as seen from
+the gate's front (``gatejax.data.scenes.gate_corners``); ``corners_visible`` ``[bool x 4]``;
+``corners_cam`` ``[[x, y, z] x 4]`` in the optical frame (m). The reader moves the corners
+by the same resize map as the centres; a gate without them reads as zeros, not visible.
 """
 
 from __future__ import annotations
@@ -79,6 +87,16 @@ class Dataset:
     camera: fisheye.Camera | None  # scaled to the network input size
     image_names: list[str] = field(default_factory=list)
     source_size: tuple[int, int] = (0, 0)  # (W, H) of the stored images
+    # the inner-opening corners (module docstring); zeros / False where a gate has none
+    corners_px: np.ndarray | None = None  # float32 (N, G, 4, 2), network-input pixels
+    corner_visible: np.ndarray | None = None  # bool (N, G, 4)
+
+    def __post_init__(self):
+        n, g = self.mask.shape
+        if self.corners_px is None:
+            self.corners_px = np.zeros((n, g, 4, 2), np.float32)
+        if self.corner_visible is None:
+            self.corner_visible = np.zeros((n, g, 4), bool)
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -102,6 +120,8 @@ class Dataset:
             camera=self.camera,
             image_names=[self.image_names[i] for i in indices] if self.image_names else [],
             source_size=self.source_size,
+            corners_px=self.corners_px[indices],
+            corner_visible=self.corner_visible[indices],
         )
 
 
@@ -126,10 +146,27 @@ def _load_json(path: Path) -> Any:
         raise DatasetError(f"{path}: not valid JSON ({e})") from None
 
 
+def _parse_corners(gate: dict, where: str):
+    """``(corners (4, 2), visible (4,))`` of a gate record, None when it has no ``corners``."""
+    if "corners" not in gate:
+        if "corners_visible" in gate:
+            raise DatasetError(f"{where}: key 'corners_visible' without 'corners'")
+        return None
+    pts = gate["corners"]
+    if not (isinstance(pts, list) and len(pts) == 4 and all(isinstance(p, list) and len(p) == 2 for p in pts)):
+        raise DatasetError(f"{where}: key 'corners' must be 4 [x, y] pairs, got {pts!r}")
+    xy = np.array([[_number(v, where, "corners") for v in p] for p in pts])
+    vis = gate.get("corners_visible", [True] * 4)
+    if not (isinstance(vis, list) and len(vis) == 4 and all(isinstance(v, bool) for v in vis)):
+        raise DatasetError(f"{where}: key 'corners_visible' must be 4 booleans, got {vis!r}")
+    return xy, np.array(vis, bool)
+
+
 def parse_annotations(doc: Any, path: Path | str = ANNOTATIONS) -> list[dict]:
     """Validate an ``annotations.json`` document; returns its list of sample records.
 
-    Each record is ``{"image": str, "gates": [(cx, cy, distance, yaw), ...], "scene": str}``.
+    Each record is ``{"image": str, "gates": [(cx, cy, distance, yaw), ...], "scene": str,
+    "corners": [None or (corners (4, 2), visible (4,)), ...]}`` (one entry per gate).
     """
     if not isinstance(doc, dict) or not isinstance(doc.get("annotations"), list):
         raise DatasetError(f"{path}: expected an object with an 'annotations' list")
@@ -145,7 +182,7 @@ def parse_annotations(doc: Any, path: Path | str = ANNOTATIONS) -> list[dict]:
         gates_doc = sample.get("annotations")
         if not isinstance(gates_doc, list):
             raise DatasetError(f"{where}: missing key 'annotations' (the list of gates)")
-        gates = []
+        gates, corners = [], []
         for j, gate in enumerate(gates_doc):
             gwhere = f"{where}, gate {j}"
             if not isinstance(gate, dict):
@@ -160,10 +197,11 @@ def parse_annotations(doc: Any, path: Path | str = ANNOTATIONS) -> list[dict]:
                 if key in gate:
                     _number(gate[key], gwhere, key)
             gates.append((cx, cy, d, yaw))
+            corners.append(_parse_corners(gate, gwhere))
         scene = sample.get("scene", "")
         if not isinstance(scene, str):
             raise DatasetError(f"{where}: key 'scene' must be a string")
-        records.append({"image": image, "gates": gates, "scene": scene})
+        records.append({"image": image, "gates": gates, "scene": scene, "corners": corners})
     return records
 
 
@@ -346,6 +384,8 @@ def read_dataset(
     dist = np.zeros((n, g), np.float32)
     yaw = np.zeros((n, g), np.float32)
     mask = np.zeros((n, g), bool)
+    corners = np.zeros((n, g, 4, 2), np.float32)
+    corner_visible = np.zeros((n, g, 4), bool)
     maps = {}  # source size -> the resize's point map, the one fisheye.scaled applies
     for i, rec in enumerate(records):
         src = (int(src_sizes[i, 0]), int(src_sizes[i, 1]))
@@ -355,6 +395,10 @@ def read_dataset(
         for j, (cx, cy, d, th) in enumerate(rec["gates"]):
             center[i, j] = (ax * cx + bx, ay * cy + by)
             dist[i, j], yaw[i, j], mask[i, j] = d, th, True
+            if rec["corners"][j] is not None:
+                xy, vis = rec["corners"][j]
+                corners[i, j] = np.stack([ax * xy[:, 0] + bx, ay * xy[:, 1] + by], -1)
+                corner_visible[i, j] = vis
 
     camera = None
     cam_path = root / CAMERA
@@ -384,6 +428,8 @@ def read_dataset(
         camera=camera,
         image_names=[r["image"] for r in records],
         source_size=(int(src_sizes[0, 0]), int(src_sizes[0, 1])),
+        corners_px=corners,
+        corner_visible=corner_visible,
     )
 
 
@@ -411,6 +457,18 @@ def gate_record(
     }
     if position_cam_m is not None:
         rec["gx"], rec["gy"], rec["gz"] = (float(v) for v in position_cam_m)
+    return rec
+
+
+def corner_record(corners_px, visible, corners_cam_m=None) -> dict:
+    """The corner keys of a gate record (module docstring): pixels ``(4, 2)``, visibility
+    ``(4,)`` and, optionally, the corners in the optical frame ``(4, 3)`` (m)."""
+    rec = {
+        "corners": [[float(v) for v in p] for p in np.asarray(corners_px).reshape(4, 2)],
+        "corners_visible": [bool(v) for v in np.asarray(visible).reshape(4)],
+    }
+    if corners_cam_m is not None:
+        rec["corners_cam"] = [[float(v) for v in p] for p in np.asarray(corners_cam_m).reshape(4, 3)]
     return rec
 
 

@@ -5,7 +5,8 @@
 curves it, and occlusion and partial views are right by construction. Each pixel averages
 ``supersample**2`` rays placed at the centres of its sub-pixels (a box filter: anti-aliasing
 without any resampling offset). :func:`render` intersects the rays with the hall's walls and
-with every panel and keeps the nearest hit.
+with every panel and keeps the nearest hit; :func:`occluded` casts the rays to given points
+(a gate's corners) and says which ones a panel hides.
 """
 
 from __future__ import annotations
@@ -217,3 +218,29 @@ def render(scene: Scene, rays_cam: np.ndarray, cam_to_world: np.ndarray, cam_ori
     gate_frame = owner[frame]
     visible = np.bincount(gate_frame, minlength=scene.num_gates)[: scene.num_gates].astype(np.int64)
     return Hits(col, owner, frame, visible, total)
+
+
+# the corner is hidden when a panel is hit this much nearer (float32 hits are ~1e-5 m exact)
+OCCLUSION_MARGIN_M = 1e-3
+
+
+def occluded(scene: Scene, cam_origin: np.ndarray, points_world: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """Whether each point ``(P, 3)`` (world) is hidden from the camera by a panel: the ray
+    cast from ``cam_origin`` to the point hits a panel (any gate's frame, legs or feet, an
+    occluder, a person, a piece or a box) more than ``OCCLUSION_MARGIN_M`` before it.
+
+    ``own (P,)``: the panel each point lies on (its gate), skipped: a frame of zero thickness
+    cannot hide its own opening's corner. The hall's surfaces are not cast against: they
+    enclose every panel. Returns bool ``(P,)``.
+    """
+    origin = np.asarray(cam_origin, np.float32)
+    to_p = np.asarray(points_world, np.float64) - np.asarray(cam_origin, np.float64)
+    dist = np.linalg.norm(to_p, axis=-1)
+    dirs = np.ascontiguousarray((to_p / np.maximum(dist, 1e-12)[:, None]).T.astype(np.float32))
+    hidden = np.zeros(len(dist), bool)
+    for k, panel in enumerate(scene.panels):
+        idx, t, _, _ = _panel_hit(origin, dirs, panel, scene.light)
+        sel = np.asarray(own)[idx] != k
+        idx, t = idx[sel], t[sel]
+        hidden[idx[t < dist[idx] - OCCLUSION_MARGIN_M]] = True
+    return hidden

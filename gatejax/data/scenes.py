@@ -13,6 +13,18 @@ appear (back-projected through the camera), so every scene label holds by constr
 panel between the camera and the main gate (the renderer then checks that it hides 15-80 %
 of the frame); ``partial`` the gate's outline or centre leaves the image; ``far`` main gate
 > 8 m; ``close`` main gate < 1.5 m.
+
+Gate corners (:func:`gate_corners`): the four corners of the 1.5 m inner opening, ordered
+top-left, top-right, bottom-right, bottom-left as seen from the gate's *front*, the face the
+camera sees. "Top" is the gate's upper bar (world up, whatever the drone's roll); left and
+right are those of a viewer on the camera's side looking through the gate. The normal that
+points away from the camera along the line of sight, ``n_front`` with
+``(center - camera) . n_front >= 0``, is the normal ``yaw_relative`` uses ("the one pointing
+away from the drone") except where the drone's heading and the line of sight point to
+different sides of the gate's plane (a gate seen obliquely, off to the side):
+``yaw_relative`` picks its normal against the heading, the corners against the sight. A gate
+seen from behind is the same square with left and right exchanged, so the order is what
+the image shows, which a corner detector can learn (a symmetric gate has no other front).
 """
 
 from __future__ import annotations
@@ -64,6 +76,25 @@ def wrap_half_pi(a: float) -> float:
     return float(-((-a + math.pi / 2) % math.pi - math.pi / 2))
 
 
+CORNER_NAMES = ("top_left", "top_right", "bottom_right", "bottom_left")
+
+
+def gate_corners(center, yaw: float, viewpoint) -> np.ndarray:
+    """The inner-opening corners ``(4, 3)`` (world, m) of a gate, in :data:`CORNER_NAMES`
+    order as seen from ``viewpoint`` (3,) (the camera centre): see the module docstring.
+
+    ``yaw`` is the yaw of either normal of the gate; ``viewpoint`` picks the front.
+    """
+    center = np.asarray(center, np.float64)
+    normal = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    if (center - np.asarray(viewpoint, np.float64)) @ normal < 0:
+        normal = -normal  # the front normal points away from the camera
+    left = np.array([-normal[1], normal[0], 0.0])  # a viewer looking along the normal
+    up = np.array([0.0, 0.0, 1.0])
+    h = GATE_INNER_M / 2
+    return center + h * np.stack([left + up, -left + up, -left - up, left - up])
+
+
 def sample_room(rng) -> dict:
     """Materials of the hall: floor, walls, ceiling and their texture seed."""
     grey = rng.uniform(0.35, 0.65)
@@ -111,6 +142,14 @@ class Placement:
 
     def to_cam(self, p_world):
         return self.cam_to_world.T @ (np.asarray(p_world) - self.origin)
+
+    def corners(self, center, yaw):
+        """The gate's inner corners seen from this camera: world ``(4, 3)``, optical frame
+        ``(4, 3)``, pixels ``(4, 2)`` and ``valid (4,)`` (in the lens's valid field)."""
+        world = gate_corners(center, yaw, self.origin)
+        p_cam = (world - self.origin) @ self.cam_to_world
+        px, valid = self.geo.project(p_cam)
+        return world, p_cam, px, valid
 
     def outline_px(self, center, yaw, n=24):
         along = np.array([-math.sin(yaw), math.cos(yaw), 0.0])

@@ -16,7 +16,17 @@ Labels come from the 3-D geometry (``gatejax.fisheye`` is the camera model):
   normal turned counter-clockwise (to the drone's left) seen from above. A horizontal image
   flip negates it.
 * bbox: the projected outer outline of the frame, clipped to the image;
-* ``gx, gy, gz``: the gate centre in the camera's optical frame.
+* ``gx, gy, gz``: the gate centre in the camera's optical frame;
+* ``corners``: the four corners of the inner opening in pixels, ``[[x, y], ...]``, ordered
+  top-left, top-right, bottom-right, bottom-left as seen from the gate's front, the face
+  the camera sees (``scenes.gate_corners`` defines it against ``yaw_relative``'s normal);
+  the projection even where the corner is not visible;
+* ``corners_visible``: per corner, whether it is seen: in the lens's valid field, inside
+  the image (``-0.5 <= x <= W - 0.5``, likewise y: the pixels' outer edges) and not hidden
+  by a panel (the ray cast from the camera to the corner, ``raycast.occluded``);
+* ``corners_cam``: the corners in the optical frame (m), ``[[x, y, z], ...]``.
+
+The authors' reader ignores the corner keys; ``audr.read_dataset`` reads them.
 
 A gate is annotated when its centre lies in the lens's valid field and at least
 ``MIN_VISIBLE_RAYS`` of its frame's rays reach the camera unoccluded.
@@ -35,8 +45,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gatejax.data.raycast import Geometry, Hits, render
+from gatejax.data.raycast import Geometry, Hits, occluded, render
 from gatejax.data.scenes import (
+    CORNER_NAMES,
     GATE_BAR_M,
     GATE_INNER_M,
     GATE_OUTER_M,
@@ -47,6 +58,7 @@ from gatejax.data.scenes import (
     Panel,
     Placement,
     Scene,
+    gate_corners,
     sample_light,
     sample_room,
     sample_scene,
@@ -56,13 +68,33 @@ from gatejax.data.scenes import (
 from gatejax.data.shading import NAVY, WHITE, camera_response, finish
 
 __all__ = [
-    "GATE_BAR_M", "GATE_INNER_M", "GATE_OUTER_M", "HALL", "LEG_W_M", "MIN_VISIBLE_RAYS", "NAVY",
+    "CORNER_NAMES", "GATE_BAR_M", "GATE_INNER_M", "GATE_OUTER_M", "HALL", "LEG_W_M", "MIN_VISIBLE_RAYS", "NAVY",
     "SCENES", "WHITE", "Geometry", "Hits", "Panel", "Placement", "Scene", "View", "ViewRenderer",
-    "annotate", "camera_response", "finish", "generate_dataset", "render", "render_sample",
+    "annotate", "camera_response", "corner_labels", "finish", "gate_corners", "generate_dataset", "render", "render_sample",
     "sample_light", "sample_room", "sample_scene", "sample_view", "scene_labels", "wrap_half_pi",
 ]
 
 _Geometry = Geometry  # the name before the split
+
+
+def corner_labels(scene: Scene, pl: Placement, gates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corners of the gates (panel indices ``gates``) as this placement's camera sees them.
+
+    Returns ``corners_px (K, 4, 2)``, ``visible (K, 4)`` (valid field, inside the image, not
+    occluded; see the module docstring) and ``corners_cam (K, 4, 3)`` (optical frame, m).
+    """
+    gates = list(gates)
+    width, height = pl.geo.camera.size
+    px = np.zeros((len(gates), 4, 2))
+    cam = np.zeros((len(gates), 4, 3))
+    world = np.zeros((len(gates), 4, 3))
+    valid = np.zeros((len(gates), 4), bool)
+    for i, k in enumerate(gates):
+        world[i], cam[i], px[i], valid[i] = pl.corners(scene.panels[k].center, scene.panels[k].yaw)
+    inside = (px[..., 0] >= -0.5) & (px[..., 0] <= width - 0.5) & (px[..., 1] >= -0.5) & (px[..., 1] <= height - 0.5)
+    own = np.repeat(np.asarray(gates, np.int64), 4)
+    hidden = occluded(scene, pl.origin, world.reshape(-1, 3), own).reshape(len(gates), 4)
+    return px, valid & inside & ~hidden, cam
 
 
 def annotate(scene: Scene, pl: Placement, hits: Hits) -> list[tuple[int, dict]]:
@@ -72,7 +104,7 @@ def annotate(scene: Scene, pl: Placement, hits: Hits) -> list[tuple[int, dict]]:
     ``MIN_VISIBLE_RAYS`` rays see its frame; the record (``audr.gate_record``) holds the
     labels described in this module's docstring, from the 3-D geometry.
     """
-    from gatejax.data.audr import gate_record
+    from gatejax.data.audr import corner_record, gate_record
 
     width, height = pl.geo.camera.size
     out = []
@@ -92,6 +124,10 @@ def annotate(scene: Scene, pl: Placement, hits: Hits) -> list[tuple[int, dict]]:
         )
         yaw_rel = wrap_half_pi(yaw - pl.drone_yaw)
         out.append((k, gate_record(px[0], float(np.linalg.norm(p_cam)), yaw_rel, bbox, p_cam)))
+    if out:
+        corners_px, visible, corners_cam = corner_labels(scene, pl, [k for k, _ in out])
+        for (_, rec), c_px, vis, c_cam in zip(out, corners_px, visible, corners_cam):
+            rec.update(corner_record(c_px, vis, c_cam))
     return out
 
 
@@ -251,7 +287,7 @@ class ViewRenderer:
         self.geo = Geometry(camera, supersample)
         self.supersample = supersample
 
-    def _scene(self, drone_position_m, drone_ypr_rad, gates, seed, distractors):
+    def _setup(self, drone_position_m, drone_ypr_rad, gates, seed, distractors):
         scene_rng = np.random.default_rng([seed, 1])
         room, light = sample_room(scene_rng), sample_light(scene_rng)
         panels = [
@@ -262,7 +298,11 @@ class ViewRenderer:
         scene = Scene("flight", np.asarray(drone_position_m), np.asarray(drone_ypr_rad), panels, len(gates), light, room)
         _, cam_to_world, origin = self.geo.camera_pose(scene.drone_position, scene.drone_ypr)
         pl = Placement(self.geo, origin, cam_to_world, float(scene.drone_ypr[0]))
-        return scene, pl, render(scene, self.geo.rays, cam_to_world, origin)
+        return scene, pl
+
+    def _scene(self, drone_position_m, drone_ypr_rad, gates, seed, distractors):
+        scene, pl = self._setup(drone_position_m, drone_ypr_rad, gates, seed, distractors)
+        return scene, pl, render(scene, self.geo.rays, pl.cam_to_world, pl.origin)
 
     def render(self, drone_position_m, drone_ypr_rad, gates, seed: int = 0, frame: int = 0, distractors=()):
         _, _, hits = self._scene(drone_position_m, drone_ypr_rad, gates, seed, distractors)
@@ -280,3 +320,10 @@ class ViewRenderer:
         for k, rec in annotate(scene, pl, hits):
             records[k] = rec
         return hits, records
+
+    def corners(self, drone_position_m, drone_ypr_rad, gates, distractors=()):
+        """The corner labels of every gate of ``gates`` from this drone pose, without
+        rendering: ``corners_px (G, 4, 2)``, ``visible (G, 4)`` and ``corners_cam (G, 4, 3)``
+        as :func:`corner_labels` gives them (occlusion by ray casting to each corner)."""
+        scene, pl = self._setup(drone_position_m, drone_ypr_rad, gates, 0, distractors)
+        return corner_labels(scene, pl, range(len(gates)))
