@@ -157,8 +157,10 @@ def main(argv=None) -> int:
         "config": config.to_dict(),
     }
     print(format_tables(result, markdown=False))
-    run_dir = args.checkpoint if (args.checkpoint / "best").is_dir() or (args.checkpoint / "latest").is_dir() \
-        else args.checkpoint.parent
+    ckpt = args.checkpoint
+    own = (ckpt / "best").is_dir() or (ckpt / "latest").is_dir() or any(
+        p.name.isdigit() and p.is_dir() for p in ckpt.iterdir())  # a run folder or an inference checkpoint
+    run_dir = ckpt if own else ckpt.parent
     json_path = args.json or run_dir / f"eval-{args.split}.json"
     md_path = args.markdown or json_path.with_suffix(".md")
     json_path.parent.mkdir(parents=True, exist_ok=True)
