@@ -5,8 +5,9 @@
 
 ``--checkpoint`` is a run folder (its ``best`` checkpoint), a ``best``/``latest`` or step
 folder, or an inference checkpoint. Without ``--data`` the dataset the run was trained on
-is used; when it no longer exists that is an error (never a silent switch to other data). Errors are Eq. 2 scored on ground-truth gate cells;
-detections are cells with confidence above the threshold (``gatejax.metrics``).
+is used; when it no longer exists that is an error (never a silent switch to other data).
+Errors are Eq. 2 scored on ground-truth gate cells; detections are cells with confidence
+above the threshold (``gatejax.metrics``; ``gatejax.driver.assess``, as the sweep scores).
 Throughput is frames per second at batch 1 on this machine, counting resize (nearest, from
 the stored image size), normalisation, inference and decoding, as Table I's fps.
 """
@@ -14,100 +15,10 @@ the stored image size), normalisation, inference and decoding, as Table I's fps.
 from __future__ import annotations
 
 import json
-import math
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-
 from gatejax import cli
-
-LABEL_TITLES = {"single": "single gate", "multiple": "multiple gate", "close": "too close",
-                "too_close": "too close", "far": "too far", "partial": "partial", "occlusion": "occlusion"}
-
-
-def throughput(variables, config, frames: list[np.ndarray], threshold: float, repeats: int = 200) -> dict:
-    """Frames per second of the single-frame pipeline resize -> /255 -> network -> decode."""
-    import cv2
-    import jax
-    import jax.numpy as jnp
-
-    from gatejax import encoding, model
-
-    size = tuple(config.image_size)
-
-    @jax.jit
-    def infer(image_u8):
-        pred = model.apply_eval(variables, image_u8[None].astype(jnp.float32) / 255.0, config.grid)[0]
-        return encoding.decode(pred, threshold, size)
-
-    def once(frame):
-        small = cv2.resize(frame, size, interpolation=cv2.INTER_NEAREST)
-        det = jax.device_get(infer(small))
-        return det.center_px[det.mask], det.distance_m[det.mask], det.yaw_rad[det.mask]
-
-    for frame in frames[:5]:
-        once(frame)  # compile and warm up
-    t0 = time.perf_counter()
-    for i in range(repeats):
-        once(frames[i % len(frames)])
-    dt = time.perf_counter() - t0
-    return {"fps": repeats / dt, "frames": repeats, "batch": 1,
-            "source_size": [int(frames[0].shape[1]), int(frames[0].shape[0])], "input_size": list(size)}
-
-
-def source_frames(data, indices: np.ndarray, limit: int = 50) -> list[np.ndarray]:
-    """Up to ``limit`` stored images at their own size (RGB); the resized ones if unreadable."""
-    import cv2
-
-    frames = []
-    root = Path(data.root)
-    for i in indices[:limit]:
-        img = None
-        if data.ds.image_names:
-            img = cv2.imread(str(root / "images" / data.ds.image_names[i]), cv2.IMREAD_COLOR)
-        frames.append(data.ds.images[i] if img is None else img[..., ::-1].copy())
-    return frames
-
-
-def _f(v, digits=2) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
-
-
-def format_tables(result: dict, markdown: bool) -> str:
-    """Table I's layout (method, #, fps, then E_c E_d E_theta per scene) and a detection table."""
-    labels = list(result["labels"])
-    title = [LABEL_TITLES.get(l, l) for l in labels]
-    row = ["GateNet (gatejax)", f"{result['params'] / 1000:.1f}K", f"{result['fps']['fps']:.0f}"]
-    for l in labels:
-        g = result["labels"][l]
-        row += [_f(g["e_c"]), _f(g["e_d"]), _f(g["e_theta"])]
-    o = result["overall"]
-    row += [_f(o["e_c"]), _f(o["e_d"]), _f(o["e_theta"])]
-    head1 = ["", "", ""] + [c for t in title + ["all"] for c in (t, "", "")]
-    head2 = ["method", "#", "fps"] + ["E_c", "E_d", "E_theta"] * (len(labels) + 1)
-    det_head = ["scene", "samples", "gates", "precision", "recall", "FN %", "TP", "FP", "FN"]
-    det_rows = []
-    for name, g in [*((LABEL_TITLES.get(l, l), result["labels"][l]) for l in labels), ("all", o)]:
-        det_rows.append([name, str(g["n_samples"]), str(g["n_gates"]), _f(g["precision"], 3), _f(g["recall"], 3),
-                         _f(g["false_negative_pct"], 1), str(g["tp"]), str(g["fp"]), str(g["fn"])])
-    thr = f"threshold {result['threshold']:g}"
-    if markdown:
-        def md(rows):
-            lines = ["| " + " | ".join(r) + " |" for r in rows]
-            lines.insert(1, "|" + "---|" * len(rows[0]))
-            return "\n".join(lines)
-        head = ["method", "#", "fps"] + [f"{t} {e}" for t in title + ["all"] for e in ("E_c", "E_d", "E_θ")]
-        return (f"Errors (Eq. 2, {result['split']} split, {o['n_samples']} samples)\n\n" + md([head, row])
-                + f"\n\nDetection ({thr})\n\n" + md([det_head, *det_rows]) + "\n")
-
-    def text(rows):
-        widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-        return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)
-
-    return (f"Errors (Eq. 2, {result['split']} split, {o['n_samples']} samples)\n" + text([head1, head2, row])
-            + f"\n\nDetection ({thr})\n" + text([det_head, *det_rows]))
 
 
 @cli.guard
@@ -127,6 +38,8 @@ def main(argv=None) -> int:
         raise cli.UsageError(f"--fps-frames must be >= 1, got {args.fps_frames}")
 
     from gatejax import checkpoint, driver, model
+    from gatejax.inference import source_frames, throughput
+    from gatejax.tables import format_tables
     from gatejax.data import splits
 
     state, config, meta = driver.load_for_eval(args.checkpoint)

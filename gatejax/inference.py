@@ -12,8 +12,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
+import numpy as np
+
 from gatejax import fisheye
-from gatejax.checkpoint import CheckpointError, read_meta, restore_checkpoint
+from gatejax.checkpoint import CheckpointError, read_meta, restore_for_inference
 from gatejax.export import check_variables
 from gatejax.train import TrainConfig
 
@@ -53,7 +55,8 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
     """The checkpoint at ``path`` (a run folder means its best checkpoint) for inference.
 
     Args:
-      path: run, ``best``/``latest`` or step folder.
+      path: run, ``best``/``latest`` or step folder, or an inference checkpoint
+        (``gatejax.checkpoint.save_inference``).
       grid: if given, the grid the caller needs; checked against the saved config before
         the weights are read.
 
@@ -70,13 +73,60 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
         raise CheckpointError(
             f"checkpoint {path} is for grid {config.grid[0]}x{config.grid[1]}, not the requested "
             f"{grid[0]}x{grid[1]}; drop the grid option or pick a checkpoint of that grid")
-    state, meta = restore_checkpoint(path)
+    variables, _, step = restore_for_inference(path)  # a training or an inference checkpoint
+    meta = read_meta(path)
     try:
-        check_variables(state.variables, config.grid, config.image_size)
+        check_variables(variables, config.grid, config.image_size)
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from None
     try:
         camera, note = camera_or_authors(meta.get("camera"), config.image_size, f"checkpoint {path}")
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path}: bad camera in its metadata: {e}") from None
-    return InferenceModel(state.variables, config, int(state.step), camera, note)
+    return InferenceModel(variables, config, int(step), camera, note)
+
+
+def throughput(variables, config, frames: list[np.ndarray], threshold: float, repeats: int = 200) -> dict:
+    """Frames per second of the single-frame pipeline resize -> /255 -> network -> decode."""
+    import time
+
+    import cv2
+    import jax
+    import jax.numpy as jnp
+
+    from gatejax import encoding, model
+
+    size = tuple(config.image_size)
+
+    @jax.jit
+    def infer(image_u8):
+        pred = model.apply_eval(variables, image_u8[None].astype(jnp.float32) / 255.0, config.grid)[0]
+        return encoding.decode(pred, threshold, size)
+
+    def once(frame):
+        small = cv2.resize(frame, size, interpolation=cv2.INTER_NEAREST)
+        det = jax.device_get(infer(small))
+        return det.center_px[det.mask], det.distance_m[det.mask], det.yaw_rad[det.mask]
+
+    for frame in frames[:5]:
+        once(frame)  # compile and warm up
+    t0 = time.perf_counter()
+    for i in range(repeats):
+        once(frames[i % len(frames)])
+    dt = time.perf_counter() - t0
+    return {"fps": repeats / dt, "frames": repeats, "batch": 1,
+            "source_size": [int(frames[0].shape[1]), int(frames[0].shape[0])], "input_size": list(size)}
+
+
+def source_frames(data, indices: np.ndarray, limit: int = 50) -> list[np.ndarray]:
+    """Up to ``limit`` stored images at their own size (RGB); the resized ones if unreadable."""
+    import cv2
+
+    frames = []
+    root = Path(data.root)
+    for i in indices[:limit]:
+        img = None
+        if data.ds.image_names:
+            img = cv2.imread(str(root / "images" / data.ds.image_names[i]), cv2.IMREAD_COLOR)
+        frames.append(data.ds.images[i] if img is None else img[..., ::-1].copy())
+    return frames

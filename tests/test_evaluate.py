@@ -8,7 +8,7 @@ import pytest
 
 from experiments import evaluate as ev
 from gatejax import checkpoint as ck
-from gatejax import metrics, model
+from gatejax import metrics, model, tables
 from gatejax.data import audr, batching
 from tests.test_train_script import trained_run
 
@@ -47,8 +47,8 @@ def test_tables_in_table_i_layout(report, capsys):
     assert "| method | # | fps | single gate E_c | single gate E_d | single gate E_θ |" in md
     assert "| GateNet (gatejax) |" in md and "Detection (threshold 0.7)" in md
     result = json.loads((out / "r.json").read_text())
-    text = ev.format_tables(result, markdown=False)
-    first_label = ev.LABEL_TITLES.get(next(iter(result["labels"])))
+    text = tables.format_tables(result, markdown=False)
+    first_label = tables.LABEL_TITLES.get(next(iter(result["labels"])))
     assert first_label in text.splitlines()[1] and "E_theta" in text.splitlines()[2]
 
 

@@ -1,0 +1,47 @@
+"""Text and Markdown tables of Table I (E_c, E_d, E_theta per scene label) and detection counts."""
+
+from __future__ import annotations
+
+import math
+
+LABEL_TITLES = {"single": "single gate", "multiple": "multiple gate", "close": "too close",
+                "too_close": "too close", "far": "too far", "partial": "partial", "occlusion": "occlusion"}
+
+
+def _f(v, digits=2) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def format_tables(result: dict, markdown: bool) -> str:
+    """Table I's layout (method, #, fps, then E_c E_d E_theta per scene) and a detection table."""
+    labels = list(result["labels"])
+    title = [LABEL_TITLES.get(l, l) for l in labels]
+    row = ["GateNet (gatejax)", f"{result['params'] / 1000:.1f}K", f"{result['fps']['fps']:.0f}"]
+    for l in labels:
+        g = result["labels"][l]
+        row += [_f(g["e_c"]), _f(g["e_d"]), _f(g["e_theta"])]
+    o = result["overall"]
+    row += [_f(o["e_c"]), _f(o["e_d"]), _f(o["e_theta"])]
+    head1 = ["", "", ""] + [c for t in title + ["all"] for c in (t, "", "")]
+    head2 = ["method", "#", "fps"] + ["E_c", "E_d", "E_theta"] * (len(labels) + 1)
+    det_head = ["scene", "samples", "gates", "precision", "recall", "FN %", "TP", "FP", "FN"]
+    det_rows = []
+    for name, g in [*((LABEL_TITLES.get(l, l), result["labels"][l]) for l in labels), ("all", o)]:
+        det_rows.append([name, str(g["n_samples"]), str(g["n_gates"]), _f(g["precision"], 3), _f(g["recall"], 3),
+                         _f(g["false_negative_pct"], 1), str(g["tp"]), str(g["fp"]), str(g["fn"])])
+    thr = f"threshold {result['threshold']:g}"
+    if markdown:
+        def md(rows):
+            lines = ["| " + " | ".join(r) + " |" for r in rows]
+            lines.insert(1, "|" + "---|" * len(rows[0]))
+            return "\n".join(lines)
+        head = ["method", "#", "fps"] + [f"{t} {e}" for t in title + ["all"] for e in ("E_c", "E_d", "E_θ")]
+        return (f"Errors (Eq. 2, {result['split']} split, {o['n_samples']} samples)\n\n" + md([head, row])
+                + f"\n\nDetection ({thr})\n\n" + md([det_head, *det_rows]) + "\n")
+
+    def text(rows):
+        widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+        return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)
+
+    return (f"Errors (Eq. 2, {result['split']} split, {o['n_samples']} samples)\n" + text([head1, head2, row])
+            + f"\n\nDetection ({thr})\n" + text([det_head, *det_rows]))
