@@ -45,6 +45,16 @@ as close to a neighbour's slot as to its own). A filter takes at most one detect
 frame, the nearest; every other valid detection is counted as unmatched, not fused. The
 filters are seeded from the coarse map of gate positions.
 
+Outlier gate (optional, ``MapConfig.innovation_gate_chi2``): a detection is fused into its
+nearest filter only when the squared Mahalanobis distance of its innovation,
+``d2 = y^T S^-1 y`` with ``S = H P- H^T + R`` of that filter and measurement model, is
+below a chi-square quantile (:func:`chi2_quantile`, 4 degrees of freedom: the measurement
+size of both models). A rejected detection is fused nowhere (its filter only predicts,
+unless another detection claims it and passes) and is counted per gate. Only the nearest
+filter is tested; the one-detection-per-filter choice is made among the accepted ones, by
+Euclidean distance as before. The gate is data, not a static flag: ``inf`` (the
+:func:`default_config`) switches it off and gives exactly the ungated filter.
+
 Everything is pure ``jax.numpy`` with fixed-size padded arrays: ``lax.scan`` over time,
 ``vmap`` over gates and over independent flights; dtypes follow the inputs.
 """
@@ -226,14 +236,81 @@ def update(
     Returns:
       The posterior (or the prior where ``mask`` is False).
     """
+    H = None if h is world_measurement else jacobian(h, state.mean, h_args)
+    return _update_linearised(state, z, R, h(state.mean, *h_args), H, mask, yaw_period_rad)
+
+
+def _update_linearised(state, z, R, hx, H, mask, yaw_period_rad):
+    """:func:`update` given ``hx = h(x-) (..., 4)`` and ``H (..., 4, 4)`` (None: ``I``)."""
     mean, P = state
     batch = mean.shape[:-1]
-    y = innovation(z, h(mean, *h_args), yaw_period_rad)
-    H = None if h is world_measurement else _entries2(jacobian(h, mean, h_args))
+    y = innovation(z, hx, yaw_period_rad)
+    H = None if H is None else _entries2(H)
     R = jnp.broadcast_to(R, P.shape)
     mask = jnp.broadcast_to(jnp.asarray(mask, bool), batch)
     m, P_new = _joseph_update(_entries(mean), _entries2(P), _entries(y), H, _entries2(R), mask)
     return GaussState(jnp.moveaxis(m, 0, -1), jnp.moveaxis(P_new, (0, 1), (-2, -1)))
+
+
+# ------------------------------------------------------------------- outlier gate
+
+
+def chi2_quantile(prob: Array, dof: int = MEAS_DIM) -> Array:
+    """The ``prob`` quantile of the chi-square distribution with ``dof`` degrees of freedom.
+
+    Pure ``jnp`` (jit/vmap over ``prob``): the Wilson-Hilferty approximation, then Newton
+    steps on the log of the upper tail ``Q(dof/2, x/2)`` (``jax.scipy.special.gammaincc``),
+    which is nearly linear in ``x`` there. Agrees with ``scipy.stats.chi2.ppf`` to 3e-6
+    relative in float32 for ``prob`` in [0.5, 0.999] (beyond, float32 holds ``1 - prob``
+    itself less closely) and to 1e-14 in float64 (tests/test_ekf.py). For 4 degrees of
+    freedom: 13.28 at 0.99, 16.01 at 0.997, 18.47 at 0.999.
+    """
+    prob = jnp.asarray(prob)
+    if not jnp.issubdtype(prob.dtype, jnp.floating):
+        prob = prob.astype(jnp.result_type(float))
+    k = jnp.asarray(dof / 2, prob.dtype)
+    c = 2.0 / (9.0 * dof)
+    wh = 1.0 - c + jax.scipy.special.ndtri(prob) * math.sqrt(c)
+    x = dof * jnp.maximum(wh, 0.1) ** 3
+    log_tail = jnp.log1p(-prob)
+    for _ in range(6):
+        q = jax.scipy.special.gammaincc(k, x / 2)
+        log_pdf = (k - 1) * jnp.log(x / 2) - x / 2 - jax.scipy.special.gammaln(k) - math.log(2.0)
+        # d log Q / dx = -pdf / Q
+        x = x + (jnp.log(q) - log_tail) * q / jnp.exp(log_pdf)
+        x = jnp.maximum(x, 1e-3)
+    return x
+
+
+def projected_cov(cov: Array, H: Array | None = None) -> Array:
+    """``H P H^T (..., 4, 4)`` for ``P = cov (..., 4, 4)`` (``H = None``: the identity)."""
+    if H is None:
+        return cov
+    Hl, Pl = _rows(_entries2(H)), _rows(_entries2(cov))
+    HPHt = _mm(_mm(Hl, Pl), _tr(Hl))
+    return jnp.moveaxis(jnp.stack([jnp.stack(r) for r in HPHt]), (0, 1), (-2, -1))
+
+
+def mahalanobis2(z: Array, R: Array, hx: Array, HPHt: Array,
+                 yaw_period_rad: Array = math.pi) -> Array:
+    """Squared Mahalanobis distance of the innovation, ``y^T S^-1 y`` with ``S = H P H^T + R``.
+
+    Args:
+      z: ``(..., 4)`` measurements; R: ``(..., 4, 4)`` their noise.
+      hx: ``(..., 4)`` the predicted measurements ``h(x-)`` of the filters they are tested
+        against; HPHt: ``(..., 4, 4)`` (:func:`projected_cov`). Leading axes broadcast.
+      yaw_period_rad: period of the yaw innovation.
+
+    Returns:
+      ``(...)``, solved by Cholesky entry by entry as the update is.
+    """
+    y = innovation(z, hx, yaw_period_rad)
+    S = HPHt + R
+    batch = jnp.broadcast_shapes(y.shape[:-1], S.shape[:-2])
+    y, S = jnp.broadcast_to(y, batch + y.shape[-1:]), jnp.broadcast_to(S, batch + S.shape[-2:])
+    ye = _entries(y)
+    X = _spd_solve(_rows(_entries2(S)), [[ye[i]] for i in range(ye.shape[0])])
+    return sum(ye[i] * X[i][0] for i in range(ye.shape[0]))
 
 
 # ---------------------------------------------------------------- measurement models
@@ -420,30 +497,58 @@ def detections_to_world(frame: FrameDetections, camera: fisheye.Camera,
 
 
 class Association(NamedTuple):
-    """Result of :func:`associate` for G gates and K detections."""
+    """Result of :func:`associate` for G gates and K detections.
+
+    Every valid detection is exactly one of: fused, rejected (by the outlier gate), or
+    unmatched (no gate within the threshold, or its gate took a nearer detection).
+    """
 
     det_of_gate: Array  # (G,) int32: index of the detection fused into each gate
     gate_mask: Array  # (G,) bool: the gate gets a measurement this frame
     gate_of_det: Array  # (K,) int32: gate a detection is fused into, -1 if none
-    n_unmatched: Array  # int32: valid detections that were not fused
+    n_unmatched: Array  # int32: valid detections neither fused nor rejected
+    det_mahalanobis2: Array  # (K,) innovation d2 against the nearest gate's filter (inf: untested)
+    det_rejected: Array  # (K,) bool: tested and above the outlier gate
+    rejected_of_gate: Array  # (G,) int32: detections each gate's filter rejected this frame
+    n_rejected: Array  # int32
+
+
+def nearest_gate(gate_positions_m: Array, det_positions_m: Array) -> tuple[Array, Array]:
+    """Each detection's nearest gate ``(K,)`` int and its Euclidean distance ``(K,)`` (m)."""
+    diff = det_positions_m[:, None, :] - gate_positions_m[None, :, :]
+    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))  # (K, G)
+    return jnp.argmin(dist, axis=1), jnp.min(dist, axis=1)
 
 
 def associate(gate_positions_m: Array, det_positions_m: Array, det_valid: Array,
-              threshold_m: Array) -> Association:
-    """Nearest-gate association (paper: coarse map, nearest by Euclidean distance).
+              threshold_m: Array, innovation_d2: Array | None = None,
+              chi2_threshold: Array = math.inf) -> Association:
+    """Nearest-gate association (paper: coarse map, nearest by Euclidean distance), with an
+    optional outlier gate on the innovation.
 
     Args:
       gate_positions_m: ``(G, 3)`` predicted gate centres.
       det_positions_m: ``(K, 3)`` back-projected detections; det_valid ``(K,)`` bool.
       threshold_m: a detection farther than this from every gate is not fused.
+      innovation_d2: ``(K,)`` innovation ``y^T S^-1 y`` of every detection for the filter
+        of its :func:`nearest_gate` (:func:`mahalanobis2`); None: no outlier gate.
+      chi2_threshold: a detection whose ``innovation_d2`` is at or above this is rejected;
+        ``inf`` (the default) rejects none, whatever the distances (nan included).
     """
-    diff = det_positions_m[:, None, :] - gate_positions_m[None, :, :]
-    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))  # (K, G)
-    nearest = jnp.argmin(dist, axis=1)
-    d_near = jnp.min(dist, axis=1)
-    candidate = det_valid & (d_near < threshold_m)
+    nearest, d_near = nearest_gate(gate_positions_m, det_positions_m)
+    in_reach = det_valid & (d_near < threshold_m)
     num_gates = gate_positions_m.shape[0]
-    claims = candidate[:, None] & (nearest[:, None] == jnp.arange(num_gates)[None, :])
+    if innovation_d2 is None:
+        d2 = jnp.full(d_near.shape, jnp.inf, d_near.dtype)
+        rejected = jnp.zeros(d_near.shape, bool)
+    else:
+        d2 = innovation_d2
+        chi2_threshold = jnp.asarray(chi2_threshold, d2.dtype)
+        rejected = in_reach & ~jnp.isinf(chi2_threshold) & ~(d2 < chi2_threshold)
+        d2 = jnp.where(in_reach, d2, jnp.inf)
+    candidate = in_reach & ~rejected
+    gate_ids = jnp.arange(num_gates)[None, :]
+    claims = candidate[:, None] & (nearest[:, None] == gate_ids)
     cost = jnp.where(claims, d_near[:, None], jnp.inf)  # (K, G)
     det_of_gate = jnp.argmin(cost, axis=0).astype(jnp.int32)
     gate_mask = jnp.any(claims, axis=0)
@@ -453,7 +558,12 @@ def associate(gate_positions_m: Array, det_positions_m: Array, det_valid: Array,
         det_of_gate=det_of_gate,
         gate_mask=gate_mask,
         gate_of_det=jnp.where(fused, nearest, -1).astype(jnp.int32),
-        n_unmatched=jnp.sum(det_valid & ~fused).astype(jnp.int32),
+        n_unmatched=jnp.sum(det_valid & ~fused & ~rejected).astype(jnp.int32),
+        det_mahalanobis2=d2,
+        det_rejected=rejected,
+        rejected_of_gate=jnp.sum(rejected[:, None] & (nearest[:, None] == gate_ids),
+                                 axis=0).astype(jnp.int32),
+        n_rejected=jnp.sum(rejected).astype(jnp.int32),
     )
 
 
@@ -464,14 +574,27 @@ class MapConfig(NamedTuple):
     noise: NoiseModel
     gate_threshold_m: Array  # association threshold (see module docstring)
     yaw_period_rad: Array  # pi: gates are symmetric
+    innovation_gate_chi2: Array  # outlier gate on y^T S^-1 y (inf: off; see module docstring)
 
 
-def default_config(frame_rate_hz: float = 50.0) -> MapConfig:
-    """Q: random walk of 0.05 m/sqrt(s) in position and 0.02 rad/sqrt(s) in yaw."""
+def default_config(frame_rate_hz: float = 50.0,
+                   innovation_gate_prob: float | None = None) -> MapConfig:
+    """Q: random walk of 0.05 m/sqrt(s) in position and 0.02 rad/sqrt(s) in yaw.
+
+    ``innovation_gate_prob``: the outlier gate keeps a detection whose innovation is below
+    the chi-square quantile at this probability (4 dof; 0.997 -> 16.01); None: no gate.
+    """
+    if innovation_gate_prob is None:
+        chi2 = jnp.asarray(math.inf)
+    elif not 0 < innovation_gate_prob < 1:
+        raise ValueError(f"innovation gate probability must be in (0, 1), got {innovation_gate_prob}")
+    else:
+        chi2 = chi2_quantile(jnp.asarray(innovation_gate_prob), MEAS_DIM)
     per_s = jnp.array([0.05, 0.05, 0.05, 0.02]) ** 2
     return MapConfig(Q=jnp.diag(per_s / frame_rate_hz), noise=default_noise(),
                      gate_threshold_m=jnp.asarray(2.25),
-                     yaw_period_rad=jnp.asarray(math.pi))
+                     yaw_period_rad=jnp.asarray(math.pi),
+                     innovation_gate_chi2=chi2)
 
 
 class StepOutput(NamedTuple):
@@ -489,19 +612,26 @@ def map_step(gates: GaussState, frame: FrameDetections, camera: fisheye.Camera,
     """One frame for a map of G gates: predict all, associate, update the matched ones.
 
     ``gates``: ``mean (G, 4)``, ``cov (G, 4, 4)``. The association uses the back-projected
-    positions in both models; the update fuses the world measurement (model ``"world"``)
-    or the raw network output (model ``"camera"``) of the associated detection.
+    positions in both models; the outlier gate and the update use the world measurement
+    (model ``"world"``) or the raw network output (model ``"camera"``) of a detection.
     """
     prior = predict(gates, config.Q)
     det_world, det_valid = detections_to_world(frame, camera, mount)
-    assoc = associate(prior.mean[:, :3], det_world[:, :3], det_valid,
-                      config.gate_threshold_m)
     R_all = measurement_noise(frame.raw[:, 2], config.noise, model)  # (K, 4, 4)
     z_all = det_world if model == WORLD else frame.raw
+    h = _model_fn(model)
+    h_args = (camera, frame.pose, mount) if model == CAMERA else ()
+    hx = h(prior.mean, *h_args)  # (G, 4)
+    H = None if model == WORLD else jacobian(h, prior.mean, h_args)
+    # the outlier gate's statistic, each detection against its nearest gate's filter
+    nearest, _ = nearest_gate(prior.mean[:, :3], det_world[:, :3])
+    d2 = mahalanobis2(z_all, R_all, hx[nearest], projected_cov(prior.cov, H)[nearest],
+                      config.yaw_period_rad)
+    assoc = associate(prior.mean[:, :3], det_world[:, :3], det_valid,
+                      config.gate_threshold_m, d2, config.innovation_gate_chi2)
     z = z_all[assoc.det_of_gate]
     R = R_all[assoc.det_of_gate]
-    h_args = (camera, frame.pose, mount) if model == CAMERA else ()
-    post = update(prior, z, R, _model_fn(model), h_args, assoc.gate_mask, config.yaw_period_rad)
+    post = _update_linearised(prior, z, R, hx, H, assoc.gate_mask, config.yaw_period_rad)
     return post, StepOutput(post, det_world, det_valid, assoc)
 
 

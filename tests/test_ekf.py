@@ -439,3 +439,177 @@ def test_benchmark_prints_the_agreement_with_filterpy(capsys):
     assert bench.main(["--repeats", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--repeats" in err and "Traceback" not in err
+
+
+# ------------------------------------------------------------------------ outlier gate
+
+
+def test_chi2_quantile_matches_scipy():
+    from scipy.stats import chi2
+
+    probs = np.array([0.5, 0.9, 0.95, 0.99, 0.997, 0.999])
+    quantile = jax.jit(ekf.chi2_quantile, static_argnums=1)
+    for dof in (1, 2, 3, 4, 6):
+        np.testing.assert_allclose(quantile(jnp.asarray(probs, jnp.float32), dof), chi2.ppf(probs, dof),
+                                   rtol=5e-6)
+        with jax.enable_x64(True):
+            q = ekf.chi2_quantile(jnp.asarray(probs), dof)
+            assert q.dtype == jnp.float64
+            np.testing.assert_allclose(q, chi2.ppf(probs, dof), rtol=1e-12)
+    assert float(ekf.default_config(innovation_gate_prob=0.997).innovation_gate_chi2) == pytest.approx(
+        16.0143, abs=1e-3)
+    assert np.isinf(float(ekf.default_config().innovation_gate_chi2))
+    with pytest.raises(ValueError):
+        ekf.default_config(innovation_gate_prob=1.0)
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+def test_gate_statistic_is_filterpys_innovation(model):
+    """d2 = y^T S^-1 y with filterpy's own y and S (its update stores both), both models."""
+    rng = np.random.default_rng(["world", "camera"].index(model) + 20)
+    with jax.enable_x64(True):
+        camera, mount = fe.authors_camera(), fe.Mount()
+        truth, poses = camera_problem(rng)
+        pose = pose_at(poses, 7)
+        if model == "world":
+            h_np, jac_np, h_args = (lambda x: x), (lambda x: np.eye(4)), ()
+            z = truth + rng.normal(size=4) * [0.3, 0.3, 0.3, 0.2]
+        else:
+            h_np = lambda x: np.asarray(ekf.camera_measurement(jnp.asarray(x), camera, pose, mount))
+            jac_np = lambda x: np.asarray(jax.jacfwd(ekf.camera_measurement)(jnp.asarray(x), camera, pose, mount))
+            h_args = (camera, pose, mount)
+            z = h_np(truth) + rng.normal(size=4) * [3.0, 3.0, 0.2, 0.2]
+        z[ekf.YAW] += math.pi  # the wrapped residual (period pi)
+        mean = truth + rng.normal(size=4) * 0.2
+        P, R = random_spd(rng, 4, 0.05), random_spd(rng, 4, 0.1) * np.outer([3, 3, 0.2, 0.2], [3, 3, 0.2, 0.2])
+        kf = ExtendedKalmanFilter(dim_x=4, dim_z=4)
+        kf.x, kf.P = mean.reshape(4, 1).copy(), P.copy()
+
+        def residual(a, b):
+            y = a - b
+            y[ekf.YAW] = np_wrap(y[ekf.YAW], math.pi)
+            return y
+
+        kf.update(z.reshape(4, 1), lambda x: jac_np(x[:, 0]), lambda x: h_np(x[:, 0]).reshape(4, 1), R=R,
+                  residual=residual)
+        y, S = kf.y[:, 0], kf.S
+        expected = y @ np.linalg.solve(S, y)
+        h = ekf.world_measurement if model == "world" else ekf.camera_measurement
+        H = None if model == "world" else ekf.jacobian(h, jnp.asarray(mean)[None], h_args)
+        HPHt = ekf.projected_cov(jnp.asarray(P)[None], H)
+        # broadcasting: one measurement against two filters (the second another mean)
+        rows = jnp.asarray(np.stack([mean, mean + 0.3]))
+        d2 = ekf.mahalanobis2(jnp.asarray(z), jnp.asarray(R), h(rows, *h_args), HPHt, math.pi)
+        assert d2.shape == (2,)
+        np.testing.assert_allclose(float(d2[0]), expected, rtol=1e-10)
+        assert expected > 1.0 and abs(float(d2[1]) - expected) > 0.1
+
+
+def test_associate_gate_rejects_and_counts_per_gate():
+    gates = jnp.array([[0.0, 0, 0], [4.5, 0, 0]])
+    dets = jnp.array([
+        [0.1, 0.0, 0.0],   # gate 0, nearest, but an outlier by its innovation: rejected
+        [0.5, 0.0, 0.0],   # gate 0, farther, accepted: fused instead
+        [4.4, 0.0, 0.0],   # gate 1, rejected
+        [10.0, 0.0, 0.0],  # beyond the threshold: unmatched, never tested
+        [4.0, 0.0, 0.0],   # gate 1, accepted (fused)
+        [0.6, 0.0, 0.0],   # gate 0, accepted, but gate 0 took a nearer one: unmatched
+    ])
+    valid = jnp.ones(6, bool)
+    d2 = jnp.array([50.0, 3.0, 20.0, 99.0, 1.0, 2.0])  # against each one's nearest gate
+    a = jax.jit(ekf.associate)(gates, dets, valid, 2.25, d2, 16.0)
+    np.testing.assert_array_equal(a.gate_of_det, [-1, 0, -1, -1, 1, -1])
+    np.testing.assert_array_equal(a.det_rejected, [True, False, True, False, False, False])
+    np.testing.assert_array_equal(a.rejected_of_gate, [1, 1])
+    np.testing.assert_array_equal(a.det_mahalanobis2, [50.0, 3.0, 20.0, np.inf, 1.0, 2.0])
+    assert int(a.n_rejected) == 2 and int(a.n_unmatched) == 2  # fused + rejected + unmatched = 6
+    # an infinite gate is the ungated association, whatever d2 (inf, nan included)
+    plain = ekf.associate(gates, dets, valid, 2.25)
+    for d2_any in (d2, d2.at[0].set(jnp.nan), jnp.full(6, jnp.inf)):
+        off = ekf.associate(gates, dets, valid, 2.25, d2_any, jnp.inf)
+        for name in ("det_of_gate", "gate_mask", "gate_of_det", "n_unmatched", "det_rejected", "n_rejected"):
+            np.testing.assert_array_equal(getattr(off, name), getattr(plain, name))
+    np.testing.assert_array_equal(plain.gate_of_det, [0, -1, 1, -1, -1, -1])
+
+
+def _with_outliers(rng, frames, prob):
+    """Replace a fraction of the frames' detections by gross errors (centre +-20 px,
+    distance x U(0.5, 1.5), yaw uniform)."""
+    raw = np.asarray(frames.raw).copy()
+    bad = rng.uniform(size=raw.shape[:-1]) < prob
+    n = int(bad.sum())
+    raw[bad, :2] += rng.uniform(-20, 20, size=(n, 2))
+    raw[bad, 2] *= rng.uniform(0.5, 1.5, size=n)
+    raw[bad, 3] = rng.uniform(-math.pi / 2, math.pi / 2, size=n)
+    return frames._replace(raw=jnp.asarray(raw, frames.raw.dtype))
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+def test_infinite_gate_is_the_ungated_filter_and_rejection_only_predicts(model):
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(["world", "camera"].index(model) + 30)
+        truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
+        camera, frames = _world_frames(rng, truth, 60, dtype=jnp.float64)
+        frames = _with_outliers(rng, frames, 0.3)
+        init = ekf.initial_map(jnp.asarray(truth + 0.2), 0.5, 0.3)
+        run = jax.jit(ekf.run_map, static_argnames="model")
+        config = ekf.default_config()
+        off = run(init, frames, camera, config, model=model)
+        # the gate's arithmetic, with a threshold no detection reaches: the same filter
+        huge = run(init, frames, camera, config._replace(innovation_gate_chi2=jnp.asarray(1e30)), model=model)
+        gated = run(init, frames, camera, ekf.default_config(innovation_gate_prob=0.997), model=model)
+        assert int(off.association.n_rejected.sum()) == int(huge.association.n_rejected.sum()) == 0
+        for a, b in ((off.posterior, huge.posterior), (off.association, huge.association)):
+            jax.tree_util.tree_map(np.testing.assert_array_equal, a._replace(**(
+                {"det_mahalanobis2": 0} if hasattr(a, "det_mahalanobis2") else {})),
+                b._replace(**({"det_mahalanobis2": 0} if hasattr(b, "det_mahalanobis2") else {})))
+        rejected = np.asarray(gated.association.det_rejected)
+        assert rejected.sum() > 10
+        assert np.abs(np.asarray(gated.posterior.mean) - np.asarray(off.posterior.mean)).max() > 1e-2
+        # a rejected detection is as if it had not been made: the ungated filter on the frames
+        # without it gives the gated filter's map, frame by frame
+        masked = run(init, frames._replace(mask=frames.mask & ~rejected), camera, config, model=model)
+        np.testing.assert_array_equal(masked.posterior.mean, gated.posterior.mean)
+        np.testing.assert_array_equal(masked.posterior.cov, gated.posterior.cov)
+        np.testing.assert_array_equal(masked.association.gate_of_det, gated.association.gate_of_det)
+        np.testing.assert_array_equal(gated.association.rejected_of_gate.sum(-1), gated.association.n_rejected)
+
+
+@pytest.mark.parametrize("model", ["world", "camera"])
+def test_rejection_rate_of_a_consistent_filter_is_one_minus_prob(model):
+    """Noise drawn from R itself, prior drawn from P0, static gates and Q = 0: the innovations
+    are chi-square(4) (exactly for the linear world model, nearly for the camera model), so a
+    gate at p rejects 1 - p of the tested detections, within sampling error."""
+    F, G, T, prob = 64, 2, 40, 0.95
+    rng = np.random.default_rng(["world", "camera"].index(model) + 40)
+    camera = fe.authors_camera()
+    truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
+    noise = ekf.default_noise()._replace(trusted_scale=jnp.asarray(1.0), untrusted_scale=jnp.asarray(1.0))
+    config = ekf.default_config(innovation_gate_prob=prob)._replace(Q=jnp.zeros((4, 4)), noise=noise)
+    std = np.asarray(noise.world_std if model == "world" else noise.camera_std)
+    t = np.arange(T) / 50.0
+    poses = fe.Pose(position_m=jnp.asarray(np.stack([-1.0 + 0.5 * t, 0.1 * t, 1.5 + 0 * t], -1), jnp.float32),
+                    yaw_rad=jnp.zeros(T), pitch_rad=jnp.zeros(T), roll_rad=jnp.zeros(T))
+    z_true = jax.vmap(lambda p: ekf.camera_measurement(jnp.asarray(truth, jnp.float32), camera, p))(poses)
+    # raw detections whose "world" or "camera" measurement is the truth plus N(0, R)
+    if model == "camera":
+        raw = np.asarray(z_true)[None] + rng.normal(size=(F, T, G, 4)) * std
+    else:  # back-projection is exact: perturb the world point, then project it
+        pts = truth[None, None] + rng.normal(size=(F, T, G, 4)) * std
+        project = jax.vmap(lambda x, p: ekf.camera_measurement(x, camera, p))  # over T
+        raw = np.asarray(jax.vmap(project, in_axes=(0, None))(jnp.asarray(pts, jnp.float32), poses))
+    frames = ekf.FrameDetections(jnp.asarray(raw, jnp.float32), jnp.ones((F, T, G), bool),
+                                 jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (F,) + a.shape), poses))
+    p0 = np.array([0.1, 0.1, 0.1, 0.05])
+    init = ekf.GaussState(jnp.asarray(truth[None] + rng.normal(size=(F, G, 4)) * p0, jnp.float32),
+                          jnp.broadcast_to(jnp.diag(jnp.asarray(p0 ** 2, jnp.float32)), (F, G, 4, 4)))
+    out = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)(
+        init, frames, camera, config, model)
+    d2 = np.asarray(out.association.det_mahalanobis2)
+    tested = np.isfinite(d2)
+    assert tested.mean() > 0.99
+    n, rejected = int(tested.sum()), int(out.association.n_rejected.sum())
+    expected, sd = n * (1 - prob), math.sqrt(n * prob * (1 - prob))
+    print(f"{model}: {rejected} of {n} rejected, expected {expected:.0f} +- {sd:.0f}; mean d2 {d2[tested].mean():.3f}")
+    assert abs(rejected - expected) < 4 * sd
+    assert abs(d2[tested].mean() - 4.0) < 0.15  # the mean of chi-square(4)

@@ -128,7 +128,8 @@ def test_moved_gate_scoring_judges_the_estimate_before_the_gate():
     T = gates_true.shape[1]
     out = ekf.StepOutput(posterior=ekf.GaussState(mean, np.zeros(mean.shape + (4,))),
                          det_world=None, det_valid=None,
-                         association=ekf.Association(None, np.ones((len(trials), T, 4), bool), None, None))
+                         association=ekf.Association(None, np.ones((len(trials), T, 4), bool), None, None, None,
+                                                     None, np.zeros((len(trials), T, 4), np.int32), None))
     cells = tr.score_moved_gate(trials, out, gates_true, check_frames_before=5, rate_hz=10.0,
                                 tol_m=0.25, tol_deg=10.0)
     flat = [t for c in cells.values() for t in c["trials"]]
