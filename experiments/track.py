@@ -27,6 +27,19 @@ within ``--tol-m`` (0.25 m) and ``--tol-deg`` (10 deg, modulo 180) of it. ``--tr
 (8) trials per cell; all trials run as one batched EKF (``vmap`` over flights). A moved
 gate 1 leaves the least time (1-3 s between the move and the check), gates 2 and 3 most.
 
+Outliers and the outlier gate. ``--outlier-prob P`` (oracle only) makes a fraction P of the
+detections gross errors (``gatejax.track.OracleNoise``: centre within +-20 px of the
+truth, distance x U(0.5, 1.5), random yaw; most stay within the 2.25 m association
+threshold). ``--innovation-gate PROB`` fuses a detection only when its innovation's
+squared Mahalanobis distance is below the chi-square PROB quantile (4 dof; 0.997 ->
+16.01; ``gatejax.ekf``); the printed summary and ``results.json`` count the rejected
+detections, per gate. The gate is off by default, by measurement: on clean oracle
+detections it rejects none and changes nothing, and with 20 % outliers it keeps the
+next-gate error at the clean level (0.024 m mean against 0.187 m ungated), but it also
+rejects the detections of a gate that really moved, so Table II's moved gates are not
+re-learnt (``--table2 --trials 2 --laps 1``: 39/40 trials succeed without it, 16/40 with
+0.997). Use it on a static track with a detector that makes outliers.
+
 With ``--checkpoint``, the frames are rendered through, and the detections back-projected
 with, the camera saved in the checkpoint; a checkpoint without one falls back to the
 authors' calibration scaled to the network input, and the script says so. The simulation,
@@ -37,6 +50,7 @@ Examples::
 
     python -m experiments.track --oracle-noise 1.0
     python -m experiments.track --oracle-noise 1.0 --table2
+    python -m experiments.track --oracle-noise 1.0 --outlier-prob 0.2 --innovation-gate 0.997
     python -m experiments.track --checkpoint checkpoints/gatenet --laps 2
 """
 
@@ -53,11 +67,27 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gatejax import fisheye, inference
+from gatejax import ekf, fisheye, inference
 from gatejax import flight as fl
 from gatejax import track as tr
 from gatejax.cli import Parser, guard
 from gatejax.track import ORIENTATION_CHANGES_DEG, POSITION_CHANGES_M
+
+
+INNOVATION_GATE_DEFAULT = "off"  # off: see the module docstring ("outlier gate") for why
+
+
+def gate_prob(text: str) -> float | None:
+    """``--innovation-gate``: a probability in (0, 1), or ``off``."""
+    if text.lower() in ("off", "none"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a probability or 'off': {text!r}") from None
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1) or 'off', got {text}")
+    return value
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -74,6 +104,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--model", choices=("world", "camera"), default="world",
                    help="EKF measurement model: back-projected world pose (linear) or raw "
                         "network output [cx, cy, d, yaw] (h = world->pixels, H = jacfwd(h))")
+    p.add_argument("--innovation-gate", type=gate_prob, default=INNOVATION_GATE_DEFAULT,
+                   metavar="PROB",
+                   help="outlier gate: fuse a detection only when its innovation's squared "
+                        "Mahalanobis distance is below the chi-square PROB quantile (4 dof); "
+                        "'off' for none")
+    p.add_argument("--outlier-prob", type=float, default=0.0,
+                   help="oracle only: probability that a detection is a gross error (centre "
+                        "+-20 px, distance x U(0.5, 1.5), random yaw)")
     p.add_argument("--laps", type=int, default=3)
     p.add_argument("--speed", type=float, default=2.0, help="m/s (at most 2, as in the paper)")
     p.add_argument("--rate", type=float, default=50.0, help="camera frames per second")
@@ -96,6 +134,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("no detector: pass --checkpoint PATH (a trained GateNet) or --oracle-noise SIGMA")
     if args.oracle_noise is not None and not (0 <= args.oracle_noise <= 20):
         p.error(f"--oracle-noise must be in [0, 20], got {args.oracle_noise}")
+    if not 0 <= args.outlier_prob <= 1:
+        p.error(f"--outlier-prob must be in [0, 1], got {args.outlier_prob}")
+    if args.outlier_prob > 0 and args.checkpoint is not None:
+        p.error("--outlier-prob is for oracle detections (--oracle-noise), not a checkpoint")
     if args.checkpoint is not None and not args.checkpoint.exists():
         p.error(f"checkpoint {args.checkpoint} does not exist")
     if args.laps < 1 or args.laps > 50:
@@ -132,7 +174,8 @@ def make_detector(args):
     if args.checkpoint is None:
         print("camera: the authors' calibration at 160x120 (oracle detections)")
         return tr.oracle_detector(fisheye.authors_camera((160, 120)), args.oracle_noise,
-                                  threshold=0.5 if args.threshold is None else args.threshold)
+                                  threshold=0.5 if args.threshold is None else args.threshold,
+                                  noise=tr.OracleNoise(outlier_prob=args.outlier_prob))
     net = inference.load(args.checkpoint)
     w, h = net.config.image_size
     print(f"note: {net.camera_note}" if net.camera_note else f"camera: the checkpoint's, {w}x{h}")
@@ -149,7 +192,7 @@ def main_flight(args, detector):
     t0 = time.time()
     out, gates_true = tr.run_flights([flight], [cmap], detector, rate_hz=args.rate, model=args.model,
                                      position_std_m=args.map_noise_std, yaw_std_rad=args.map_yaw_std,
-                                     seed=args.seed)
+                                     seed=args.seed, innovation_gate_prob=args.innovation_gate)
     one = jax.tree_util.tree_map(lambda a: a[0], out)  # the only flight
     report = tr.flight_summary(flight, gates, cmap, one, gates_true[0])
     report["summary"]["seconds_wall_detect_and_filter"] = time.time() - t0
@@ -228,6 +271,10 @@ def plots(args, flight, gates, cmap, out):
     ok = out.association.gate_of_det[:T] >= 0
     ax.plot(det_world[..., 0][ok], det_world[..., 1][ok], ".", ms=1, color="C0", alpha=0.3,
             label="fused detections")
+    rej = out.association.det_rejected[:T]
+    if rej.any():
+        ax.plot(det_world[..., 0][rej], det_world[..., 1][rej], ".", ms=1.5, color="C3", alpha=0.5,
+                label="rejected by the outlier gate")
     half = 0.75  # half the inner opening
     for k in range(gates.shape[0]):
         for pose, style, lab in ((gates[k], "k-", "true gate"), (mean[-1, k], "r-", "EKF map")):
@@ -250,6 +297,12 @@ def plots(args, flight, gates, cmap, out):
     fig.tight_layout()
     fig.savefig(args.out / "top_view.png", dpi=120)
     plt.close(fig)
+
+
+def gate_name(args):
+    if args.innovation_gate is None:
+        return "off"
+    return f"chi-square {args.innovation_gate:g}, d2 < {args.innovation_chi2:.2f}"
 
 
 def source_name(args):
@@ -276,7 +329,8 @@ def table2_markdown(results, args) -> str:
     lines.append("")
     lines.append(f"Success: within {args.tol_m:g} m and {args.tol_deg:g} deg of the moved gate "
                  f"{args.check_before_m:g} m before reaching it; {source_name(args)}, "
-                 f"{args.model} model, {args.trials} trials per cell, seed {args.seed}.")
+                 f"{args.model} model, outlier gate {gate_name(args)}, {args.trials} trials per cell, "
+                 f"seed {args.seed}.")
     return "\n".join(lines) + "\n"
 
 
@@ -289,6 +343,7 @@ def table2(args, detector) -> dict:
     out, gates_true = tr.run_flights([t.flight for t in trials], [t.coarse_map for t in trials], detector,
                                      rate_hz=args.rate, model=args.model, position_std_m=args.map_noise_std,
                                      yaw_std_rad=args.map_yaw_std, seed=args.seed + 1,
+                                     innovation_gate_prob=args.innovation_gate,
                                      progress=progress_bar(args, "Table II flights"))
     before = int(round(args.check_before_m / args.speed * args.rate))
     return tr.score_moved_gate(trials, out, gates_true, check_frames_before=before, rate_hz=args.rate,
@@ -300,9 +355,12 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     args.map_noise_std = max(args.map_noise, 0.05)  # prior std of the filters (m)
     args.map_yaw_std = 0.15
+    args.innovation_chi2 = (None if args.innovation_gate is None else  # the threshold on d2
+                            float(ekf.default_config(args.rate, args.innovation_gate).innovation_gate_chi2))
     print(f"experiments.track: {source_name(args)}, model={args.model}, laps={args.laps}, "
           f"speed={args.speed} m/s, rate={args.rate} Hz, map noise={args.map_noise} m, "
-          f"seed={args.seed}, out={args.out}", flush=True)
+          f"outlier gate {gate_name(args)}, outliers={args.outlier_prob:g}, seed={args.seed}, "
+          f"out={args.out}", flush=True)
     detector = make_detector(args)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     report, (flight, gates, cmap, out) = main_flight(args, detector)
@@ -311,7 +369,9 @@ def main(argv=None) -> int:
     plots(args, flight, gates, cmap, out)
     s = report["summary"]
     print(f"flight: {s['frames']} frames ({s['seconds_simulated']:.1f} s), {s['detections']} "
-          f"detections, {s['fused']} fused, {s['unmatched']} unmatched")
+          f"detections, {s['fused']} fused, {s['unmatched']} unmatched, {s['rejected']} rejected "
+          f"by the outlier gate ({gate_name(args)}; per gate: "
+          + ", ".join(str(v) for v in s["rejected_by_gate"]) + ")")
     e = s["next_gate_error_at_pass_m"]
     print(f"next-gate error when the previous gate is passed: mean {e['mean']:.3f} m, max "
           f"{e['max']:.3f} m, {100 * e['fraction_below_0.25m']:.0f}% below 0.25 m; by lap (max): "

@@ -47,6 +47,12 @@ class OracleNoise:
 
     Roughly Table I's GateNet errors (E_c ~ 0.02 cells ~ 1 px, E_d ~ 0.05 m, E_theta
     ~ 0.03 rad), the distance error growing with the distance.
+
+    Outliers (gross errors, not scaled by ``sigma``): with probability ``outlier_prob`` a
+    detected gate's output is replaced by its true centre shifted by up to
+    ``outlier_center_px`` (uniform in each axis), its true distance times a factor uniform
+    in ``1 +- outlier_distance_frac`` and a yaw uniform in ``(-pi/2, pi/2]``: a detection
+    near the gate, mostly within the association threshold (2.25 m), but wrong.
     """
 
     center_px: float = 1.0
@@ -57,6 +63,9 @@ class OracleNoise:
     max_distance_m: float = 12.0
     min_distance_m: float = 0.5
     border_frac: float = 0.1  # centres this far outside the image still count
+    outlier_prob: float = 0.0  # a detection is a gross error (below)
+    outlier_center_px: float = 20.0
+    outlier_distance_frac: float = 0.5
 
 
 def gate_labels(gates: jnp.ndarray, pose: fisheye.Pose, camera: fisheye.Camera):
@@ -94,9 +103,20 @@ def make_oracle(camera: fisheye.Camera, grid: tuple[int, int], sigma: float,
                    & (distance > noise.min_distance_m) & (distance < noise.max_distance_m)
                    & (view < noise.max_view_angle_rad))
         detected = visible & (jax.random.uniform(k1, distance.shape) >= noise.miss_prob)
+        center_true, distance_true = center, distance
         center = center + sigma * noise.center_px * jax.random.normal(k2, center.shape)
         distance = distance * (1 + sigma * noise.distance_frac * jax.random.normal(k3, distance.shape))
         yaw_rel = yaw_rel + sigma * noise.yaw_rad * jax.random.normal(k4, yaw_rel.shape)
+        # outliers from a key of their own: the clean draws stay those of outlier_prob = 0
+        o1, o2, o3, o4 = jax.random.split(jax.random.fold_in(k, 1), 4)
+        outlier = jax.random.uniform(o1, distance.shape) < noise.outlier_prob
+        shift = noise.outlier_center_px * jax.random.uniform(o2, center.shape, minval=-1, maxval=1)
+        factor = 1 + noise.outlier_distance_frac * jax.random.uniform(o3, distance.shape, minval=-1,
+                                                                      maxval=1)
+        center = jnp.where(outlier[:, None], center_true + shift, center)
+        distance = jnp.where(outlier, distance_true * factor, distance)
+        yaw_rel = jnp.where(outlier, jax.random.uniform(o4, yaw_rel.shape, minval=-math.pi / 2,
+                                                        maxval=math.pi / 2), yaw_rel)
         return encoding.encode(center, distance, yaw_rel, detected, grid, camera.size)
 
     @jax.jit
@@ -193,13 +213,14 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
 
 def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detector: Detector, *,
                 rate_hz: float, model: str = ekf.WORLD, position_std_m: float = 0.4,
-                yaw_std_rad: float = 0.15, seed: int = 0,
+                yaw_std_rad: float = 0.15, seed: int = 0, innovation_gate_prob: float | None = None,
                 progress: Callable[..., Iterable] = _no_progress) -> tuple[ekf.StepOutput, np.ndarray]:
     """Detect and filter F flights in one batched EKF run (``vmap`` over flights).
 
     Flights are padded to the longest (:func:`gatejax.flight.pad_flights`); padded frames
     have no detections. The filters start from ``coarse_maps`` (F of ``(G, 4)``) with prior
-    std ``position_std_m`` / ``yaw_std_rad``; ``ekf.default_config(rate_hz)`` otherwise.
+    std ``position_std_m`` / ``yaw_std_rad``; ``ekf.default_config(rate_hz,
+    innovation_gate_prob)`` otherwise (None: no outlier gate).
 
     Returns:
       the EKF's ``StepOutput`` as numpy with leading ``(F, T)`` axes, and the true gates
@@ -216,7 +237,7 @@ def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detecto
     frames = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
     init = ekf.initial_map(jnp.asarray(np.stack(coarse_maps), jnp.float32), position_std_m, yaw_std_rad)
     run = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
-    out = run(init, frames, detector.camera, ekf.default_config(rate_hz), model)
+    out = run(init, frames, detector.camera, ekf.default_config(rate_hz, innovation_gate_prob), model)
     return jax.tree_util.tree_map(np.asarray, out), gates
 
 
@@ -252,7 +273,8 @@ def next_gate_errors(flight: fl.Flight, mean: np.ndarray, gates_true: np.ndarray
 def flight_summary(flight: fl.Flight, gates: np.ndarray, cmap: np.ndarray, out: ekf.StepOutput,
                    gates_true: np.ndarray) -> dict:
     """What one filtered flight (``out`` and ``gates_true`` without the flight axis) achieved:
-    ``summary`` (counts, next-gate error at each pass, final map error), the per-pass
+    ``summary`` (counts: detections = fused + unmatched + rejected by the outlier gate,
+    also per gate; next-gate error at each pass, final map error), the per-pass
     ``next_gate_at_pass`` rows and the map error every 10 frames."""
     mean = out.posterior.mean
     pos, yaw = map_errors(mean, gates_true)
@@ -267,6 +289,8 @@ def flight_summary(flight: fl.Flight, gates: np.ndarray, cmap: np.ndarray, out: 
         "detections": int(out.det_valid.sum()),
         "fused": int(out.association.gate_mask.sum()),
         "unmatched": int(out.association.n_unmatched.sum()),
+        "rejected": int(out.association.n_rejected.sum()),
+        "rejected_by_gate": [int(v) for v in out.association.rejected_of_gate.sum(axis=0)],
         "next_gate_error_at_pass_m": {"mean": float(errs.mean()), "max": float(errs.max()),
                                       "fraction_below_0.25m": float(np.mean(errs < 0.25))},
         "next_gate_error_at_pass_max_by_lap_m": {str(k): float(max(v)) for k, v in by_lap.items()},
@@ -343,10 +367,12 @@ def score_moved_gate(trials: list[MovedGateTrial], out: ekf.StepOutput, gates_tr
         t_move = int(f.pass_frame[p_move])
         pos, yaw = map_errors(out.posterior.mean[i], gates_true[i])
         fused = int(out.association.gate_mask[i, t_move:t_check, k].sum())
+        rejected = int(out.association.rejected_of_gate[i, t_move:t_check, k].sum())
         ok = bool(pos[t_check, k] <= tol_m and np.degrees(yaw[t_check, k]) <= tol_deg)
         results[cell_name(trial.position_change_m, trial.orientation_change_deg)]["trials"].append({
             "gate": k, "success": ok, "position_error_m": float(pos[t_check, k]),
             "yaw_error_deg": float(np.degrees(yaw[t_check, k])), "fused_after_move": fused,
+            "rejected_after_move": rejected,
             "seconds_move_to_check": (t_check - t_move) / rate_hz})
     for r in results.values():
         r["success_rate"] = float(np.mean([t["success"] for t in r["trials"]]))

@@ -91,6 +91,10 @@ def test_track_end_to_end(tmp_path, capsys):
     ["--oracle-noise", "1", "--laps", "0"],
     ["--checkpoint", "/nonexistent/ckpt"],
     ["--oracle-noise", "1", "--checkpoint", "x"],
+    ["--oracle-noise", "1", "--innovation-gate", "1.5"],
+    ["--oracle-noise", "1", "--innovation-gate", "maybe"],
+    ["--oracle-noise", "1", "--outlier-prob", "-0.1"],
+    ["--checkpoint", "x", "--outlier-prob", "0.1"],
 ])
 def test_bad_arguments_are_clear_errors(argv, capsys):
     assert_clear_error(track.main(argv), capsys.readouterr().err)
@@ -136,6 +140,7 @@ def test_moved_gate_scoring_judges_the_estimate_before_the_gate():
     assert [t["success"] for t in flat] == [i % 2 == 0 for i in range(len(trials))]
     assert all(t["position_error_m"] == pytest.approx(0.2 if i % 2 == 0 else 0.3) for i, t in enumerate(flat))
     assert all(t["seconds_move_to_check"] > 0.5 for t in flat)
+    assert all(t["fused_after_move"] > 0 and t["rejected_after_move"] == 0 for t in flat)
 
 
 def test_checkpoint_without_camera_is_said_and_used(tmp_path, capsys):
@@ -168,3 +173,69 @@ def test_console_error_has_no_traceback(tmp_path):
 
 def test_help():
     assert track.main(["--help"]) == 0
+
+
+def _next_gate_errors(flight, out, gates_true):
+    return np.array([r["position_error_m"] for f in range(gates_true.shape[0]) for r in
+                     tr.next_gate_errors(flight, out.posterior.mean[f], gates_true[f])])
+
+
+def test_outlier_gate_keeps_the_next_gate_error_of_clean_detections():
+    """Oracle detections, 20 % of them gross errors (``OracleNoise.outlier_prob``): the
+    ungated filter's next-gate error grows several-fold, the gated one stays near the clean
+    one. On clean detections the gate rejects no more than its 1 - p (the filter's R is
+    larger than the oracle's noise, so it rejects none here) and changes nothing."""
+    gates = fl.default_track()
+    flight = fl.fly(gates, 2, 2.0, 25.0)
+    camera = fisheye.authors_camera((160, 120))
+    cmaps = [fl.coarse_map(np.random.default_rng(i), gates, 0.4, 0.15) for i in range(3)]
+
+    def run(outlier_prob, gate_prob):
+        detector = tr.oracle_detector(camera, 1.0, noise=tr.OracleNoise(outlier_prob=outlier_prob))
+        out, gates_true = tr.run_flights([flight] * 3, cmaps, detector, rate_hz=25.0, seed=1,
+                                         innovation_gate_prob=gate_prob)
+        return out, _next_gate_errors(flight, out, gates_true)
+
+    clean, e_clean = run(0.0, None)
+    clean_gated, e_clean_gated = run(0.0, 0.99)
+    # clean: the expected rejection rate at most (1 - p) of the tested detections, plus 3 sd
+    tested = int(np.isfinite(clean_gated.association.det_mahalanobis2).sum())
+    assert tested > 0.99 * clean.det_valid.sum()
+    bound = 0.01 * tested + 3 * math.sqrt(0.01 * 0.99 * tested)
+    assert int(clean_gated.association.n_rejected.sum()) <= bound
+    if int(clean_gated.association.n_rejected.sum()) == 0:
+        np.testing.assert_array_equal(e_clean_gated, e_clean)
+    noisy, e_off = run(0.2, None)
+    gated, e_on = run(0.2, 0.997)
+    print(f"next-gate error mean/max (m): clean {e_clean.mean():.3f}/{e_clean.max():.3f}, 20 % outliers "
+          f"ungated {e_off.mean():.3f}/{e_off.max():.3f}, gated {e_on.mean():.3f}/{e_on.max():.3f}; "
+          f"rejected {int(gated.association.n_rejected.sum())} of {int(gated.det_valid.sum())}")
+    assert e_off.mean() > 4 * e_clean.mean() and e_off.max() > 0.25
+    assert e_on.mean() < 1.5 * e_clean.mean() + 0.005 and e_on.max() < 0.25
+    a = gated.association
+    assert 0.1 < a.n_rejected.sum() / gated.det_valid.sum() < 0.2  # most of the 20 % are caught
+    assert np.all(a.rejected_of_gate.sum(axis=1) > 0)  # every gate's filter rejected some
+    np.testing.assert_array_equal(a.rejected_of_gate.sum(-1), a.n_rejected)
+    assert (gated.det_valid.sum() == a.gate_mask.sum() + a.n_unmatched.sum() + a.n_rejected.sum())
+    assert int(noisy.association.n_rejected.sum()) == 0
+
+
+def test_outlier_flags_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert track.main(["--oracle-noise", "1.0", "--laps", "1", "--rate", "25", "--out", str(out),
+                       "--outlier-prob", "0.2", "--innovation-gate", "0.997", "--no-progress"]) == 0
+    report = json.loads((out / "results.json").read_text())
+    s = report["summary"]
+    assert report["config"]["innovation_gate"] == 0.997 and report["config"]["outlier_prob"] == 0.2
+    assert report["config"]["innovation_chi2"] == pytest.approx(16.014, abs=1e-3)
+    assert s["rejected"] > 20 and sum(s["rejected_by_gate"]) == s["rejected"]
+    assert s["detections"] == s["fused"] + s["unmatched"] + s["rejected"]
+    stdout = capsys.readouterr().out
+    assert f"{s['rejected']} rejected by the outlier gate (chi-square 0.997, d2 < 16.01; per gate: " in stdout
+    # off by default: no rejections, the config says so (JSON null, not Infinity)
+    assert track.main(["--oracle-noise", "1.0", "--laps", "1", "--rate", "25", "--out", str(out),
+                       "--outlier-prob", "0.2", "--no-progress"]) == 0
+    report = json.loads((out / "results.json").read_text())
+    assert report["config"]["innovation_gate"] is None and report["config"]["innovation_chi2"] is None
+    assert report["summary"]["rejected"] == 0 and report["summary"]["unmatched"] > 0
+    assert "0 rejected by the outlier gate (off;" in capsys.readouterr().out
