@@ -107,7 +107,8 @@ def _fisheye_cost(v, rot, trans):
 
 def test_agrees_with_cv2_solvepnp_on_undistorted_points_on_noise_free_views(flight_views):
     """Noise-free views along the flight (1-4 gates, corners to the image border): the pose
-    equals cv2.solvePnP (SQPNP + LM) on cv2.fisheye.undistortPoints and the truth, to 1e-6."""
+    equals cv2.solvePnP (SQPNP + LM) on cv2.fisheye.undistortPoints to 1e-9 (the issue asks
+    1e-6) and the truth to 1e-12."""
     assert len(flight_views) >= 10
     res = solve_many(flight_views)
     assert (res.status == pnp.Status.OK).all(), res.status
@@ -117,7 +118,7 @@ def test_agrees_with_cv2_solvepnp_on_undistorted_points_on_noise_free_views(flig
         worst_cv2 = max(worst_cv2, np.abs(res.pose.rotation[i] - rot_cv).max(), np.abs(res.pose.translation[i] - t_cv).max())
         worst_true = max(worst_true, np.abs(res.pose.rotation[i] - np.asarray(v["true"].rotation)).max(),
                          np.abs(res.pose.translation[i] - np.asarray(v["true"].translation)).max())
-    assert worst_cv2 < 1e-6 and worst_true < 1e-9, (worst_cv2, worst_true)
+    assert worst_cv2 < 1e-9 and worst_true < 1e-12, (worst_cv2, worst_true)  # measured 2e-13, 3e-15
     assert res.rms_px.max() < 1e-8
     # the drone pose through the mount is the flight's
     for i in (0, len(flight_views) // 2):
@@ -168,7 +169,7 @@ _JAC = jax.jit(jax.jacrev(lambda *a: _outputs(*a)[0], argnums=(0, 1, 2)))
 def test_gradients_by_implicit_differentiation_equal_finite_differences(flight_views):
     """d(pose)/d(corners, map, fx, fy, cx, cy, k) at the optimum of a noisy view (residuals
     not zero, so the Hessian's second-order terms count): jacrev through custom_root equals
-    central differences of re-solved poses (h = 1e-4 px, m, px and 1e-5 for k) to 1e-5."""
+    central differences of re-solved poses (h = 1e-4 px, m, px and 1e-5 for k) to 1e-6."""
     rng = np.random.default_rng(1)
     v = next(v for v in flight_views if v["vis"].all(-1).sum() >= 2)
     v = {**v, "px": v["px"] + rng.normal(size=v["px"].shape)}
@@ -206,7 +207,7 @@ def test_gradients_by_implicit_differentiation_equal_finite_differences(flight_v
             an = leaf if idx is None else leaf[:, idx]
         scale = np.abs(fd).max()
         assert scale > 1e-6, (name, idx)
-        assert np.abs(an - fd).max() < 1e-5 * scale + 1e-9, (name, idx, an, fd)
+        assert np.abs(an - fd).max() < 1e-6 * scale, (name, idx, an, fd)  # measured <= 1.1e-8
 
 
 def test_covariance_matches_the_spread_over_noise_draws():
