@@ -150,10 +150,11 @@ def levenberg_marquardt(res, theta0: Array, iterations: int, tol: float, scale: 
     """Minimise ``1/2 |res(theta)|^2`` from ``theta0`` by Levenberg-Marquardt.
 
     Steps solve ``(J^T J + lam (diag(J^T J) + mu)) d = -J^T r`` (``J = jacfwd(res)``), are
-    taken when the cost does not rise (``lam / 10``), else ``lam * 10``. Stops after a step
-    at ``lam <= 1`` (taken even if round-off raises the cost) that is below
-    ``tol (scale + |theta|)`` or whose predicted decrease is below the cost's round-off,
-    when the gradient is zero, or after ``iterations``. Returns ``(theta, cost, converged, iterations used)``.
+    taken when the cost does not rise (``lam / 10``), else ``lam * 10``. Once the
+    Gauss-Newton step (``lam = 0``) promises less than ``1e-8`` of the cost it is taken
+    whatever the cost's round-off says; converged when it is below ``tol (scale + |theta|)``
+    or promises less than the cost's round-off (that step is taken), or when the gradient
+    is zero. At most ``iterations`` steps. Returns ``(theta, cost, converged, iterations used)``.
     """
     jac = jax.jacfwd(res)
     dtype = theta0.dtype
@@ -173,17 +174,23 @@ def levenberg_marquardt(res, theta0: Array, iterations: int, tol: float, scale: 
         g, h = j.T @ r, j.T @ j
         diag = jnp.diagonal(h)
         mu = 1e-12 * jnp.maximum(jnp.max(diag), jnp.finfo(dtype).tiny)
-        step = jnp.linalg.solve(h + lam * jnp.diag(diag + mu), -g)
-        step = jnp.where(jnp.all(jnp.isfinite(step)), step, jnp.zeros_like(step))
+
+        def finite(v):
+            return jnp.where(jnp.all(jnp.isfinite(v)), v, jnp.zeros_like(v))
+
+        gauss_newton = finite(jnp.linalg.solve(h + mu * jnp.eye(h.shape[0], dtype=dtype), -g))
+        damped = finite(jnp.linalg.solve(h + lam * jnp.diag(diag + mu), -g))
+        # Near the optimum (the Gauss-Newton step promises less than 1e-8 of the cost) the
+        # cost's round-off (~1e-14 of it) can refuse steps that J^T r still gets right:
+        # there, Gauss-Newton steps are taken as they are (they shrink geometrically) until
+        # one is small or promises less than the cost's own round-off.
+        small = jnp.linalg.norm(gauss_newton) <= tol * (scale + jnp.linalg.norm(theta))
+        promised = -(g @ gauss_newton + 0.5 * gauss_newton @ (h @ gauss_newton))
+        near = promised <= 1e-8 * cost
+        final = small | (promised <= 16 * jnp.finfo(dtype).eps * cost)
+        step = jnp.where(near | final, gauss_newton, damped)
         new_cost = cost_of(theta + step)
-        small = jnp.linalg.norm(step) <= tol * (scale + jnp.linalg.norm(theta))
-        # the decrease the quadratic model predicts: below the cost's round-off, the cost
-        # can no longer tell better from worse; the Gauss-Newton step (low damping) still
-        # can, as J^T r is exact to round-off: take it and stop
-        predicted = -(g @ step + 0.5 * step @ (h @ step))
-        flat = predicted <= 16 * jnp.finfo(dtype).eps * cost
-        final = (small | flat) & (lam <= 1)
-        take = (new_cost <= cost) | final
+        take = (new_cost <= cost) | near | final
         done = final | (jnp.max(jnp.abs(g)) == 0)
         theta = jnp.where(take, theta + step, theta)
         cost = jnp.where(take, new_cost, cost)
