@@ -129,7 +129,8 @@ class FrameEstimate(NamedTuple):
 
 def make_localiser(mount: fisheye.Mount | None = None):
     """A jitted ``run(camera, gates (T, G, 4), corners_px (T, G, 4, 2), visible (T, G, 4),
-    start, sigma_px)`` -> :class:`FrameEstimate` with a leading T axis (module docstring).
+    start, sigma_px, use_last_pose=True)`` -> :class:`FrameEstimate` with a leading T axis
+    (module docstring).
 
     ``camera``: the intrinsics PnP uses (data: another camera of the same size does not
     recompile); ``gates``: the map in force at each frame; ``start``: the camera pose before
