@@ -23,7 +23,9 @@ configuration fields and a ``vary`` mapping of fields to value lists, e.g.::
     base: {epochs: 5, learning_rate: 0.01}
     vary: {lambda_coord: [1, 5, 20], grid: [2x3, 3x4]}
 
-Unknown keys, empty lists and a field both in ``base`` and ``vary`` are errors.
+A preset or a file that has ``vary`` replaces the default sweep's varied fields (flags then
+add to or override them one by one). Unknown keys, empty lists and a field both in
+``base`` and ``vary`` are errors.
 
 Output under ``--out`` (default ``runs/sweep-<time>``): ``results.csv`` (one row per run),
 ``results.md`` (mean +- std over seeds per configuration, Table I metrics per scene label),
@@ -80,9 +82,9 @@ def parse_args(argv=None) -> tuple[Any, dict[str, Any]]:
     args = ap.parse_args(argv)
     spec = merge({k: v for k, v in DEFAULTS.items()}, {})
     if args.preset:
-        spec = merge(spec, PRESETS[args.preset])
+        spec = merge(spec, PRESETS[args.preset], replace_vary=True)
     if args.config:
-        spec = merge(spec, load_spec_file(args.config))
+        spec = merge(spec, load_spec_file(args.config), replace_vary=True)
     flags = {k: getattr(args, k) for k in ("seeds", "samples", "mode", "recipe", "data", "data_seed", "out", "strategy")
              if getattr(args, k) is not None}
     update: dict[str, Any] = {"base": {}, "vary": {}, **flags}

@@ -135,10 +135,17 @@ def load_spec_file(path: Path) -> dict[str, Any]:
     return spec
 
 
-def merge(spec: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
-    """``spec`` with ``update``'s keys; a field set in one of base/vary leaves the other."""
+def merge(spec: dict[str, Any], update: dict[str, Any], replace_vary: bool = False) -> dict[str, Any]:
+    """``spec`` with ``update``'s keys; a field set in one of base/vary leaves the other.
+
+    ``replace_vary``: ``update`` is a whole sweep (a preset or a file), so its ``vary`` (when
+    it has one) replaces the varied fields instead of adding to them; command-line flags
+    merge field by field.
+    """
     out = {**spec, **{k: v for k, v in update.items() if k not in ("base", "vary")}}
     base, vary = dict(spec.get("base", {})), dict(spec.get("vary", {}))
+    if replace_vary and "vary" in update:
+        vary = {}
     for k, v in update.get("base", {}).items():
         vary.pop(k, None)
         base[k] = v

@@ -71,6 +71,12 @@ def test_spec_file_and_cli_errors(tmp_path, capsys):
         f.write_text(text)
         with pytest.raises(cli.UsageError, match=message):
             sweep.load_spec_file(f)
+    # a file's vary replaces the default sweep's; flags add to it
+    f.write_text("vary: {lambda_coord: [1, 2]}\n")
+    _, spec = sweep.parse_args(["--config", str(f), "--grid", "2x3,3x4"])
+    assert spec["vary"] == {"lambda_coord": [1.0, 2.0], "grid": [(2, 3), (3, 4)]}
+    _, spec = sweep.parse_args(["--preset", "tiny"])
+    assert set(spec["vary"]) == {"lambda_coord", "grid"} and len(sweep.build_runs(spec)) == 2
     assert sweep.main(["--epochs", "0", "--quiet"]) == 2
     assert "--epochs must be >= 1" in capsys.readouterr().err
     assert sweep.main(["--config", str(tmp_path / "missing.yaml")]) == 2
