@@ -18,7 +18,6 @@ gate), which filterpy has no counterpart for.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -128,8 +127,11 @@ def bench_map(G, F, T, repeats):
     return G * F * T / wall
 
 
-def filterpy_run(mean0, cov0, z, R, mask, Q, n, G):
-    """filterpy's EKF (float64) on the first ``n`` filters of ``problem``: means (n, T, 4), covs (n, T, 4, 4)."""
+def filterpy_run(mean0, cov0, z, R, mask, Q, n, G, store: bool = True):
+    """filterpy's EKF (float64) on the first ``n`` filters of ``problem``: means (n, T, 4), covs (n, T, 4, 4).
+
+    ``store=False`` (the timed baseline) keeps no results: the loop is filterpy's work only.
+    """
     from filterpy.kalman import ExtendedKalmanFilter
 
     T = z.shape[2]
@@ -139,6 +141,12 @@ def filterpy_run(mean0, cov0, z, R, mask, Q, n, G):
         y = a - b
         y[3] = -((-y[3] + math.pi / 2) % math.pi - math.pi / 2)
         return y
+
+    def hjac(x):
+        return eye
+
+    def hx(x):
+        return x
 
     means, covs = np.zeros((n, T, 4)), np.zeros((n, T, 4, 4))
     for i in range(n):
@@ -150,8 +158,9 @@ def filterpy_run(mean0, cov0, z, R, mask, Q, n, G):
         for t in range(T):
             kf.predict()
             if mask[f, g, t]:
-                kf.update(z[f, g, t].reshape(4, 1), lambda x: eye, lambda x: x, R=R[f, g, t], residual=residual)
-            means[i, t], covs[i, t] = kf.x[:, 0], kf.P
+                kf.update(z[f, g, t].reshape(4, 1), hjac, hx, R=R[f, g, t], residual=residual)
+            if store:
+                means[i, t], covs[i, t] = kf.x[:, 0], kf.P
     return means, covs
 
 
@@ -184,33 +193,9 @@ def agreement(G=4, F=4, T=500, x64=False) -> dict:
 
 
 def bench_filterpy(G, F, T, max_filters):
-    from filterpy.kalman import ExtendedKalmanFilter
-
     mean0, cov0, z, R, mask, Q = problem(G, F, T)
     n = min(G * F, max_filters)
-    eye = np.eye(4)
-
-    def residual(a, b):
-        y = a - b
-        y[3] = -((-y[3] + math.pi / 2) % math.pi - math.pi / 2)
-        return y
-
-    hjac = lambda x: eye
-    hx = lambda x: x
-    def loop():
-        for i in range(n):
-            f, g = divmod(i, G)
-            kf = ExtendedKalmanFilter(dim_x=4, dim_z=4)
-            kf.x = mean0[f, g].reshape(4, 1).copy()
-            kf.P = cov0[f, g].copy()
-            kf.Q = Q
-            for t in range(T):
-                kf.predict()
-                if mask[f, g, t]:
-                    kf.update(z[f, g, t].reshape(4, 1), hjac, hx, R=R[f, g, t],
-                              residual=residual)
-
-    wall, cpu = timed(loop, 1)
+    wall, cpu = timed(lambda: filterpy_run(mean0, cov0, z, R, mask, Q, n, G, store=False), 1)
     return n * T / wall, n * T / cpu, n
 
 
