@@ -15,7 +15,6 @@ minimum is the closest to the uncontended latency.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import os
@@ -30,7 +29,7 @@ import numpy as np
 from gatejax import export as gx
 from gatejax import inference, model
 from gatejax import onnx_export as ox
-from gatejax.cli import Parser, guard, parse_grid
+from gatejax.cli import Parser, guard, parse_grid, positive_ints
 from gatejax.machine import describe
 from gatejax.train import TrainConfig
 
@@ -76,17 +75,6 @@ def measure(variants, x, repeats, per_round=2, warmup=5):
                "p90_ms": 1e3 * float(np.percentile(t, 90)), "calls": len(t), "max_abs_diff_vs_jax": diffs[name]}
         for name, t in times.items()
     }
-
-
-def positive_ints(text: str) -> list[int]:
-    """``'1,32'`` -> ``[1, 32]``; every value a positive integer."""
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 1,32, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"values must be >= 1, got {text!r}")
-    return values
 
 
 @guard

@@ -23,7 +23,8 @@ coordinates x/z, y/z).
 
 from __future__ import annotations
 
-import argparse
+import functools
+
 import json
 import math
 import os
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gatejax import fisheye as fe
-from gatejax.cli import Parser, guard
+from gatejax.cli import Parser, guard, positive_ints
 
 
 def machine() -> dict:
@@ -189,22 +190,11 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
-def positive_ints(text: str) -> list[int]:
-    """``'1,100,1e6'`` -> ``[1, 100, 1000000]``; every value a positive integer."""
-    try:
-        values = [int(float(v)) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated sizes such as 1,100,1e6, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"sizes must be >= 1, got {text!r}")
-    return values
-
-
 @guard
 def main(argv=None):
     parser = Parser(prog="python -m benchmarks.fisheye", description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write results to this JSON file")
-    parser.add_argument("--sizes", type=positive_ints, default=[1, 100, 10000, 1000000])
+    parser.add_argument("--sizes", type=functools.partial(positive_ints, what="sizes"), default=[1, 100, 10000, 1000000])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--python-max", type=int, default=10_000,
                         help="largest N run through the Python loop; above: extrapolated")

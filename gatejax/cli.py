@@ -39,6 +39,18 @@ def parse_grid(text: str) -> tuple[int, int]:
     return _parse_pair(text, "ROWSxCOLS", "3x4")
 
 
+def positive_ints(text: str, what: str = "values") -> list[int]:
+    """``'1,100,1e6'`` -> ``[1, 100, 1000000]``: comma-separated positive integers (argparse type;
+    ``functools.partial(positive_ints, what="sizes")`` names them in the message)."""
+    try:
+        numbers = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 1,32, got {text!r}") from None
+    if not numbers or any(not n.is_integer() or n < 1 for n in numbers):
+        raise argparse.ArgumentTypeError(f"{what} must be >= 1 and whole numbers, got {text!r}")
+    return [int(n) for n in numbers]
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad input rather than a bug (imported lazily: jax is heavy)."""
     from gatejax.checkpoint import CheckpointError
