@@ -1,7 +1,7 @@
 """Evaluate a checkpoint: Table I of the paper (E_c, E_d, E_theta per scene), detection, fps.
 
     python -m experiments.evaluate --checkpoint checkpoints/NAME [--data DIR] [--split test]
-        [--threshold 0.7] [--json OUT.json] [--markdown OUT.md]
+        [--threshold 0.7] [--by-distance] [--json OUT.json] [--markdown OUT.md]
 
 ``--checkpoint`` is a run folder (its ``best`` checkpoint), a ``best``/``latest`` or step
 folder, or an inference checkpoint. Without ``--data`` the dataset the run was trained on
@@ -30,6 +30,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold", type=float, default=0.7, help="detection confidence threshold (default 0.7)")
     ap.add_argument("--json", type=Path, default=None, help="JSON output (default CKPT_RUN/eval-SPLIT.json)")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown output (default: the JSON path with .md)")
+    ap.add_argument("--by-distance", action="store_true",
+                    help="also print the errors per gate cell in bins of the true distance, with the yaw's "
+                         "regression slope and sign flips (gatejax.metrics.by_distance)")
     ap.add_argument("--fps-frames", type=int, default=200, help="frames timed for the throughput (default 200)")
     args = ap.parse_args(argv)
     if not 0.0 < args.threshold < 1.0:
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
     if len(indices) == 0:
         raise cli.UsageError(f"the {args.split} split of {data_root} is empty")
 
-    result_tables, _, _ = driver.assess(state, data, indices, args.threshold, config.lambdas)
+    result_tables, pred, target = driver.assess(state, data, indices, args.threshold, config.lambdas)
     fps = throughput(state.variables, config, source_frames(data, indices), args.threshold, args.fps_frames)
     result = {
         "checkpoint": str(args.checkpoint), "step": int(state.step), "epoch": meta.get("epoch"),
@@ -70,6 +73,13 @@ def main(argv=None) -> int:
         "config": config.to_dict(),
     }
     print(format_tables(result, markdown=False))
+    if args.by_distance:
+        from gatejax.metrics import by_distance
+        from gatejax.tables import format_by_distance
+
+        result["by_distance"] = by_distance(pred, target, threshold=args.threshold)
+        print("\nErrors per gate cell by true distance (not Eq. 2: every gate cell counts once)")
+        print(format_by_distance(result["by_distance"], markdown=False))
     ckpt = args.checkpoint
     own = (ckpt / "best").is_dir() or (ckpt / "latest").is_dir() or any(
         p.name.isdigit() and p.is_dir() for p in ckpt.iterdir())  # a run folder or an inference checkpoint
@@ -78,7 +88,9 @@ def main(argv=None) -> int:
     md_path = args.markdown or json_path.with_suffix(".md")
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(checkpoint.clean_json(result), indent=1) + "\n")
-    md_path.write_text(format_tables(result, markdown=True))
+    md_path.write_text(format_tables(result, markdown=True) + (
+        "\nErrors per gate cell by true distance\n\n" + format_by_distance(result["by_distance"], markdown=True) + "\n"
+        if args.by_distance else ""))
     print(f"\nwrote {json_path} and {md_path}")
     return 0
 

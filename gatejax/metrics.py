@@ -21,6 +21,7 @@ detection at all (the companion work's definition).
 
 from __future__ import annotations
 
+import math
 from typing import Any, Iterable
 
 import numpy as np
@@ -126,3 +127,60 @@ def evaluate(
         sel = scene == label
         labels[label] = aggregate({k: v[sel] for k, v in sums.items()})
     return {"threshold": float(threshold), "overall": aggregate(sums), "labels": labels}
+
+
+DISTANCE_BINS_M = (0.0, 1.5, 3.0, 5.0, 8.0, 12.0, math.inf)
+
+
+def by_distance(pred: Any, target: Any, bins_m: Iterable[float] = DISTANCE_BINS_M,
+                threshold: float = DEFAULT_THRESHOLD) -> dict[str, Any]:
+    """Where the errors come from: per-gate-cell errors in bins of the true distance.
+
+    Unlike Eq. 2 (sums per sample, averaged over samples), every ground-truth gate cell counts
+    once, so bins of different sizes compare. Per bin: ``n`` gate cells, mean ``e_c`` (x + y
+    offset error, cells), ``e_d`` (m), ``e_d_rel`` (``|d^ - d| / d``), ``e_theta`` (wrapped,
+    rad), ``sign_flips`` (fraction of cells where ``-theta`` is at least 3x closer to the
+    prediction than ``theta`` and the error exceeds 0.3 rad: the front/back ambiguity of a
+    symmetric gate), ``yaw_slope`` (least-squares slope of predicted on true yaw; 1 is
+    unbiased, below 1 the network shrinks its yaws towards 0, as it does when it cannot
+    tell the sign) and ``recall`` (the cell's predicted confidence above ``threshold``).
+    ``all`` is every gate cell.
+    """
+    pred = np.asarray(pred, np.float64)
+    target = np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.ndim != 4 or pred.shape[-1] != 5:
+        raise ValueError(f"pred and target must both be (N, R, C, 5), got {pred.shape} and {target.shape}")
+    edges = [float(b) for b in bins_m]
+    if len(edges) < 2 or any(b >= a for a, b in zip(edges[1:], edges[:-1])):
+        raise ValueError(f"bins_m must be at least two increasing edges, got {edges}")
+    gate = target[..., CONF] > 0.5
+    p, t = pred[gate], target[gate]
+    d = t[:, DIST]
+
+    def wrap(x):
+        return x - YAW_PERIOD_RAD * np.round(x / YAW_PERIOD_RAD)
+
+    e_yaw = np.abs(wrap(p[:, YAW] - t[:, YAW]))
+    e_flip = np.abs(wrap(p[:, YAW] + t[:, YAW]))
+
+    def summary(sel: np.ndarray) -> dict[str, float]:
+        n = int(np.sum(sel))
+        if n == 0:
+            return {"n": 0}
+        ty, py = t[sel, YAW], p[sel, YAW]
+        var = float(np.var(ty))
+        return {
+            "n": n,
+            "e_c": float(np.mean(np.abs(p[sel, X_OFF] - t[sel, X_OFF]) + np.abs(p[sel, Y_OFF] - t[sel, Y_OFF]))),
+            "e_d": float(np.mean(np.abs(p[sel, DIST] - d[sel]))),
+            "e_d_rel": float(np.mean(np.abs(p[sel, DIST] - d[sel]) / np.maximum(d[sel], 1e-6))),
+            "e_theta": float(np.mean(e_yaw[sel])),
+            "sign_flips": float(np.mean((e_yaw[sel] > 0.3) & (3 * e_flip[sel] <= e_yaw[sel]))),
+            "yaw_slope": float(np.mean((ty - ty.mean()) * (py - py.mean())) / var) if var > 1e-12 else float("nan"),
+            "recall": float(np.mean(p[sel, CONF] > threshold)),
+        }
+
+    out = {"bins_m": edges, "all": summary(np.ones(len(d), bool)), "bins": []}
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        out["bins"].append({"from_m": lo, "to_m": hi, **summary((d >= lo) & (d < hi))})
+    return out

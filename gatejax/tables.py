@@ -45,3 +45,23 @@ def format_tables(result: dict, markdown: bool) -> str:
 
     return (f"Errors (Eq. 2, {result['split']} split, {o['n_samples']} samples)\n" + text([head1, head2, row])
             + f"\n\nDetection ({thr})\n" + text([det_head, *det_rows]))
+
+
+def format_by_distance(breakdown: dict, markdown: bool) -> str:
+    """The table of ``gatejax.metrics.by_distance``: one row per distance bin, then all."""
+    head = ["distance (m)", "gate cells", "E_c", "E_d", "E_d / d", "E_theta", "yaw slope", "sign flips", "recall"]
+
+    def cells(name, b):
+        if not b.get("n"):
+            return [name, "0"] + ["-"] * (len(head) - 2)
+        return [name, str(b["n"]), _f(b["e_c"], 3), _f(b["e_d"], 3), _f(b["e_d_rel"], 3), _f(b["e_theta"], 3),
+                _f(b["yaw_slope"], 2), _f(100 * b["sign_flips"], 1) + " %", _f(b["recall"], 3)]
+
+    rows = [head] + [cells(f"{b['from_m']:g}-{b['to_m']:g}", b) for b in breakdown["bins"]]
+    rows.append(cells("all", breakdown["all"]))
+    if markdown:
+        lines = ["| " + " | ".join(r) + " |" for r in rows]
+        lines.insert(1, "|" + "---|" * len(head))
+        return "\n".join(lines)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)

@@ -113,3 +113,50 @@ def test_non_finite_predictions_in_empty_cells_score_nothing():
     pred = grid({1: [0.9, 0.6, 0.5, 3.5, 0.2], 2: [0.1, np.nan, np.inf, -np.inf, np.nan]})[None]
     out = metrics.evaluate(pred, target)["overall"]
     assert out["e_c"] == pytest.approx(0.1) and out["e_d"] == pytest.approx(0.5) and out["e_theta"] == pytest.approx(0.1)
+
+
+def _gate_grid(distances, yaws, pred_yaws, pred_d=None, conf=0.9):
+    """(N, 1, 1, 5) target/pred pairs: one gate cell per sample, offsets exact."""
+    n = len(distances)
+    target = np.zeros((n, 1, 1, 5))
+    target[:, 0, 0] = np.stack([np.ones(n), np.full(n, 0.5), np.full(n, 0.5), distances, yaws], -1)
+    pred = target.copy()
+    pred[:, 0, 0, 0] = conf
+    pred[:, 0, 0, 4] = pred_yaws
+    if pred_d is not None:
+        pred[:, 0, 0, 3] = pred_d
+    return pred, target
+
+
+def test_by_distance_bins_slope_and_flips():
+    from gatejax.metrics import by_distance
+
+    yaws = np.array([-0.6, -0.2, 0.2, 0.6, -0.6, -0.2, 0.2, 0.6])
+    # near gates (2 m): yaws exact; far gates (10 m): shrunk by half, and one sign flipped
+    pred_yaws = np.concatenate([yaws[:4], 0.5 * yaws[4:]])
+    pred_yaws[7] = -0.6
+    d = np.array([2.0] * 4 + [10.0] * 4)
+    pred, target = _gate_grid(d, yaws, pred_yaws, pred_d=d * 1.1)
+    out = by_distance(pred, target, bins_m=(0, 5, 20))
+    near, far = out["bins"]
+    assert near["n"] == 4 and far["n"] == 4 and out["all"]["n"] == 8
+    assert near["yaw_slope"] == pytest.approx(1.0) and near["e_theta"] == pytest.approx(0.0)
+    assert near["sign_flips"] == 0.0 and far["sign_flips"] == pytest.approx(0.25)
+    # far: errors 0.3, 0.1, 0.1, 1.2
+    assert far["e_theta"] == pytest.approx((0.3 + 0.1 + 0.1 + 1.2) / 4)
+    assert far["yaw_slope"] < 0.5
+    assert near["e_d_rel"] == pytest.approx(0.1) and far["e_d"] == pytest.approx(1.0)
+    assert near["e_c"] == 0.0 and out["all"]["recall"] == 1.0
+    # a cell without a gate never counts; an empty bin says n = 0
+    out = by_distance(pred, target, bins_m=(0, 1, 5, 20))
+    assert out["bins"][0] == {"from_m": 0.0, "to_m": 1.0, "n": 0}
+
+
+def test_by_distance_rejects_bad_bins_and_shapes():
+    from gatejax.metrics import by_distance
+
+    pred, target = _gate_grid([2.0], [0.1], [0.1])
+    with pytest.raises(ValueError, match="increasing"):
+        by_distance(pred, target, bins_m=(5, 1))
+    with pytest.raises(ValueError, match="must both be"):
+        by_distance(pred[..., :4], target)
