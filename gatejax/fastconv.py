@@ -103,8 +103,13 @@ def _n_blocks(params) -> int:
     return sum(1 for k in params if k.startswith("conv"))
 
 
-def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int]) -> tuple[jax.Array, Any]:
-    """As :func:`gatejax.model.apply_train`: ((B, R, C, 5), new batch_stats)."""
+def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], conv=None) -> tuple[jax.Array, Any]:
+    """As :func:`gatejax.model.apply_train`: ((B, R, C, 5), new batch_stats).
+
+    ``conv(x, kernel)``: the 3x3 'SAME' NHWC/HWIO convolution (default XLA's; the oneDNN
+    backend passes :func:`gatejax.onednn.conv3x3`).
+    """
+    conv_fn = _conv if conv is None else conv
     params, stats = variables["params"], variables["batch_stats"]
     m = model.BN_MOMENTUM
     x = images
@@ -112,7 +117,7 @@ def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int]) 
     blocks = _n_blocks(params)
     for i in range(blocks):
         conv, bn = params[f"conv{i}"], params[f"bn{i}"]
-        x = _conv(x, conv["kernel"]) + conv["bias"]
+        x = conv_fn(x, conv["kernel"]) + conv["bias"]
         mean, var = _moments(x)
         x = bn_relu_train(x, bn["scale"], bn["bias"], mean, var)
         old = stats[f"bn{i}"]

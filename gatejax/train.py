@@ -53,9 +53,10 @@ Batch = Mapping[str, jax.Array]
 BATCH_KEYS = ("images", "center_px", "distance_m", "yaw_rad", "mask")
 SCHEDULES = ("piecewise", "cosine")  # index = the schedule code in the hyper-parameters
 KERNELS = ("flax", "fastconv")  # gatejax.model or gatejax.fastconv (same math)
+CONV_BACKENDS = ("xla", "onednn")  # XLA's convolutions or gatejax.onednn's custom calls (same math)
 # Fields that fix the compiled program (shapes, or which functions are traced). Everything
 # else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
-STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels")
+STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend")
 
 
 def _finite(name: str, value: float, low: float | None = None, high: float | None = None,
@@ -102,6 +103,7 @@ class TrainConfig:
     contrast: float = 0.0  # (image - mean) * (1 + U(-c, c)) + mean
     saturation: float = 0.0  # grey + (image - grey) * (1 + U(-s, s))
     kernels: str = "flax"  # "flax" (gatejax.model) or "fastconv" (gatejax.fastconv, same math)
+    conv_backend: str = "xla"  # "xla" or "onednn" (gatejax.onednn: the train step's 3x3 convs on CPU; XLA where it cannot be built)
     seed: int = 0
     patience: int = 10  # early stopping: validations without a better validation loss
     eval_every_steps: int = 0  # validate every this many steps as well as after each epoch (0: epochs only)
@@ -140,6 +142,8 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
         if self.kernels not in KERNELS:
             raise ValueError(f"kernels must be one of {KERNELS}, got {self.kernels!r}")
+        if self.conv_backend not in CONV_BACKENDS:
+            raise ValueError(f"conv_backend must be one of {CONV_BACKENDS}, got {self.conv_backend!r}")
         _finite("learning_rate", self.learning_rate, 0.0, low_open=True)
         _finite("lr_final_fraction", self.lr_final_fraction, 0.0, 1.0)
         _finite("adam_b1", self.adam_b1, 0.0, 1.0, high_open=True)
@@ -170,7 +174,7 @@ class TrainConfig:
 
     @property
     def program(self) -> "Program":
-        return Program(self.grid, self.image_size, self.batch_size, self.kernels)
+        return Program(self.grid, self.image_size, self.batch_size, self.kernels, self.conv_backend)
 
 
 # Named recipes: flat TrainConfig options over the defaults (``gatejax.cli.make_config``).
@@ -190,6 +194,7 @@ class Program(NamedTuple):
     image_size: tuple[int, int]
     batch_size: int
     kernels: str = "flax"
+    conv_backend: str = "xla"
 
 
 def make_hparams(config: TrainConfig, steps_per_epoch: int) -> dict[str, jax.Array]:
@@ -375,7 +380,21 @@ def to_float01(images: jax.Array) -> jax.Array:
     return images.astype(jnp.float32)
 
 
-def _apply_train_fn(kernels: str):
+def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
+    if conv_backend == "onednn":
+        from gatejax import onednn
+
+        ok, reason = onednn.availability()
+        if ok:
+            if kernels == "fastconv":
+                from gatejax import fastconv
+
+                return functools.partial(fastconv.apply_train, conv=onednn.conv3x3)
+            return onednn.flax_apply_train
+        import warnings
+
+        warnings.warn(f"conv_backend='onednn' unavailable, training with XLA's convolutions: {reason}",
+                      onednn.UnavailableWarning, stacklevel=2)
     if kernels == "fastconv":
         from gatejax import fastconv
 
@@ -391,7 +410,7 @@ def _train_step(state: TrainState, batch: Batch, weights: LossWeights | None = N
     batch = augment(batch, flip_key, h["flip_prob"], width)
     images = photometric(to_float01(batch["images"]), photo_key, h["brightness"], h["contrast"], h["saturation"])
     target = encode_batch(batch, grid, state.program.image_size)
-    apply_train = _apply_train_fn(state.program.kernels)
+    apply_train = _apply_train_fn(state.program.kernels, state.program.conv_backend)
 
     def objective(params):
         variables = {"params": params, "batch_stats": state.batch_stats}
@@ -506,6 +525,7 @@ __all__ = [
     "RECIPES",
     "SCHEDULES",
     "STATIC_FIELDS",
+    "CONV_BACKENDS",
     "Program",
     "learning_rate_at",
     "make_hparams",

@@ -1,0 +1,13 @@
+"""Optional CPU backend: GateNet's 3x3 convolutions through oneDNN as XLA custom calls (issue 14).
+
+``TrainConfig(conv_backend="onednn")`` trains with them (``gatejax.train``); the library is
+compiled on first use (:mod:`gatejax.onednn.build`) and, when oneDNN or a compiler is missing,
+:func:`availability` says why and training stays on XLA's convolutions. Same math as
+``lax.conv_general_dilated`` within float32 round-off (``tests/test_onednn_backend.py``).
+"""
+
+from gatejax.onednn.build import BackendUnavailable, UnavailableWarning
+from gatejax.onednn.conv import availability, conv3x3, conv_general_dilated, flax_apply_train, load, supported
+
+__all__ = ["BackendUnavailable", "availability", "conv3x3", "conv_general_dilated", "flax_apply_train", "load",
+           "supported", "UnavailableWarning"]

@@ -1,0 +1,316 @@
+"""gatejax.onednn: oneDNN's convolutions as XLA custom calls compute what XLA's convolution does.
+
+Tests marked by the ``backend`` fixture skip, with the reason, where the backend cannot be
+built (no oneDNN, no compiler: CI's fresh environment); the rest run everywhere.
+"""
+
+import argparse
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from gatejax import cli, model, onednn
+from gatejax import train as T
+from gatejax.onednn import build as B
+from gatejax.onednn import conv as C
+
+DN = ("NHWC", "HWIO", "NHWC")
+# GateNet's six convs at the 160x120 input (H, W, Cin, Cout), then odd sizes
+LAYERS = [(120, 160, 3, 16), (60, 80, 16, 32), (30, 40, 32, 16), (15, 20, 16, 16), (7, 10, 16, 16), (3, 5, 16, 16)]
+ODD = [(7, 9, 5, 5), (7, 9, 5, 3), (1, 1, 1, 1), (2, 3, 1, 7), (5, 1, 4, 2), (9, 7, 33, 17)]
+
+
+@pytest.fixture(scope="module")
+def backend():
+    ok, reason = onednn.availability()
+    if not ok:
+        pytest.skip(f"oneDNN backend unavailable: {reason}")
+    return reason
+
+
+def xla_conv(x, w):
+    return lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=DN)
+
+
+def rel_err(a, b):
+    """max |a - b| / max |b| (float64)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30))
+
+
+def random_inputs(n, h, w, ci, co, seed=0):
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.standard_normal((n, h, w, ci)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, ci, co)), jnp.float32)
+    dy = jnp.asarray(rng.standard_normal((n, h, w, co)), jnp.float32)
+    return x, k, dy
+
+
+def conv_and_grads(fn, x, k, dy):
+    y, vjp = jax.vjp(fn, x, k)
+    dx, dk = vjp(dy)
+    return y, dx, dk
+
+
+def uses_onednn(fn, *args) -> bool:
+    return "gatejax_onednn_conv" in jax.jit(fn).lower(*args).as_text()
+
+
+# ----------------------------------------------------------------------------- same math
+
+
+@pytest.mark.parametrize("shape", LAYERS + ODD, ids=lambda s: "x".join(map(str, s)))
+def test_forward_and_gradients_equal_xla(backend, shape):
+    h, w, ci, co = shape
+    n = 2
+    x, k, dy = random_inputs(n, h, w, ci, co, seed=h * 1000 + ci)
+    ref = jax.jit(lambda x, k, dy: conv_and_grads(xla_conv, x, k, dy))(x, k, dy)
+    got = jax.jit(lambda x, k, dy: conv_and_grads(onednn.conv3x3, x, k, dy))(x, k, dy)
+    for name, a, b in zip(("y", "dx", "dw"), got, ref):
+        assert a.shape == b.shape and a.dtype == jnp.float32, name
+        # forward and input gradient sum 9 * Cin (9 * Cout) products; the weight gradient
+        # sums N * H * W of them, where float32 accumulation order shows
+        tol = 1e-4 if name == "dw" else 1e-5
+        assert rel_err(a, b) <= tol, (name, rel_err(a, b))
+    assert uses_onednn(onednn.conv3x3, x, k)
+
+
+def test_not_a_copy_of_the_input(backend):
+    # a wrong handler (say, one that returned its input or zeros) must fail the comparison
+    x, k, dy = random_inputs(2, 7, 9, 5, 5)
+    y = onednn.conv3x3(x, k)
+    assert rel_err(y, xla_conv(x, k)) < 1e-5
+    assert rel_err(y, x) > 0.1 and float(jnp.max(jnp.abs(y))) > 0.1
+    k2 = k.at[1, 1].add(1.0)
+    assert rel_err(onednn.conv3x3(x, k2), xla_conv(x, k2)) < 1e-5
+    assert rel_err(onednn.conv3x3(x, k2), y) > 1e-2
+
+
+def test_conv_general_dilated_routes_only_the_supported_case(backend):
+    x, k, _ = random_inputs(2, 8, 6, 4, 3)
+    flax_dn = lax.conv_dimension_numbers(x.shape, k.shape, DN)  # what nn.Conv passes
+    for padding, dn in (("SAME", DN), ([(1, 1), (1, 1)], DN), ("SAME", flax_dn)):
+        def f(x, k, padding=padding, dn=dn):
+            return onednn.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=dn)
+
+        assert uses_onednn(f, x, k)
+        assert rel_err(f(x, k), xla_conv(x, k)) < 1e-5
+    for strides, padding in (((2, 2), "SAME"), ((1, 1), "VALID")):
+        def g(x, k, strides=strides, padding=padding):
+            return onednn.conv_general_dilated(x, k, strides, padding, dimension_numbers=DN)
+
+        assert not uses_onednn(g, x, k)
+        ref = lax.conv_general_dilated(x, k, strides, padding, dimension_numbers=DN)
+        np.testing.assert_array_equal(g(x, k), ref)
+
+
+def test_flax_module_with_swapped_convs_matches(backend):
+    v = model.init_variables(jax.random.PRNGKey(0), (3, 4), (64, 48))
+    x = jax.random.uniform(jax.random.PRNGKey(1), (4, 48, 64, 3))
+    t = jax.random.normal(jax.random.PRNGKey(2), (4, 3, 4, 5))
+
+    def grads(apply):
+        def f(p):
+            pred, stats = apply({"params": p, "batch_stats": v["batch_stats"]}, x, (3, 4))
+            return jnp.sum(jnp.square(pred - t)), (pred, stats)
+
+        return jax.jit(jax.grad(f, has_aux=True))(v["params"])
+
+    g_ref, (p_ref, s_ref) = grads(model.apply_train)
+    g_new, (p_new, s_new) = grads(onednn.flax_apply_train)
+    assert rel_err(p_new, p_ref) < 1e-5
+    for a, b in zip(jax.tree_util.tree_leaves(s_new), jax.tree_util.tree_leaves(s_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    for name in g_ref:
+        for key, b in g_ref[name].items():
+            # conv biases: zero in exact arithmetic before a train-mode BatchNorm, round-off of
+            # the layer's kernel-gradient scale in both (tests/test_speed_equivalence.py)
+            scale = g_ref[name]["kernel"] if name.startswith("conv") else b
+            np.testing.assert_allclose(g_new[name][key], b, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(scale))),
+                                       err_msg=f"{name}/{key}")
+    hlo = jax.jit(lambda p: onednn.flax_apply_train({"params": p, "batch_stats": v["batch_stats"]}, x, (3, 4))[0]
+                  ).lower(v["params"]).as_text()
+    assert hlo.count("custom_call @gatejax_onednn_conv_fwd") == 6  # all six convs of the module
+
+
+# ----------------------------------------------------------------------------- jit, vmap, donation
+
+
+def test_jit_and_eager_agree(backend):
+    x, k, _ = random_inputs(3, 7, 9, 5, 4)
+    np.testing.assert_array_equal(jax.jit(onednn.conv3x3)(x, k), onednn.conv3x3(x, k))
+
+
+def test_vmap_over_inputs_weights_and_both(backend):
+    rng = np.random.default_rng(7)
+    xs = jnp.asarray(rng.standard_normal((3, 2, 7, 9, 5)), jnp.float32)
+    ks = jnp.asarray(rng.standard_normal((3, 3, 3, 5, 4)), jnp.float32)
+    loop = lambda xs, ks: jnp.stack([xla_conv(a, b) for a, b in zip(xs, ks)])
+    both = jax.vmap(onednn.conv3x3)(xs, ks)
+    assert rel_err(both, loop(xs, ks)) < 1e-5
+    only_x = jax.vmap(onednn.conv3x3, in_axes=(0, None))(xs, ks[0])
+    assert rel_err(only_x, loop(xs, [ks[0]] * 3)) < 1e-5
+    only_k = jax.vmap(onednn.conv3x3, in_axes=(None, 0))(xs[0], ks)
+    assert rel_err(only_k, loop([xs[0]] * 3, ks)) < 1e-5
+    # mapped axis not in front, and two levels of vmap
+    moved = jax.vmap(onednn.conv3x3, in_axes=(1, None), out_axes=1)(jnp.moveaxis(xs, 0, 1), ks[0])
+    assert rel_err(moved, jnp.moveaxis(only_x, 0, 1)) < 1e-5
+    nested = jax.vmap(jax.vmap(onednn.conv3x3, in_axes=(0, None)), in_axes=(0, 0))(xs.reshape(3, 2, 1, 7, 9, 5), ks)
+    ref = jnp.stack([jnp.stack([xla_conv(xs[i, j:j + 1], ks[i]) for j in range(2)]) for i in range(3)])
+    assert rel_err(nested, ref) < 1e-5
+
+
+def test_vmap_of_gradients_per_example(backend):
+    # per-example weight and input gradients (vmap of grad: the custom calls' backward under vmap)
+    rng = np.random.default_rng(8)
+    xs = jnp.asarray(rng.standard_normal((4, 1, 6, 5, 3)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, 3, 2)), jnp.float32)
+
+    def loss(conv):
+        return lambda x, k: jnp.sum(jnp.sin(conv(x, k)))
+
+    g = jax.jit(jax.vmap(jax.grad(loss(onednn.conv3x3), argnums=(0, 1)), in_axes=(0, None)))(xs, k)
+    r = jax.vmap(jax.grad(loss(xla_conv), argnums=(0, 1)), in_axes=(0, None))(xs, k)
+    assert g[1].shape == (4, 3, 3, 3, 2)
+    assert rel_err(g[0], r[0]) < 1e-5 and rel_err(g[1], r[1]) < 1e-4
+
+
+def test_buffer_donation(backend):
+    x, k, _ = random_inputs(2, 7, 9, 5, 5)
+    expected = np.asarray(xla_conv(x, k) + 2 * x)
+    step = jax.jit(lambda x, k: onednn.conv3x3(x, k) + 2 * x, donate_argnums=(0,))
+    x_donated = jnp.array(x)  # a fresh buffer to give away
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "Some donated buffers were not usable" would fail here
+        out = step(x_donated, k)
+    assert x_donated.is_deleted()
+    assert rel_err(out, expected) < 1e-5
+
+
+# ----------------------------------------------------------------------------- train steps
+
+
+def _batch(n, w=64, h=48):
+    rng = np.random.default_rng(0)
+    return {
+        "images": rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8),
+        "center_px": rng.uniform(0, w, (n, 2, 2)).astype(np.float32),
+        "distance_m": rng.uniform(1, 5, (n, 2)).astype(np.float32),
+        "yaw_rad": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        "mask": rng.uniform(size=(n, 2)) < 0.6,
+    }
+
+
+@pytest.mark.parametrize("kernels", T.KERNELS)
+def test_three_train_steps_match_xla(backend, kernels):
+    batch = _batch(4)
+    states, metrics = {}, {}
+    for conv_backend in T.CONV_BACKENDS:
+        config = T.TrainConfig(image_size=(64, 48), batch_size=4, kernels=kernels, conv_backend=conv_backend)
+        state = T.create_train_state(jax.random.PRNGKey(3), config, 10)
+        assert state.program.conv_backend == conv_backend
+        hlo = jax.jit(T._train_step).lower(state, batch).as_text()
+        # forward, input grad of 5 layers (not the images'), weight grad of 6
+        assert hlo.count("custom_call @gatejax_onednn_conv") == (6 + 5 + 6 if conv_backend == "onednn" else 0)
+        history = []
+        for _ in range(3):
+            state, m = T.train_step(state, batch)  # donates the state
+            history.append(float(m["loss"]))
+        states[conv_backend], metrics[conv_backend] = state, history
+    np.testing.assert_allclose(metrics["onednn"], metrics["xla"], rtol=1e-4)
+    assert metrics["xla"][2] != metrics["xla"][0]  # the steps did move the weights
+    a, b = states["onednn"], states["xla"]
+    assert int(a.step) == int(b.step) == 3
+    for name in b.params:
+        for key in b.params[name]:
+            if name.startswith("conv") and key == "bias":
+                continue  # zero-gradient direction before a train-mode BatchNorm: Adam amplifies round-off
+            # a tenth of one Adam step (lr 1e-3), as tests/test_speed_equivalence.py
+            np.testing.assert_allclose(a.params[name][key], b.params[name][key], rtol=0, atol=1e-4,
+                                       err_msg=f"{name}/{key}")
+    for x, y in zip(jax.tree_util.tree_leaves(a.batch_stats), jax.tree_util.tree_leaves(b.batch_stats)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-4)
+
+
+def test_eval_and_export_paths_never_use_onednn(backend):
+    # eval_step, BatchNorm recalibration and the ONNX export are model.apply_eval / batch_moments:
+    # XLA's convolutions whatever conv_backend says
+    config = T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn")
+    state = T.create_train_state(jax.random.PRNGKey(0), config, 1)
+    batch = _batch(2)
+    assert "gatejax_onednn" not in T.eval_step.lower(state, batch).as_text()
+    images = np.stack([batch["images"]] * 2)
+    assert "gatejax_onednn" not in T.recalibrate_batch_stats.lower(state, images).as_text()
+    assert "gatejax_onednn" not in jax.jit(lambda v, x: model.apply_eval(v, x, (3, 4))).lower(
+        state.variables, jnp.zeros((1, 48, 64, 3))).as_text()
+
+
+# ----------------------------------------------------------------------------- everywhere (no oneDNN needed)
+
+
+def test_config_switch_is_static_and_validated():
+    assert T.TrainConfig().conv_backend == "xla"
+    assert "conv_backend" in T.STATIC_FIELDS
+    a, b = T.TrainConfig(), T.TrainConfig(conv_backend="onednn")
+    assert a.program != b.program and b.program.conv_backend == "onednn"
+    assert T.TrainConfig.from_dict(b.to_dict()) == b
+    with pytest.raises(ValueError, match="conv_backend"):
+        T.TrainConfig(conv_backend="mkl")
+    # the generated command-line flag
+    ap = argparse.ArgumentParser()
+    cli.add_config_arguments(ap)
+    args = ap.parse_args(["--conv-backend", "onednn"])
+    assert cli.make_config(None, **cli.config_overrides(args)).conv_backend == "onednn"
+    with pytest.raises(cli.UsageError, match="--conv-backend"):
+        cli.make_config(None, conv_backend="mkl")
+
+
+def test_fallback_to_xla_with_a_warning(monkeypatch):
+    monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
+    ok, reason = onednn.availability()
+    if jax.default_backend() == "cpu":
+        assert not ok and reason == "no oneDNN here (test)"
+    for kernels in T.KERNELS:
+        with pytest.warns(onednn.UnavailableWarning, match="training with XLA's convolutions"):
+            fn = T._apply_train_fn(kernels, "onednn")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert fn is T._apply_train_fn(kernels, "xla")
+    # and a train step with the switch on still trains, on XLA
+    config = T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn")
+    state = T.create_train_state(jax.random.PRNGKey(0), config, 1)
+    with pytest.warns(onednn.UnavailableWarning):
+        assert "gatejax_onednn" not in jax.jit(T._train_step).lower(state, _batch(2)).as_text()
+
+
+def test_missing_onednn_or_compiler_is_a_one_line_reason(monkeypatch, tmp_path):
+    monkeypatch.setenv("GATEJAX_ONEDNN_ROOT", str(tmp_path / "nowhere"))
+    with pytest.raises(B.BackendUnavailable, match="GATEJAX_ONEDNN_ROOT=.*no lib/libdnnl.so.3") as e:
+        B.find_onednn()
+    assert "\n" not in str(e.value)
+    monkeypatch.setenv("CXX", "no-such-compiler-gatejax")
+    with pytest.raises(B.BackendUnavailable, match="no C\\+\\+ compiler") as e:
+        B.find_compiler()
+    assert "\n" not in str(e.value)
+    monkeypatch.delenv("GATEJAX_ONEDNN_ROOT")
+    monkeypatch.setattr(B, "WHEELS", (("no-such-dist-gatejax", "no-such-devel-gatejax"),))
+    with pytest.raises(B.BackendUnavailable, match="oneDNN is not installed"):
+        B.find_onednn()
+
+
+def test_supported_case_detection():
+    x = jax.ShapeDtypeStruct((2, 8, 6, 4), jnp.float32)
+    k = jax.ShapeDtypeStruct((3, 3, 4, 3), jnp.float32)
+    assert C.supported(x, k, (1, 1), "SAME", dimension_numbers=DN)
+    assert C.supported(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=DN)
+    assert not C.supported(x, k, (2, 2), "SAME", dimension_numbers=DN)
+    assert not C.supported(x, k, (1, 1), "VALID", dimension_numbers=DN)
+    assert not C.supported(x, k, (1, 1), "SAME", dimension_numbers=("NCHW", "OIHW", "NCHW"))
+    assert not C.supported(x, k, (1, 1), "SAME", rhs_dilation=(2, 2), dimension_numbers=DN)
+    assert not C.supported(x, k, (1, 1), "SAME")  # no dimension numbers: lax's NCHW default
+    assert not C.supported(x, jax.ShapeDtypeStruct((5, 5, 4, 3), jnp.float32), (1, 1), "SAME", dimension_numbers=DN)
+    assert not C.supported(jax.ShapeDtypeStruct((2, 8, 6, 4), jnp.bfloat16), k, (1, 1), "SAME", dimension_numbers=DN)
