@@ -23,8 +23,9 @@ load from other processes on a shared machine hits them alike. Per worker:
 
 Medians over steps and rounds; ratios are to ``keras`` (TensorFlow's graph executor with
 oneDNN, ``jit_compile=False``), measured in the same run. Variants of gatejax differ by
-``XLA_FLAGS`` or formulation (``gatejax.fastconv``); see the "Training speed" section of
-``benchmarks/README.md``. Peers are skipped with a message when their package is missing
+``XLA_FLAGS``, formulation (``gatejax.fastconv``) or the train step's convolutions
+(``*-onednn``: ``TrainConfig(conv_backend="onednn")``, skipped when it cannot be built); see
+the "Training speed" section of ``benchmarks/README.md``. Peers are skipped with a message when their package is missing
 (``pip install -e .[bench]``).
 """
 
@@ -50,6 +51,9 @@ WORKERS = {
     "gatejax-eigen1": ("jax", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
     "gatejax-fastconv": ("jax-fastconv", {}),
     "gatejax-fastconv-eigen1": ("jax-fastconv", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
+    # TrainConfig(conv_backend="onednn"): the train step's convs by gatejax.onednn (inference stays XLA)
+    "gatejax-onednn": ("jax-onednn", {}),
+    "gatejax-fastconv-onednn": ("jax-fastconv-onednn", {}),
     "pytorch": ("torch", {}),
     "pytorch-1thread": ("torch", {"GATEJAX_BENCH_TORCH_THREADS": "1"}),
     "keras": ("keras", {}),
@@ -123,7 +127,7 @@ def _timed(fn, n: int) -> tuple[list[float], list[float]]:
 class _JaxRunner:
     """gatejax through its public functions (``train_step``, ``apply_eval``)."""
 
-    def __init__(self, batch: dict[str, np.ndarray], fastconv: bool):
+    def __init__(self, batch: dict[str, np.ndarray], fastconv: bool, conv_backend: str = "xla"):
 
         import jax
         import jax.numpy as jnp
@@ -132,9 +136,16 @@ class _JaxRunner:
         from gatejax import train as T
 
         self.jax, self.T = jax, T
-        self.name = "gatejax-fastconv" if fastconv else "gatejax"
+        self.name = ("gatejax-fastconv" if fastconv else "gatejax") + ("-onednn" if conv_backend == "onednn" else "")
         self.version = f"jax {jax.__version__} XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
-        config = T.TrainConfig(batch_size=len(batch["images"]))
+        if conv_backend == "onednn":
+            from gatejax import onednn
+
+            ok, reason = onednn.availability()
+            if not ok:  # measure oneDNN or nothing, not a silent XLA fallback
+                raise RuntimeError(f"oneDNN backend unavailable: {reason}")
+            self.version += f" + {reason}"
+        config = T.TrainConfig(batch_size=len(batch["images"]), conv_backend=conv_backend)
         if fastconv:
             from gatejax import fastconv as F
 
@@ -198,8 +209,9 @@ class _JaxRunner:
 
 
 def _runner(kind: str, batch):
-    if kind in ("jax", "jax-fastconv"):
-        return _JaxRunner(batch, fastconv=kind == "jax-fastconv")
+    if kind in ("jax", "jax-fastconv", "jax-onednn", "jax-fastconv-onednn"):
+        return _JaxRunner(batch, fastconv=kind.startswith("jax-fastconv"),
+                          conv_backend="onednn" if kind.endswith("-onednn") else "xla")
     if kind == "torch":
         from benchmarks import _peers_torch
 
