@@ -186,6 +186,24 @@ def _diff(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
     return ", ".join(f"{k}: {saved.get(k)!r} -> {wanted.get(k)!r}" for k in keys if saved.get(k) != wanted.get(k))
 
 
+def warm_start(state: T.TrainState, source: str | Path, log: Log) -> tuple[T.TrainState, dict[str, Any]]:
+    """``state`` started from the variables of the checkpoint ``source`` (any path
+    :func:`load_for_eval` takes); the head stays fresh when its shape differs (another grid
+    or input size). Returns the state and what the run's metadata records about the source."""
+    path = Path(source)
+    if not path.exists():
+        raise ck.CheckpointError(f"init_from: {path} does not exist")
+    old, old_config, old_meta = load_for_eval(path)
+    try:
+        state, fresh = T.warm_start(state, old.variables)
+    except ValueError as e:
+        raise ck.CheckpointError(f"init_from {path}: {e}") from None
+    log(f"initialised from {path} (step {int(old.step)}, grid {old_config.grid[0]}x{old_config.grid[1]})"
+        + (f"; fresh: {', '.join(fresh)}" if fresh else ""))
+    return state, {"path": str(path), "step": int(old.step), "data_fingerprint": old_meta.get("data_fingerprint"),
+                   "fresh": fresh}
+
+
 class _Run:
     """Host-side bookkeeping of one run: its folder, metadata, writer and current state."""
 
@@ -226,6 +244,8 @@ class _Run:
         else:
             self.out.mkdir(parents=True, exist_ok=True)
             self.state = T.create_train_state(jax.random.PRNGKey(config.seed), self.train_config, steps_per_epoch)
+            if config.init_from:
+                self.state, self.meta["init_from"] = warm_start(self.state, config.init_from, log)
         (self.out / "config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
         self.writer = None
 

@@ -42,6 +42,7 @@ from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import flax
 import numpy as np
 import optax
 from flax import struct
@@ -105,6 +106,7 @@ class TrainConfig:
     kernels: str = "flax"  # "flax" (gatejax.model) or "fastconv" (gatejax.fastconv, same math)
     conv_backend: str = "xla"  # "xla" or "onednn" (gatejax.onednn: the train step's 3x3 convs on CPU; XLA where it cannot be built)
     seed: int = 0
+    init_from: str = ""  # warm start: a checkpoint's variables (the head only if the grid matches); "" = fresh
     patience: int = 10  # early stopping: validations without a better validation loss
     eval_every_steps: int = 0  # validate every this many steps as well as after each epoch (0: epochs only)
     threshold: float = 0.7  # confidence threshold of the validation detection metrics
@@ -314,6 +316,38 @@ def create_train_state(rng: jax.Array, config: TrainConfig, steps_per_epoch: int
         hparams=hparams,
         program=config.program,
     )
+
+
+def warm_start(state: TrainState, variables: Mapping[str, Any]) -> tuple[TrainState, list[str]]:
+    """``state`` with every parameter and BatchNorm statistic taken from ``variables`` where
+    the two trees have a leaf of the same path and shape; returns the state and the paths kept
+    fresh (e.g. ``params/head/kernel`` when the grid differs). The optimiser starts anew.
+
+    Raises ValueError when nothing matches (another network) or a backbone layer differs.
+    """
+    fresh: list[str] = []
+
+    def merge(kind: str, new: Any, old: Any) -> Any:
+        new_flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(new), sep="/")
+        old_flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(old), sep="/")
+        out = {}
+        for path, leaf in new_flat.items():
+            src = old_flat.get(path)
+            if src is not None and tuple(np.shape(src)) == tuple(leaf.shape):
+                out[path] = jnp.asarray(src, leaf.dtype)
+            else:
+                if not path.startswith("head/"):
+                    got = "missing" if src is None else f"shape {tuple(np.shape(src))}"
+                    raise ValueError(f"cannot warm-start {kind}/{path} {tuple(leaf.shape)} from {got}")
+                fresh.append(f"{kind}/{path}")
+                out[path] = leaf
+        return flax.traverse_util.unflatten_dict(out, sep="/")
+
+    params = merge("params", state.params, variables["params"])
+    batch_stats = merge("batch_stats", state.batch_stats, variables["batch_stats"])
+    state = state.replace(params=params, batch_stats=batch_stats,
+                          opt_state=make_optimizer(state.hparams).init(params))
+    return state, fresh
 
 
 def l2_penalty(params: Any) -> jax.Array:
@@ -547,4 +581,5 @@ __all__ = [
     "to_float01",
     "train_epoch",
     "train_step",
+    "warm_start",
 ]

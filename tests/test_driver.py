@@ -108,3 +108,37 @@ def test_inference_checkpoint_round_trip_and_refuses_resume(data_root, tmp_path)
     a, _, _ = driver.assess(loaded, data, data.test, 0.7)
     b, _, _ = driver.assess(state, data, data.test, 0.7)
     assert a["overall"] == b["overall"] and lmeta["format"] == ck.INFERENCE_FORMAT
+
+
+def test_warm_start_keeps_the_backbone_and_a_matching_head(data_root, tmp_path):
+    data = splits.load_data(data_root, (80, 60))
+    driver.train([_config(epochs=1)], data, [tmp_path / "a"], **QUIET)
+    source, _ = ck.restore_checkpoint(tmp_path / "a" / "best")
+    logs = []
+    quiet = dict(progress=False, log=logs.append)
+    # same grid: the run starts from the source's variables exactly (checked at step 0 via a 0-rate run)
+    meta, = driver.train([_config(epochs=1, init_from=str(tmp_path / "a"), learning_rate=1e-12,
+                                  bn_recalibration_batches=0)], data, [tmp_path / "b"], **quiet)
+    assert meta["init_from"]["path"] == str(tmp_path / "a") and meta["init_from"]["fresh"] == []
+    assert any(line.startswith("initialised from") for line in logs)
+    b, _ = ck.restore_checkpoint(tmp_path / "b" / "latest")
+    for x, y in zip(jax.tree_util.tree_leaves(source.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+    # another grid: backbone and BatchNorm statistics kept, the head fresh (and said so)
+    fresh = T.create_train_state(jax.random.PRNGKey(3), _config(grid=(2, 3)), 3)
+    state, fresh_paths = T.warm_start(fresh, source.variables)
+    assert fresh_paths == ["params/head/bias", "params/head/kernel"] or fresh_paths == ["params/head/kernel", "params/head/bias"]
+    np.testing.assert_array_equal(state.params["conv0"]["kernel"], source.params["conv0"]["kernel"])
+    np.testing.assert_array_equal(state.batch_stats["bn5"]["mean"], source.batch_stats["bn5"]["mean"])
+    np.testing.assert_array_equal(state.params["head"]["kernel"], fresh.params["head"]["kernel"])
+
+
+def test_warm_start_refuses_another_network_and_a_missing_source(data_root, tmp_path):
+    data = splits.load_data(data_root, (80, 60))
+    fresh = T.create_train_state(jax.random.PRNGKey(0), _config(), 3)
+    bad = jax.tree_util.tree_map(lambda x: x, fresh.variables)
+    bad["params"]["conv1"]["kernel"] = np.zeros((3, 3, 16, 8), np.float32)
+    with pytest.raises(ValueError, match="conv1/kernel"):
+        T.warm_start(fresh, bad)
+    with pytest.raises(ck.CheckpointError, match="does not exist"):
+        driver.train([_config(init_from=str(tmp_path / "nope"))], data, [tmp_path / "c"], **QUIET)
