@@ -13,14 +13,17 @@
 // Activations are read and written in place (oneDNN memories on XLA's buffers, format_tag::nhwc
 // is forced); weights use the layout oneDNN prefers (format_tag::any) and are reordered from /
 // to HWIO on every call (a few KiB). Primitives are created once per shape and direction and
-// kept in a process-wide cache; each call gets its own scratchpad (scratchpad_mode::user), so
-// concurrent calls from XLA's threads never share one.
+// kept in a process-wide cache; the scratchpad is the caller's (scratchpad_mode::user), one
+// buffer per calling thread, so concurrent calls from XLA's threads never share one.
 
 #include <oneapi/dnnl/dnnl.hpp>
 
+#include <algorithm>
 #include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
+#include <new>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -128,16 +131,41 @@ std::shared_ptr<const Plan> get_plan(Direction dir, const Shape& s) {
   return cache.emplace(key, plan).first->second;
 }
 
+// A 64-byte aligned buffer that only grows: per calling thread, for the scratchpad and the
+// reordered weights, so that a call allocates nothing once its thread has seen the shape.
+class Buffer64 {
+ public:
+  ~Buffer64() { std::free(ptr_); }
+  void* get(size_t bytes) {
+    if (bytes > size_) {
+      std::free(ptr_);
+      size_ = (bytes + 63) / 64 * 64;
+      ptr_ = std::aligned_alloc(64, size_);
+      if (ptr_ == nullptr) {
+        size_ = 0;
+        throw std::bad_alloc();
+      }
+    }
+    return ptr_;
+  }
+
+ private:
+  void* ptr_ = nullptr;
+  size_t size_ = 0;
+};
+
 // One convolution on raw pointers. a, b: the two inputs (see the handlers), out: the result.
 void run_one(Direction dir, const Plan& p, const float* a, const float* b, float* out) {
   auto& eng = cpu_engine();
   auto& strm = thread_stream();
+  thread_local Buffer64 scratch_buf, w_buf;
   auto mem = [&](const memory::desc& md, const float* ptr) { return memory(md, eng, const_cast<float*>(ptr)); };
-  memory scratch(p.scratch_md, eng);  // zero-size descs give an empty memory
+  memory scratch(p.scratch_md, eng, scratch_buf.get(std::max<size_t>(p.scratch_md.get_size(), 64)));
+  auto w_mem = [&] { return memory(p.w_md, eng, w_buf.get(std::max<size_t>(p.w_md.get_size(), 64))); };
   if (dir == kFwd) {  // a = x, b = w, out = y
     memory w_user = mem(p.w_user_md, b), w = w_user;
     if (p.needs_reorder) {
-      w = memory(p.w_md, eng);
+      w = w_mem();
       p.w_reorder.execute(strm, w_user, w);
     }
     p.prim.execute(strm, {{DNNL_ARG_SRC, mem(p.x_md, a)}, {DNNL_ARG_WEIGHTS, w},
@@ -145,14 +173,14 @@ void run_one(Direction dir, const Plan& p, const float* a, const float* b, float
   } else if (dir == kBwdData) {  // a = dy, b = w, out = dx
     memory w_user = mem(p.w_user_md, b), w = w_user;
     if (p.needs_reorder) {
-      w = memory(p.w_md, eng);
+      w = w_mem();
       p.w_reorder.execute(strm, w_user, w);
     }
     p.prim.execute(strm, {{DNNL_ARG_DIFF_DST, mem(p.y_md, a)}, {DNNL_ARG_WEIGHTS, w},
                           {DNNL_ARG_DIFF_SRC, mem(p.x_md, out)}, {DNNL_ARG_SCRATCHPAD, scratch}});
   } else {  // a = x, b = dy, out = dw
     memory dw_user = mem(p.w_user_md, out), dw = dw_user;
-    if (p.needs_reorder) dw = memory(p.w_md, eng);
+    if (p.needs_reorder) dw = w_mem();
     p.prim.execute(strm, {{DNNL_ARG_SRC, mem(p.x_md, a)}, {DNNL_ARG_DIFF_DST, mem(p.y_md, b)},
                           {DNNL_ARG_DIFF_WEIGHTS, dw}, {DNNL_ARG_SCRATCHPAD, scratch}});
     if (p.needs_reorder) p.w_reorder.execute(strm, dw, dw_user);
