@@ -1,0 +1,207 @@
+"""Config, train state and the jitted train / eval steps of the corner UNet (pure).
+
+The optimiser, the learning-rate schedule, coupled L2 and decoupled decay, and the
+augmentations are those of :mod:`gatejax.train`, read from a
+:class:`gatejax.train.TrainConfig` held in :attr:`CornerConfig.train` (a recipe of
+``gatejax.train.RECIPES`` plus overrides): ``learning_rate``, ``lr_schedule``,
+``lr_boundaries`` / ``lr_multipliers`` (epochs), ``lr_final_fraction``, ``warmup_steps``,
+``adam_*``, ``weight_decay``, ``decoupled_weight_decay``, ``batch_size``, ``flip_prob``,
+``brightness`` / ``contrast`` / ``saturation`` and ``seed``. GateNet's ``grid``,
+``lambdas``, ``kernels``, ``threshold``, ``patience``, ``eval_every_steps`` and
+``bn_recalibration_batches`` do not apply. The horizontal flip mirrors the corners
+(``x -> W - 1 - x``) and exchanges left and right (:data:`gatejax.corners.FLIP_PERMUTATION`);
+it is exact in image space whatever the camera's principal point.
+
+A batch::
+
+    {"images": uint8 (B, H, W, 3), "corners_px": (B, G, 4, 2), "corner_visible": bool (B, G, 4),
+     "mask": bool (B, G)}
+
+The static part (:class:`Program`: architecture, input size, batch size) fixes the compiled
+step; target widths, loss weights and the recipe's numbers are data in the state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from gatejax import train as T
+from gatejax.corners import FLIP_PERMUTATION
+from gatejax.corners import model as M
+from gatejax.corners.loss import LossWeights, loss
+from gatejax.corners.targets import batch_targets
+
+BATCH_KEYS = ("images", "corners_px", "corner_visible", "mask")
+
+
+@dataclasses.dataclass(frozen=True)
+class CornerConfig:
+    """One corner-detector run: network, targets, loss weights, decoding, and the recipe."""
+
+    depth: int = 3
+    width: int = 8
+    stride: int = 2
+    bn_momentum: float = 0.9
+    image_size: tuple[int, int] = (160, 120)  # (W, H) of the network input
+    sigma_px: float = 2.0  # heatmap Gaussian, input pixels
+    paf_width_px: float = 3.0  # half-width of a PAF band, input pixels
+    loss_heatmap: float = 1.0
+    loss_paf: float = 1.0
+    loss_peak: float = 10.0
+    peak_threshold: float = 0.3  # decoding: a heatmap peak above this is a corner
+    max_peaks: int = 12  # decoding: candidates per corner type
+    train: T.TrainConfig = T.TrainConfig(**T.RECIPES["paper"])
+
+    def __post_init__(self):
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        if isinstance(self.train, Mapping):
+            object.__setattr__(self, "train", T.TrainConfig.from_dict(self.train))
+        M.check_arch(self.arch, self.image_size)
+        for name in ("sigma_px", "paf_width_px"):
+            T._finite(name, getattr(self, name), 0.0, low_open=True)
+        for name in ("loss_heatmap", "loss_paf", "loss_peak"):
+            T._finite(name, getattr(self, name), 0.0)
+        T._finite("peak_threshold", self.peak_threshold)
+        if int(self.max_peaks) < 1:
+            raise ValueError(f"max_peaks must be >= 1, got {self.max_peaks}")
+
+    @property
+    def arch(self) -> M.Arch:
+        return M.Arch(int(self.depth), int(self.width), int(self.stride), float(self.bn_momentum))
+
+    @property
+    def program(self) -> "Program":
+        return Program(self.arch, self.image_size, int(self.train.batch_size))
+
+    @property
+    def loss_weights(self) -> LossWeights:
+        return LossWeights(self.loss_heatmap, self.loss_paf, self.loss_peak)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["image_size"] = list(self.image_size)
+        out["train"] = self.train.to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CornerConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown CornerConfig keys: {sorted(unknown)}")
+        return cls(**d)
+
+
+class Program(NamedTuple):
+    arch: M.Arch
+    image_size: tuple[int, int]
+    batch_size: int
+
+
+def make_hparams(config: CornerConfig, steps_per_epoch: int, total_steps: int | None = None) -> dict[str, Any]:
+    """:func:`gatejax.train.make_hparams` of the recipe plus the corner targets' widths and
+    loss weights; ``total_steps`` (a step-limited run) replaces ``epochs * steps_per_epoch``
+    as the length of the cosine schedule."""
+    h = T.make_hparams(config.train, steps_per_epoch)
+    if total_steps is not None:
+        h["total_steps"] = jnp.asarray(float(total_steps), jnp.float32)
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    h.pop("lambdas")
+    h["sigma_px"] = f32(config.sigma_px)
+    h["paf_width_px"] = f32(config.paf_width_px)
+    h["loss"] = LossWeights(*(f32(v) for v in config.loss_weights))
+    return h
+
+
+@struct.dataclass
+class CornerState:
+    step: jax.Array
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array
+    hparams: dict[str, Any]
+    program: Program = struct.field(pytree_node=False)
+
+    @property
+    def variables(self) -> dict[str, Any]:
+        return {"params": self.params, "batch_stats": self.batch_stats}
+
+
+def create_state(rng: jax.Array, config: CornerConfig, steps_per_epoch: int,
+                 total_steps: int | None = None) -> CornerState:
+    """Fresh He-normal weights (from ``rng``), Adam state, step 0 (see :func:`make_hparams`)."""
+    init_rng, aug_rng = jax.random.split(rng)
+    variables = M.init_variables(init_rng, config.arch, config.image_size)
+    hparams = make_hparams(config, steps_per_epoch, total_steps)
+    return CornerState(jnp.zeros((), jnp.int32), variables["params"], variables["batch_stats"],
+                       T.make_optimizer(hparams).init(variables["params"]), aug_rng, hparams, config.program)
+
+
+def flip(batch: Mapping[str, jax.Array], rng: jax.Array, flip_prob, width: int) -> dict[str, jax.Array]:
+    """Random horizontal flip per sample of the images and their corner labels (module docstring)."""
+    out = {k: jnp.asarray(v) for k, v in batch.items()}
+    f = jax.random.bernoulli(rng, flip_prob, (out["images"].shape[0],))
+    perm = jnp.array(FLIP_PERMUTATION)
+    out["images"] = jnp.where(f[:, None, None, None], out["images"][:, :, ::-1], out["images"])
+    c = out["corners_px"]
+    mirrored = jnp.stack([width - 1 - c[..., 0], c[..., 1]], -1)[:, :, perm]
+    out["corners_px"] = jnp.where(f[:, None, None, None], mirrored, c)
+    out["corner_visible"] = jnp.where(f[:, None, None], out["corner_visible"][:, :, perm], out["corner_visible"])
+    return out
+
+
+def make_targets(state: CornerState, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    p, h = state.program, state.hparams
+    return batch_targets(batch["corners_px"], batch["corner_visible"], batch["mask"], p.image_size,
+                         p.arch.stride, h["sigma_px"], h["paf_width_px"])
+
+
+def _train_step(state: CornerState, batch):
+    h = state.hparams
+    flip_key, photo_key = jax.random.split(jax.random.fold_in(state.rng, state.step))
+    batch = flip(batch, flip_key, h["flip_prob"], state.program.image_size[0])
+    images = T.photometric(T.to_float01(batch["images"]), photo_key, h["brightness"], h["contrast"], h["saturation"])
+    target = make_targets(state, batch)
+
+    def objective(params):
+        out, batch_stats = M.apply_train({"params": params, "batch_stats": state.batch_stats}, images,
+                                         state.program.arch)
+        data_loss, parts = loss(out, target, h["loss"])
+        l2 = h["weight_decay"] * T.l2_penalty(params)
+        return data_loss + l2, (data_loss, parts, l2, batch_stats)
+
+    grads, (data_loss, parts, l2, batch_stats) = jax.grad(objective, has_aux=True)(state.params)
+    updates, opt_state = T.make_optimizer(h).update(grads, state.opt_state, state.params)
+    rate = T.learning_rate_at(h, state.step)
+    decay = h["decoupled_weight_decay"]
+    updates = {name: jax.tree_util.tree_map(lambda u, p: u - rate * decay * p, layer, state.params[name])
+               if name.startswith("conv") else layer for name, layer in updates.items()}
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": data_loss, **parts, "l2": l2, "learning_rate": rate}
+    return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state), metrics
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def train_step(state: CornerState, batch):
+    """One Adam step (BatchNorm in train mode, flip and photometric augmentation).
+
+    Returns ``(new_state, metrics)`` with scalars ``loss`` (without L2), ``heatmap``,
+    ``paf``, ``l2`` and ``learning_rate``. ``state``'s buffers are donated.
+    """
+    return _train_step(state, batch)
+
+
+@jax.jit
+def eval_step(state: CornerState, batch):
+    """``(metrics, outputs (B, h, w, 12))`` in eval mode, no augmentation."""
+    out = M.apply_eval(state.variables, T.to_float01(batch["images"]), state.program.arch)
+    total, parts = loss(out, make_targets(state, batch), state.hparams["loss"])
+    return {"loss": total, **parts}, out
