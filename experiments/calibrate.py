@@ -88,8 +88,14 @@ def pipeline_detector(args):
     net = inference.load(args.checkpoint)
     w, h = net.config.image_size
     print(f"note: {net.camera_note}" if net.camera_note else f"pipeline camera: the checkpoint's, {w}x{h}")
+    from experiments.track import network_noise
+    from gatejax.calibration_studies.pipeline import RATE_HZ
+
+    noise, name = network_noise(args.checkpoint, net, args.detector_noise, None, RATE_HZ)
+    print(f"pipeline measurement noise: {name}")
     return tr.network_detector(net.variables, net.config, net.camera,
-                               progress=lambda it: progress_bar(args.quiet)(it, desc="render+GateNet"))
+                               progress=lambda it: progress_bar(args.quiet)(it, desc="render+GateNet"),
+                               noise=noise)
 
 
 # ------------------------------------------------------------------------------ plots
@@ -221,6 +227,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="timing repeats (default 5)")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="pipeline: a trained GateNet checkpoint (default: oracle detections)")
+    ap.add_argument("--detector-noise", default=None, metavar="FILE|oracle",
+                    help="pipeline with --checkpoint: the filter's measurement noise, a file of "
+                         "experiments.fit_detector_noise (default CKPT/detector_noise.json) or 'oracle'")
     ap.add_argument("--pipeline-seeds", type=int, default=Config.pipeline_seeds,
                     help="pipeline: detection-noise and coarse-map draws (default 4)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -233,6 +242,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             ap.error(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
     if not args.noise_px >= 0:
         ap.error(f"--noise-px must be >= 0, got {args.noise_px}")
+    if args.detector_noise is not None and args.checkpoint is None:
+        ap.error("--detector-noise is for the pipeline study with --checkpoint")
     if args.checkpoint is not None and args.study not in ("pipeline", "all"):
         ap.error(f"--checkpoint is used by the pipeline study only, not by --study {args.study}")
     return args

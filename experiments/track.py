@@ -40,6 +40,15 @@ rejects the detections of a gate that really moved, so Table II's moved gates ar
 re-learnt (``--table2 --trials 2 --laps 1``: 39/40 trials succeed without it, 16/40 with
 0.997). Use it on a static track with a detector that makes outliers.
 
+Measurement noise. The filter's default R (``gatejax.ekf.default_noise``: 2 px, 0.1 m, 0.08
+rad) is the oracle's. With ``--checkpoint`` the filter uses the noise fitted to that
+network's own errors, ``CKPT/detector_noise.json`` (``python -m experiments.fit_detector_noise
+--checkpoint CKPT``: per-channel stds against the measured distance on the validation split
+of its training data, and each channel's error correlation time on a calibration flight
+through another track in another room), the stds multiplied by ``sqrt(correlation time x
+--rate)`` (``--no-noise-correlation``: per-frame stds as fitted); without that file the
+script stops and says how to make it; ``--detector-noise oracle`` uses the oracle's R.
+
 With ``--checkpoint``, the frames are rendered through, and the detections back-projected
 with, the camera saved in the checkpoint; a checkpoint without one falls back to the
 authors' calibration scaled to the network input, and the script says so. The simulation,
@@ -70,7 +79,7 @@ import numpy as np
 from gatejax import ekf, fisheye, inference
 from gatejax import flight as fl
 from gatejax import track as tr
-from gatejax.cli import Parser, guard
+from gatejax.cli import Parser, UsageError, guard
 from gatejax.track import ORIENTATION_CHANGES_DEG, POSITION_CHANGES_M
 
 
@@ -109,6 +118,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="outlier gate: fuse a detection only when its innovation's squared "
                         "Mahalanobis distance is below the chi-square PROB quantile (4 dof); "
                         "'off' for none")
+    p.add_argument("--detector-noise", default=None, metavar="FILE|oracle",
+                   help="measurement noise R of the filter with --checkpoint: a file fitted by "
+                        "experiments.fit_detector_noise (default CKPT/detector_noise.json), or "
+                        "'oracle' for the oracle's R (ekf.default_noise; what the oracle always uses)")
+    p.add_argument("--no-noise-correlation", action="store_true",
+                   help="with a fitted noise file: use its per-frame stds as they are, not "
+                        "inflated by the errors' correlation time (the filter then treats the "
+                        "frames' errors as independent)")
     p.add_argument("--outlier-prob", type=float, default=0.0,
                    help="oracle only: probability that a detection is a gross error (centre "
                         "+-20 px, distance x U(0.5, 1.5), random yaw)")
@@ -140,6 +157,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--outlier-prob is for oracle detections (--oracle-noise), not a checkpoint")
     if args.checkpoint is not None and not args.checkpoint.exists():
         p.error(f"checkpoint {args.checkpoint} does not exist")
+    if args.detector_noise is not None and args.checkpoint is None and args.detector_noise != "oracle":
+        p.error("--detector-noise FILE is for a checkpoint's detections (--checkpoint); the oracle "
+                "uses the oracle's R")
     if args.laps < 1 or args.laps > 50:
         p.error(f"--laps must be in [1, 50], got {args.laps}")
     if not 0 < args.speed <= 2.0:
@@ -179,8 +199,47 @@ def make_detector(args):
     net = inference.load(args.checkpoint)
     w, h = net.config.image_size
     print(f"note: {net.camera_note}" if net.camera_note else f"camera: the checkpoint's, {w}x{h}")
+    noise, args.noise_name = network_noise(args.checkpoint, net, args.detector_noise, args.threshold,
+                                           None if args.no_noise_correlation else args.rate)
+    print(f"measurement noise: {args.noise_name}")
     return tr.network_detector(net.variables, net.config, net.camera, args.threshold,
-                               progress=progress_bar(args, "render+GateNet"))
+                               progress=progress_bar(args, "render+GateNet"), noise=noise)
+
+
+def network_noise(checkpoint: Path, net, choice: str | None, threshold: float | None,
+                  rate_hz: float | None):
+    """``(noise, description)`` of the filter's R for a checkpoint's detections: the fitted
+    file (``choice`` None: ``CKPT/detector_noise.json``, or a path), its stds inflated by
+    the errors' correlation time at ``rate_hz`` (None: not; ``detector_noise.load``), or,
+    for ``choice == 'oracle'``, None (``ekf.default_noise``). Shared with
+    ``experiments.calibrate``."""
+    from gatejax import detector_noise as dn
+
+    if choice == "oracle":
+        return None, "the oracle's (ekf.default_noise), not fitted to this network"
+    path = dn.default_path(checkpoint) if choice is None else Path(choice)
+    if choice is None and not path.is_file():
+        raise UsageError(
+            f"{checkpoint} has no fitted detector noise ({path}); fit it with python -m "
+            f"experiments.fit_detector_noise --checkpoint {checkpoint} (on validation data), "
+            f"or pass --detector-noise oracle for the oracle's R")
+    try:
+        noise, content = dn.load(path, net.step, net.config.grid, net.config.image_size, rate_hz)
+    except dn.NoiseFileError as e:
+        raise UsageError(str(e)) from None
+    used = float(net.config.threshold if threshold is None else threshold)
+    if abs(used - float(content.get("threshold", used))) > 1e-9:
+        print(f"warning: {path} was fitted at threshold {content['threshold']:g}; decoding at {used:g}",
+              file=sys.stderr)
+    corr = content.get("correlation")
+    if rate_hz is None or corr is None:
+        how = "per-frame stds, frames treated as independent"
+    else:
+        how = ("stds x sqrt(correlation time x rate): "
+               + ", ".join(f"{ch} {corr['tau_s'][ch]:.2f} s" for ch in dn.CHANNELS))
+    return noise, (f"fitted to the network's errors ({path}: {content.get('estimator')} on "
+                   f"{content.get('images')} images of {content.get('data')} {content.get('split')}; "
+                   f"{how})")
 
 
 def main_flight(args, detector):

@@ -35,7 +35,11 @@ time); wrap it for display with :func:`wrap_angle`.
 Measurement noise (the authors' node): detections at 2-5 m are trusted, 2.5-3 m most. The
 noise standard deviations are scaled by a piecewise constant of the *measured* distance:
 ``1`` in ``best_range_m``, ``trusted_scale`` elsewhere in ``trusted_range_m``,
-``untrusted_scale`` outside it.
+``untrusted_scale`` outside it. These values (:func:`default_noise`) suit the oracle
+detector of ``gatejax.track``; a trained network errs 3-10x more, so its noise is fitted
+to its own errors (:class:`FittedNoise`, ``gatejax.detector_noise``): per-channel stds of
+the raw output against the measured distance, carried into the world frame through the
+back-projection's Jacobian (:func:`detection_noise`).
 
 Association (:func:`associate`): each valid detection goes to the gate filter whose
 predicted position is nearest in 3-D Euclidean distance to the detection's back-projected
@@ -394,6 +398,62 @@ def measurement_noise(distance_m: Array, noise: NoiseModel, model: str) -> Array
     return jnp.eye(MEAS_DIM, dtype=std.dtype) * (std * std)[..., None, :]
 
 
+class FittedNoise(NamedTuple):
+    """Measurement noise fitted to a detector's own errors (``gatejax.detector_noise``).
+
+    ``raw_std (B, 4)``: the standard deviation of each raw output channel ``[cx_px, cy_px,
+    distance_m, yaw_rad]`` at the measured distances ``distance_m (B,)`` (increasing);
+    between knots it is interpolated linearly, beyond the ends held constant. For the
+    camera model ``R = diag(std^2)``; for the world model the same raw noise is carried
+    through the back-projection, ``R = J diag(std^2) J^T`` with ``J`` the Jacobian of the
+    world measurement with respect to the raw output (``jax.jacfwd``): a distance error
+    lies along the line of sight, a pixel error across it, both as far as the gate is.
+    """
+
+    distance_m: Array
+    raw_std: Array
+
+
+def fitted_raw_std(distance_m: Array, noise: FittedNoise) -> Array:
+    """``(..., 4)`` raw-channel stds of :class:`FittedNoise` at the measured ``distance_m (...)``."""
+    d = jnp.asarray(distance_m)
+    knots = jnp.asarray(noise.distance_m, d.dtype)
+    table = jnp.asarray(noise.raw_std, d.dtype)
+    flat = d.reshape(-1)
+    cols = [jnp.interp(flat, knots, table[:, j]) for j in range(MEAS_DIM)]
+    return jnp.stack(cols, -1).reshape(d.shape + (MEAS_DIM,))
+
+
+def raw_to_world(raw: Array, camera: fisheye.Camera, pose: fisheye.Pose,
+                 mount: fisheye.Mount | None = None) -> Array:
+    """One raw detection ``(4,)`` ``[cx_px, cy_px, distance_m, yaw_rel]`` -> the world
+    measurement ``[x, y, z, yaw]`` (:func:`detections_to_world` for one detection)."""
+    pts_cam, _ = fisheye.backproject(camera, raw[:2], raw[2])
+    pts_world = fisheye.camera_to_world(pts_cam, pose, _mount(mount))
+    return jnp.concatenate([pts_world, (jnp.asarray(pose.yaw_rad, raw.dtype) + raw[YAW])[None]])
+
+
+def detection_noise(frame: "FrameDetections", camera: fisheye.Camera, noise: NoiseModel | FittedNoise,
+                    model: str, mount: fisheye.Mount | None = None) -> Array:
+    """``R (K, 4, 4)`` of a frame's detections under ``noise`` and measurement ``model``.
+
+    :class:`NoiseModel`: :func:`measurement_noise` of the measured distance (the default).
+    :class:`FittedNoise`: see its docstring. A non-finite Jacobian (a pixel outside the
+    lens's valid range, never fused) gives a huge diagonal ``R`` instead of NaN.
+    """
+    if isinstance(noise, NoiseModel):
+        return measurement_noise(frame.raw[:, 2], noise, model)
+    std = fitted_raw_std(frame.raw[:, 2], noise)  # (K, 4)
+    R_raw = jnp.eye(MEAS_DIM, dtype=std.dtype) * (std * std)[..., None, :]
+    if model == CAMERA:
+        return R_raw
+    J = jax.vmap(jax.jacfwd(lambda r: raw_to_world(r, camera, frame.pose, mount)))(frame.raw)
+    R = J @ R_raw @ jnp.swapaxes(J, -1, -2)
+    R = 0.5 * (R + jnp.swapaxes(R, -1, -2))
+    ok = jnp.all(jnp.isfinite(R), axis=(-2, -1))
+    return jnp.where(ok[:, None, None], R, 1e6 * jnp.eye(MEAS_DIM, dtype=R.dtype))
+
+
 # --------------------------------------------------------------- single-gate filter
 
 
@@ -571,18 +631,21 @@ class MapConfig(NamedTuple):
     """Filter parameters shared by all gates (array leaves: vmappable for sweeps)."""
 
     Q: Array  # (4, 4) process noise per frame
-    noise: NoiseModel
+    noise: NoiseModel | FittedNoise  # measurement noise (detection_noise)
     gate_threshold_m: Array  # association threshold (see module docstring)
     yaw_period_rad: Array  # pi: gates are symmetric
     innovation_gate_chi2: Array  # outlier gate on y^T S^-1 y (inf: off; see module docstring)
 
 
 def default_config(frame_rate_hz: float = 50.0,
-                   innovation_gate_prob: float | None = None) -> MapConfig:
+                   innovation_gate_prob: float | None = None,
+                   noise: NoiseModel | FittedNoise | None = None) -> MapConfig:
     """Q: random walk of 0.05 m/sqrt(s) in position and 0.02 rad/sqrt(s) in yaw.
 
     ``innovation_gate_prob``: the outlier gate keeps a detection whose innovation is below
     the chi-square quantile at this probability (4 dof; 0.997 -> 16.01); None: no gate.
+    ``noise``: the measurement noise; None: :func:`default_noise` (set for the oracle
+    detector); a trained network's is fitted to its errors (:class:`FittedNoise`).
     """
     if innovation_gate_prob is None:
         chi2 = jnp.asarray(math.inf)
@@ -591,7 +654,8 @@ def default_config(frame_rate_hz: float = 50.0,
     else:
         chi2 = chi2_quantile(jnp.asarray(innovation_gate_prob), MEAS_DIM)
     per_s = jnp.array([0.05, 0.05, 0.05, 0.02]) ** 2
-    return MapConfig(Q=jnp.diag(per_s / frame_rate_hz), noise=default_noise(),
+    return MapConfig(Q=jnp.diag(per_s / frame_rate_hz),
+                     noise=default_noise() if noise is None else noise,
                      gate_threshold_m=jnp.asarray(2.25),
                      yaw_period_rad=jnp.asarray(math.pi),
                      innovation_gate_chi2=chi2)
@@ -617,7 +681,7 @@ def map_step(gates: GaussState, frame: FrameDetections, camera: fisheye.Camera,
     """
     prior = predict(gates, config.Q)
     det_world, det_valid = detections_to_world(frame, camera, mount)
-    R_all = measurement_noise(frame.raw[:, 2], config.noise, model)  # (K, 4, 4)
+    R_all = detection_noise(frame, camera, config.noise, model, mount)  # (K, 4, 4)
     z_all = det_world if model == WORLD else frame.raw
     h = _model_fn(model)
     h_args = (camera, frame.pose, mount) if model == CAMERA else ()

@@ -144,7 +144,10 @@ class Detector:
 
     ``camera``: the camera the detections are made and back-projected with; ``grid`` and
     ``threshold``: the network output grid and the decode confidence threshold;
-    ``predict(key, gates_true, poses) -> (T, R, C, 5)`` output grids.
+    ``predict(key, gates_true, poses) -> (T, R, C, 5)`` output grids; ``noise``: the
+    measurement noise the filter uses with these detections (``ekf.FittedNoise`` fitted
+    to a network's errors, ``gatejax.detector_noise``), None for ``ekf.default_noise``
+    (the oracle's).
     """
 
     camera: fisheye.Camera
@@ -152,6 +155,7 @@ class Detector:
     threshold: float
     predict: Callable[..., Any]
     decode: Callable[..., Any]
+    noise: Any = None
 
     def __call__(self, key, gates_true, poses) -> ekf.FrameDetections:
         return self.decode(self.predict(key, gates_true, poses), poses)
@@ -167,7 +171,8 @@ def oracle_detector(camera: fisheye.Camera, sigma: float, grid: tuple[int, int] 
 
 
 def network_detector(variables, config, camera: fisheye.Camera, threshold: float | None = None,
-                     progress: Callable[..., Iterable] = _no_progress, batch: int = 128) -> Detector:
+                     progress: Callable[..., Iterable] = _no_progress, batch: int = 128,
+                     noise: Any = None) -> Detector:
     """A trained GateNet on rendered frames (``gatejax.data.synthetic.ViewRenderer``).
 
     Args:
@@ -177,6 +182,8 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
       threshold: decode threshold (default: the config's).
       progress: wraps the per-frame loop, e.g. ``functools.partial(tqdm, desc=...)``.
       batch: frames per network call.
+      noise: the filter's measurement noise for this network (``ekf.FittedNoise``, from
+        ``gatejax.detector_noise.load``); None: ``ekf.default_noise``, the oracle's.
 
     The render seed of a flight is the last word of its key: the room is the same along a
     flight, the sensor noise changes per frame. ~25 ms per 160x120 frame on one CPU core.
@@ -205,7 +212,7 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
                 frames = []
         return jnp.asarray(np.concatenate(preds))
 
-    return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera))
+    return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera), noise)
 
 
 # ------------------------------------------------------------------------ filtering
@@ -220,7 +227,8 @@ def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detecto
     Flights are padded to the longest (:func:`gatejax.flight.pad_flights`); padded frames
     have no detections. The filters start from ``coarse_maps`` (F of ``(G, 4)``) with prior
     std ``position_std_m`` / ``yaw_std_rad``; ``ekf.default_config(rate_hz,
-    innovation_gate_prob)`` otherwise (None: no outlier gate).
+    innovation_gate_prob, detector.noise)`` otherwise (None: no outlier gate; the
+    detector's measurement noise).
 
     Returns:
       the EKF's ``StepOutput`` as numpy with leading ``(F, T)`` axes, and the true gates
@@ -237,7 +245,7 @@ def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detecto
     frames = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
     init = ekf.initial_map(jnp.asarray(np.stack(coarse_maps), jnp.float32), position_std_m, yaw_std_rad)
     run = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
-    out = run(init, frames, detector.camera, ekf.default_config(rate_hz, innovation_gate_prob), model)
+    out = run(init, frames, detector.camera, ekf.default_config(rate_hz, innovation_gate_prob, detector.noise), model)
     return jax.tree_util.tree_map(np.asarray, out), gates
 
 

@@ -250,17 +250,25 @@ def test_pipeline_says_when_the_checkpoint_has_no_camera(capsys, tmp_path):
 
     write_checkpoint(tmp_path / "run", grid=(2, 2))
     args = calibrate.parse_args(["--study", "pipeline", "--checkpoint", str(tmp_path / "run"),
-                                 "--out", str(tmp_path / "o"), "--quiet"])
+                                 "--out", str(tmp_path / "o"), "--quiet", "--detector-noise", "oracle"])
     detector = calibrate.pipeline_detector(args)
     assert capsys.readouterr().out == (f"note: checkpoint {tmp_path / 'run'} has no camera: using the "
-                                       "authors' calibration scaled to 160x120\n")
+                                       "authors' calibration scaled to 160x120\n"
+                                       "pipeline measurement noise: the oracle's (ekf.default_noise), "
+                                       "not fitted to this network\n")
+    assert detector.noise is None
     assert fe.camera_to_dict(detector.camera) == fe.camera_to_dict(fe.authors_camera((160, 120)))
     assert detector.grid == (2, 2)
     camera = fe.camera_to_dict(fe.authors_camera((320, 240)))
     write_checkpoint(tmp_path / "cam", grid=(2, 2), camera=camera)
     args.checkpoint = tmp_path / "cam"
     calibrate.pipeline_detector(args)
-    assert capsys.readouterr().out == "pipeline camera: the checkpoint's, 160x120\n"
+    assert capsys.readouterr().out.splitlines()[0] == "pipeline camera: the checkpoint's, 160x120"
+    args.detector_noise = None  # the default: the fitted file, which this checkpoint lacks
+    code = calibrate.main(["--study", "pipeline", "--checkpoint", str(tmp_path / "cam"), "--out",
+                           str(tmp_path / "o"), "--quiet"])
+    assert_clear_error(code, capsys.readouterr().err, "no fitted detector noise",
+                       "experiments.fit_detector_noise")
 
 
 def test_mount_study_end_to_end(tmp_path, capsys):

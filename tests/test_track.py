@@ -147,7 +147,7 @@ def test_checkpoint_without_camera_is_said_and_used(tmp_path, capsys):
     write_checkpoint(tmp_path / "run", grid=(2, 2))
     out = tmp_path / "out"
     assert track.main(["--checkpoint", str(tmp_path / "run"), "--laps", "1", "--rate", "5", "--out", str(out),
-                       "--no-progress"]) == 0
+                       "--no-progress", "--detector-noise", "oracle"]) == 0
     stdout = capsys.readouterr().out
     notes = [line for line in stdout.splitlines() if line.startswith("note:")]
     assert notes == [f"note: checkpoint {tmp_path / 'run'} has no camera: using the authors' calibration "
