@@ -5,6 +5,7 @@ built (no oneDNN, no compiler: CI's fresh environment); the rest run everywhere.
 """
 
 import argparse
+import dataclasses
 import warnings
 
 import jax
@@ -236,6 +237,43 @@ def test_three_train_steps_match_xla(backend, kernels):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-4)
 
 
+def test_vmapped_train_steps_of_stacked_configs_match_per_config_steps(backend):
+    # gatejax.parallel's "vmap" strategy: configurations stacked on a leading axis. The custom
+    # calls loop over that axis, so the vmapped steps are each configuration's own steps (within
+    # a tenth of one Adam step: the ops left to XLA round differently when batched). Not compared
+    # with XLA's vmapped step: there the convs become grouped convolutions, whose layer-0 weight
+    # gradient was measured ~5e-4 (relative) off XLA's own unbatched one and oneDNN's, and at
+    # batch 2 Adam turns such round-off in near-zero gradients into whole-step differences.
+    from gatejax import parallel
+
+    batch = _batch(2)
+    configs = [T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn", seed=s, learning_rate=lr)
+               for s, lr in ((0, 1e-3), (1, 3e-3))]
+    singles = [T.create_train_state(jax.random.PRNGKey(c.seed), c, 10) for c in configs]
+    stacked = parallel.stack(singles)
+    step = jax.jit(jax.vmap(T._train_step, in_axes=(0, None)))
+    assert "gatejax_onednn_conv" in step.lower(stacked, batch).as_text()
+    one = jax.jit(T._train_step)
+    first_xla = None
+    for k in range(2):
+        stacked, m = step(stacked, batch)
+        losses = np.asarray(m["loss"])
+        singles, ms = zip(*[one(s, batch) for s in singles])
+        np.testing.assert_allclose(losses, [float(x["loss"]) for x in ms], rtol=1e-5)
+        if k == 0:  # and the first step's loss is XLA's (same forward)
+            xla = T.create_train_state(jax.random.PRNGKey(1), dataclasses.replace(configs[1], conv_backend="xla"), 10)
+            first_xla = float(one(xla, batch)[1]["loss"])
+            np.testing.assert_allclose(losses[1], first_xla, rtol=1e-5)
+    assert losses[0] != losses[1]  # two different configurations
+    for i, single in enumerate(singles):
+        for name in single.params:
+            for key in single.params[name]:
+                if name.startswith("conv") and key == "bias":
+                    continue  # round-off directions (the bias sums run in XLA, batched or not)
+                np.testing.assert_allclose(stacked.params[name][key][i], single.params[name][key], rtol=0, atol=1e-4,
+                                           err_msg=f"config {i} {name}/{key}")
+
+
 def test_eval_and_export_paths_never_use_onednn(backend):
     # eval_step, BatchNorm recalibration and the ONNX export are model.apply_eval / batch_moments:
     # XLA's convolutions whatever conv_backend says
@@ -280,11 +318,12 @@ def test_fallback_to_xla_with_a_warning(monkeypatch):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             assert fn is T._apply_train_fn(kernels, "xla")
-    # and a train step with the switch on still trains, on XLA
-    config = T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn")
+    # and a train step with the switch on still trains, on XLA (batch 3: a program no other test
+    # traced, so jit's trace cache cannot hand back a step traced while the backend was there)
+    config = T.TrainConfig(image_size=(64, 48), batch_size=3, conv_backend="onednn")
     state = T.create_train_state(jax.random.PRNGKey(0), config, 1)
     with pytest.warns(onednn.UnavailableWarning):
-        assert "gatejax_onednn" not in jax.jit(T._train_step).lower(state, _batch(2)).as_text()
+        assert "gatejax_onednn" not in jax.jit(T._train_step).lower(state, _batch(3)).as_text()
 
 
 def test_missing_onednn_or_compiler_is_a_one_line_reason(monkeypatch, tmp_path):
