@@ -4,12 +4,14 @@ Colours are linear RGB (about 0-1, lamps and windows brighter). Every texture is
 deterministic function of the surface coordinates and a seed (:func:`hash01`), so the same
 scene renders the same pixels in any process. :func:`finish` turns the linear image into
 the camera's uint8 output: exposure, white balance, vignette, tone curve, then this frame's
-motion blur and sensor noise.
+motion blur and sensor noise; :class:`Photometric` makes those harder (darker, more blur,
+more noise) for generalisation tests, its defaults changing nothing.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
@@ -125,6 +127,40 @@ def panel_color(panel: Panel, a: np.ndarray, b: np.ndarray, normal: np.ndarray, 
     return col * np.float32(lam)
 
 
+@dataclass(frozen=True)
+class Photometric:
+    """Harder camera conditions than the training set's, on top of what :func:`finish` draws.
+
+    The defaults change nothing (byte-identical output, the same random draws):
+
+    * ``exposure``: multiplies the drawn gain (0.55-1.35) before the tone curve; < 1 darker.
+    * ``blur_prob``: probability of motion blur in a frame (the training set's 0.3).
+    * ``blur_extra_px``: added to the drawn blur half-length (1-3 px).
+    * ``noise_scale``: multiplies the drawn sensor-noise std (0.005-0.03 of full scale).
+    """
+
+    exposure: float = 1.0
+    blur_prob: float = 0.3
+    blur_extra_px: int = 0
+    noise_scale: float = 1.0
+
+    def __post_init__(self):
+        if not self.exposure > 0:
+            raise ValueError(f"exposure must be > 0, got {self.exposure}")
+        if not 0 <= self.blur_prob <= 1:
+            raise ValueError(f"blur_prob must be in [0, 1], got {self.blur_prob}")
+        if int(self.blur_extra_px) != self.blur_extra_px or self.blur_extra_px < 0:
+            raise ValueError(f"blur_extra_px must be a whole number >= 0, got {self.blur_extra_px}")
+        if not self.noise_scale >= 0:
+            raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
+
+    def is_default(self) -> bool:
+        return self == Photometric()
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 def camera_response(rng: np.random.Generator) -> dict:
     """Camera response of one shot (or one flight): exposure, white balance, vignette, tone."""
     return {
@@ -137,23 +173,26 @@ def camera_response(rng: np.random.Generator) -> dict:
     }
 
 
-def finish(img_lin: np.ndarray, rng: np.random.Generator, response: dict | None = None) -> np.ndarray:
+def finish(img_lin: np.ndarray, rng: np.random.Generator, response: dict | None = None,
+           photometric: Photometric | None = None) -> np.ndarray:
     """Camera effects on a linear (H, W, 3) image: the response (drawn from ``rng`` unless
-    given), then this frame's motion blur and sensor noise (always from ``rng``)."""
+    given), then this frame's motion blur and sensor noise (always from ``rng``);
+    ``photometric`` (:class:`Photometric`) makes them harder (None: as drawn)."""
+    ph = Photometric() if photometric is None else photometric
     h, w, _ = img_lin.shape
     r = camera_response(rng) if response is None else response
-    img = img_lin * (r["gain"] * r["wb"])
+    img = img_lin * ((r["gain"] * ph.exposure) * r["wb"])
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
     img *= (1.0 - r["vignette"] * r2 / 2)[..., None]
     img = np.clip(img, 0, 1) ** np.float32(1 / r["gamma"])
     img = (img - 0.5) * r["contrast"] + 0.5 + r["offset"]
-    if rng.random() < 0.3:  # motion blur along a random direction
-        length = int(rng.integers(1, 4))
+    if rng.random() < ph.blur_prob:  # motion blur along a random direction
+        length = int(rng.integers(1, 4)) + int(ph.blur_extra_px)
         k = np.zeros((length * 2 + 1, length * 2 + 1), np.float32)
         ang = rng.uniform(0, math.pi)
         for s in np.linspace(-length, length, 4 * length + 1):
             k[int(round(length + s * math.sin(ang))), int(round(length + s * math.cos(ang)))] = 1.0
         img = cv2.filter2D(img.astype(np.float32), -1, k / k.sum(), borderType=cv2.BORDER_REFLECT)
-    img = img + rng.normal(0.0, rng.uniform(0.005, 0.03), img.shape).astype(np.float32)
+    img = img + rng.normal(0.0, rng.uniform(0.005, 0.03) * ph.noise_scale, img.shape).astype(np.float32)
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)

@@ -65,7 +65,7 @@ from gatejax.data.scenes import (
     scene_labels,
     wrap_half_pi,
 )
-from gatejax.data.shading import NAVY, WHITE, camera_response, finish
+from gatejax.data.shading import NAVY, WHITE, Photometric, camera_response, finish
 
 __all__ = [
     "CORNER_NAMES", "GATE_BAR_M", "GATE_INNER_M", "GATE_OUTER_M", "HALL", "LEG_W_M", "MIN_VISIBLE_RAYS", "NAVY",
@@ -179,13 +179,17 @@ def _downsample(colour: np.ndarray, geo: Geometry) -> np.ndarray:
     return cv2.resize(colour.reshape(height * s, width * s, 3), (width, height), interpolation=cv2.INTER_AREA)
 
 
-def render_sample(index: int, seed: int, label: str, geo: Geometry):
-    """Render sample ``index`` of the set with ``seed``: (RGB uint8 image, gate records)."""
+def render_sample(index: int, seed: int, label: str, geo: Geometry, photometric: Photometric | None = None):
+    """Render sample ``index`` of the set with ``seed``: (RGB uint8 image, gate records).
+
+    ``photometric``: harder camera conditions (:class:`gatejax.data.shading.Photometric`);
+    the scene and its labels are drawn before them, so they do not change.
+    """
     rng = np.random.default_rng([seed, index])
     view = sample_view(rng, label, geo)
     if view is None:
         raise RuntimeError(f"could not sample a {label!r} scene for sample {index} (seed {seed})")
-    return finish(_downsample(view.hits.colour, geo), rng), [rec for _, rec in view.gates]
+    return finish(_downsample(view.hits.colour, geo), rng, photometric=photometric), [rec for _, rec in view.gates]
 
 
 # ----------------------------------------------------------------------------- generation
@@ -193,18 +197,19 @@ def render_sample(index: int, seed: int, label: str, geo: Geometry):
 _WORKER: dict = {}
 
 
-def _worker_init(camera_dict: dict, supersample: int) -> None:
+def _worker_init(camera_dict: dict, supersample: int, photometric: dict | None = None) -> None:
     from gatejax import fisheye
 
     camera = fisheye.camera_from_dict(camera_dict)
     _WORKER["geo"] = Geometry(camera, supersample)
+    _WORKER["photometric"] = None if photometric is None else Photometric(**photometric)
 
 
 def _worker_render(job):
     root, index, seed, label = job
     from gatejax.data.audr import write_image
 
-    img, records = render_sample(index, seed, label, _WORKER["geo"])
+    img, records = render_sample(index, seed, label, _WORKER["geo"], _WORKER.get("photometric"))
     name = f"{index:06d}.png"
     write_image(root, name, img)
     return index, {"image": name, "annotations": records, "scene": label}
@@ -219,6 +224,7 @@ def generate_dataset(
     workers: int | None = None,
     progress: bool = True,
     camera=None,
+    photometric: Photometric | None = None,
 ) -> None:
     """Render ``samples`` scenes with ``seed`` into ``out_dir`` in the AU-DR format.
 
@@ -228,6 +234,11 @@ def generate_dataset(
     calibration) may have any size; it is scaled to ``size`` by ``fisheye.scaled``'s
     default (nearest) convention and written as ``camera.json``; the labels are projections
     through that very camera.
+
+    ``photometric`` (:class:`gatejax.data.shading.Photometric`): harder camera conditions
+    (darker, more blur, more noise) on the same scenes and labels as without; when not
+    the default it is written as ``photometric.json``. None or the default: the output of
+    before, byte for byte.
     """
     import multiprocessing as mp
     from pathlib import Path
@@ -246,6 +257,7 @@ def generate_dataset(
     jobs = [(str(root), i, seed, labels[i]) for i in range(samples)]
     workers = workers or min(os.cpu_count() or 1, samples)
     cam_dict = fisheye.camera_to_dict(camera)
+    ph = None if photometric is None or photometric.is_default() else photometric.to_dict()
     results = [None] * samples
     bar = None
     if progress:
@@ -253,11 +265,11 @@ def generate_dataset(
 
         bar = tqdm(total=samples, desc=f"rendering {root.name}", unit="img")
     if workers == 1:
-        _worker_init(cam_dict, supersample)
+        _worker_init(cam_dict, supersample, ph)
         it = map(_worker_render, jobs)
         pool = None
     else:
-        pool = mp.get_context("spawn").Pool(workers, _worker_init, (cam_dict, supersample))
+        pool = mp.get_context("spawn").Pool(workers, _worker_init, (cam_dict, supersample, ph))
         it = pool.imap_unordered(_worker_render, jobs, chunksize=16)
     try:
         for i, rec in it:
@@ -271,6 +283,10 @@ def generate_dataset(
         if bar is not None:
             bar.close()
     audr.write_index(root, results, audr.split_indices(samples, seed), camera)
+    if ph is not None:
+        import json
+
+        (root / "photometric.json").write_text(json.dumps(ph, indent=1) + "\n")
 
 
 class ViewRenderer:
