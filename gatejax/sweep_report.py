@@ -97,6 +97,9 @@ def write_markdown(path: Path, results: list[dict[str, Any]], spec: dict[str, An
                  for l in labels]
         lines.append(f"| {a['config']} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
+    found = format_conclusions(conclusions(results))
+    if found:
+        text += "\n" + found
     path.write_text(text)
     return text
 
@@ -148,3 +151,80 @@ def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str]) 
         plt.close(fig)
         written.append(path)
     return written
+
+
+CONCLUSION_METRICS = (("e_c", "E_c"), ("e_d", "E_d"), ("e_theta", "E_θ"), ("precision", "P"), ("recall", "R"))
+
+
+def conclusions(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Which differences from the reference configuration exceed the seed spread.
+
+    The reference is the ablation's ``base`` configuration (in grid mode: the first one).
+    For every other configuration and overall metric: the difference of the means over
+    seeds, and whether it is larger than the spread (max - min over seeds) of either
+    configuration. With one seed per configuration there is no spread to compare with and
+    every difference is reported as unjudged (``beyond`` None).
+
+    Returns ``{"reference", "seeds", "rows": [{"config", "varied", metric: {"diff", "spread",
+    "beyond"}}]}``.
+    """
+    groups: dict[str, list[dict]] = {}
+    varied: dict[str, str] = {}
+    for r in results:
+        groups.setdefault(r["config"], []).append(r)
+        varied[r["config"]] = r["varied"]
+    if not groups:
+        return {"reference": None, "seeds": 0, "rows": []}
+    ref = next((c for c, v in varied.items() if v == "base"), next(iter(groups)))
+
+    def values(config, key):
+        vals = np.array([_num(r["overall"].get(key)) for r in groups[config]], np.float64)
+        return vals[np.isfinite(vals)]
+
+    seeds = min(len(g) for g in groups.values())
+    rows = []
+    for config in groups:
+        if config == ref:
+            continue
+        row = {"config": config, "varied": varied[config]}
+        for key, _ in CONCLUSION_METRICS:
+            a, b = values(config, key), values(ref, key)
+            if len(a) == 0 or len(b) == 0:
+                row[key] = {"diff": math.nan, "spread": math.nan, "beyond": None}
+                continue
+            spread = max(float(np.ptp(a)), float(np.ptp(b)))
+            diff = float(np.mean(a) - np.mean(b))
+            beyond = None if min(len(a), len(b)) < 2 else bool(abs(diff) > spread)
+            row[key] = {"diff": diff, "spread": spread, "beyond": beyond}
+        rows.append(row)
+    return {"reference": ref, "seeds": seeds, "rows": rows}
+
+
+def format_conclusions(found: dict[str, Any]) -> str:
+    """Markdown: the differences from the reference, bold where larger than the seed spread."""
+    if not found["rows"]:
+        return ""
+    lines = [f"Differences from `{found['reference']}` (mean over seeds; **bold**: larger than the spread "
+             "between seeds of either configuration, i.e. not explained by the seed; plain: within that "
+             "spread, i.e. noise at this size):", ""]
+    if found["seeds"] < 2:
+        lines = [f"Differences from `{found['reference']}`: one seed per configuration, so the seed spread is "
+                 "not measured and no difference can be told from noise (use `--seeds 0,1`).", ""]
+    lines += ["| config | " + " | ".join(name for _, name in CONCLUSION_METRICS) + " |",
+              "|---|" + "---|" * len(CONCLUSION_METRICS)]
+    for row in found["rows"]:
+        cells = []
+        for key, _ in CONCLUSION_METRICS:
+            c = row[key]
+            if not math.isfinite(c["diff"]):
+                cells.append("-")
+                continue
+            text = f"{c['diff']:+.3f}"
+            cells.append(f"**{text}**" if c["beyond"] else text)
+        lines.append(f"| {row['config']} | " + " | ".join(cells) + " |")
+    beyond = [f"{row['config']} {name}" for row in found["rows"] for key, name in CONCLUSION_METRICS
+              if row[key]["beyond"]]
+    if found["seeds"] >= 2:
+        lines += ["", "Beyond the seed spread: " + (", ".join(beyond) if beyond else
+                                                    "nothing: every difference is within noise at this size") + "."]
+    return "\n".join(lines) + "\n"

@@ -275,3 +275,28 @@ def test_a_vmap_stack_through_the_driver_trains_what_sequential_trains(tiny_data
         np.testing.assert_allclose(m_vm["history"][-1]["train"]["loss"], m_seq["history"][-1]["train"]["loss"], rtol=1e-3)
         np.testing.assert_allclose(m_vm["history"][-1]["val"]["loss"], m_seq["history"][-1]["val"]["loss"], rtol=1e-2)
     assert seq[0]["history"][-1]["train"]["loss"] != seq[1]["history"][-1]["train"]["loss"]
+
+
+def _result(config, varied, seed, **overall):
+    full = {k: 0.5 for k in ("e_c", "e_d", "e_theta", "precision", "recall", "false_negative_pct")}
+    return {"config": config, "varied": varied, "seed": seed, "overall": {**full, **overall}, "labels": {}}
+
+
+def test_conclusions_tell_differences_beyond_the_seed_spread_from_noise():
+    from gatejax.sweep_report import conclusions, format_conclusions
+
+    results = [_result("base", "base", 0, e_c=0.30, e_theta=0.40), _result("base", "base", 1, e_c=0.32, e_theta=0.42),
+               _result("ori20", "lambda_ori", 0, e_c=0.31, e_theta=0.30), _result("ori20", "lambda_ori", 1, e_c=0.34, e_theta=0.31)]
+    found = conclusions(results)
+    assert found["reference"] == "base" and found["seeds"] == 2
+    (row,) = found["rows"]
+    assert row["e_theta"]["diff"] == pytest.approx(-0.105) and row["e_theta"]["beyond"] is True
+    # E_c: +0.015 against a spread of 0.03 (ori20's seeds) -> noise
+    assert row["e_c"]["diff"] == pytest.approx(0.015) and row["e_c"]["spread"] == pytest.approx(0.03)
+    assert row["e_c"]["beyond"] is False
+    text = format_conclusions(found)
+    assert "**-0.105**" in text and "+0.015 |" in text and "ori20 E_θ" in text
+    # one seed: nothing is judged, and the report says why
+    one = conclusions([r for r in results if r["seed"] == 0])
+    assert all(one["rows"][0][k]["beyond"] is None for k in ("e_c", "e_theta"))
+    assert "one seed" in format_conclusions(one) and "**" not in format_conclusions(one)
