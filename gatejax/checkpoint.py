@@ -34,6 +34,22 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable or does not fit the requested run."""
 
 
+# the models shipped in the repository (``checkpoints/<name>``, found from a source checkout)
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def resolve(path: str | Path) -> Path:
+    """``path`` if it exists, else the shipped model of that name (``checkpoints/<name>`` of
+    the repository, whatever the working directory); raises CheckpointError otherwise."""
+    p = Path(path)
+    if p.exists():
+        return p
+    shipped = SHIPPED_DIR / p.name if p.name else None
+    if shipped is not None and len(p.parts) <= 2 and p.parts[0] in (p.name, "checkpoints") and shipped.is_dir():
+        return shipped
+    raise CheckpointError(f"{path} does not exist (nor a shipped model of that name in {SHIPPED_DIR})")
+
+
 def _manager(directory: Path, create: bool):
     options = ocp.CheckpointManagerOptions(max_to_keep=1, create=create, enable_async_checkpointing=False)
     return ocp.CheckpointManager(directory.absolute(), options=options)

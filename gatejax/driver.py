@@ -188,11 +188,12 @@ def _diff(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
 
 def warm_start(state: T.TrainState, source: str | Path, log: Log) -> tuple[T.TrainState, dict[str, Any]]:
     """``state`` started from the variables of the checkpoint ``source`` (any path
-    :func:`load_for_eval` takes); the head stays fresh when its shape differs (another grid
+    :func:`load_for_eval` takes, or a shipped model's name: ``gatejax.checkpoint.resolve``); the head stays fresh when its shape differs (another grid
     or input size). Returns the state and what the run's metadata records about the source."""
-    path = Path(source)
-    if not path.exists():
-        raise ck.CheckpointError(f"init_from: {path} does not exist")
+    try:
+        path = ck.resolve(source)
+    except ck.CheckpointError as e:
+        raise ck.CheckpointError(f"init_from: {e}") from None
     old, old_config, old_meta = load_for_eval(path)
     try:
         state, fresh = T.warm_start(state, old.variables)

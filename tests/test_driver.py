@@ -142,3 +142,16 @@ def test_warm_start_refuses_another_network_and_a_missing_source(data_root, tmp_
         T.warm_start(fresh, bad)
     with pytest.raises(ck.CheckpointError, match="does not exist"):
         driver.train([_config(init_from=str(tmp_path / "nope"))], data, [tmp_path / "c"], **QUIET)
+
+
+def test_resolve_finds_a_shipped_model_by_name_from_anywhere(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    found = ck.resolve("gatenet-3x4-synth40k")
+    assert found == ck.SHIPPED_DIR / "gatenet-3x4-synth40k" and found.is_dir()
+    assert ck.resolve("checkpoints/gatenet-3x4-synth40k") == found
+    (tmp_path / "mine").mkdir()
+    assert ck.resolve("mine").resolve() == (tmp_path / "mine").resolve()  # an existing path wins
+    with pytest.raises(ck.CheckpointError, match="does not exist"):
+        ck.resolve("no-such-model")
+    with pytest.raises(ck.CheckpointError, match="does not exist"):
+        ck.resolve("/elsewhere/gatenet-3x4-synth40k")  # only a bare name or checkpoints/<name> is looked up
