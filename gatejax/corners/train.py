@@ -6,9 +6,9 @@ augmentations are those of :mod:`gatejax.train`, read from a
 ``gatejax.train.RECIPES`` plus overrides): ``learning_rate``, ``lr_schedule``,
 ``lr_boundaries`` / ``lr_multipliers`` (epochs), ``lr_final_fraction``, ``warmup_steps``,
 ``adam_*``, ``weight_decay``, ``decoupled_weight_decay``, ``batch_size``, ``flip_prob``,
-``brightness`` / ``contrast`` / ``saturation`` and ``seed``. GateNet's ``grid``,
-``lambdas``, ``kernels``, ``threshold``, ``patience``, ``eval_every_steps`` and
-``bn_recalibration_batches`` do not apply. The horizontal flip mirrors the corners
+``brightness`` / ``contrast`` / ``saturation``, ``seed`` and ``image_size``; its other
+fields (GateNet's grid, loss, kernels, validation and stopping rule, warm start) do not
+apply, and the number of epochs only converts epoch boundaries into steps. The horizontal flip mirrors the corners
 (``x -> W - 1 - x``) and exchanges left and right (:data:`gatejax.corners.FLIP_PERMUTATION`);
 it is exact in image space whatever the camera's principal point.
 
@@ -113,7 +113,7 @@ def make_hparams(config: CornerConfig, steps_per_epoch: int, total_steps: int | 
     if total_steps is not None:
         h["total_steps"] = jnp.asarray(float(total_steps), jnp.float32)
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
-    h.pop("lambdas")
+    h.pop("lambdas", None)
     h["sigma_px"] = f32(config.sigma_px)
     h["paf_width_px"] = f32(config.paf_width_px)
     h["loss"] = LossWeights(*(f32(v) for v in config.loss_weights))

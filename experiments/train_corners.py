@@ -1,0 +1,132 @@
+"""Train the gate-corner detector (UNet with corner heatmaps and PAFs, gatejax.corners).
+
+    python -m experiments.train_corners --data DIR --out checkpoints/NAME --steps N
+        [--recipe paper] [--depth 3 --width 8 --stride 2 ...] [--lr 1e-2 --batch-size 16 ...]
+        [--eval-every 100 --eval-images 200] [--test]
+
+The dataset must carry corner labels (``corners``/``corners_visible`` per gate: datasets
+rendered by ``python -m experiments.make_dataset`` since issue 15). The optimiser, schedule,
+L2 and augmentation come from a GateNet recipe (``gatejax.train.RECIPES``, default
+``paper``: Adam 1e-2, x0.1 from epoch 5, x0.01 from epoch 8) and the TrainConfig flags that
+apply; the corner flags set ``gatejax.corners.train.CornerConfig``. Training is
+step-limited (``--steps``; cosine schedules run over them); every validation writes the
+inference checkpoint ``OUT/<step>`` and ``OUT/results.json`` is written at the end (no
+resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import typing
+from pathlib import Path
+
+from gatejax import cli
+
+# The TrainConfig fields the corner detector uses (gatejax.corners.train); the others
+# (GateNet's grid, loss, kernels, validation, stopping rule, warm start; epochs: --steps) are
+# hidden from --help and refused
+APPLICABLE = ("image_size", "batch_size", "learning_rate", "lr_schedule", "lr_boundaries", "lr_multipliers",
+              "lr_final_fraction", "warmup_steps", "adam_b1", "adam_b2", "adam_eps", "weight_decay",
+              "decoupled_weight_decay", "flip_prob", "brightness", "contrast", "saturation", "seed")
+
+
+def _corner_fields():
+    from gatejax.corners.train import CornerConfig
+
+    hints = typing.get_type_hints(CornerConfig)
+    return [(f, hints[f.name]) for f in dataclasses.fields(CornerConfig) if f.name not in ("train", "image_size")]
+
+
+def build_parser() -> cli.Parser:
+    from gatejax.train import RECIPES
+
+    ap = cli.Parser(prog="python -m experiments.train_corners", description=__doc__.split("\n\n")[0],
+                    epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True, help="dataset folder with corner labels")
+    ap.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, config.json, results.json)")
+    ap.add_argument("--steps", type=int, required=True, help="optimizer steps")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="paper", help="GateNet recipe (default paper)")
+    ap.add_argument("--eval-every", type=int, default=0, help="validate every this many steps (0: at the end)")
+    ap.add_argument("--eval-images", type=int, default=200, help="validation images assessed (default 200)")
+    ap.add_argument("--test", action="store_true", help="also assess the whole test split at the end")
+    ap.add_argument("--force", action="store_true", help="write into an --out that holds a run")
+    ap.add_argument("--quiet", action="store_true", help="no per-step log")
+    group = ap.add_argument_group("corner detector (gatejax.corners.train.CornerConfig)")
+    for f, t in _corner_fields():
+        group.add_argument(f"--{f.name.replace('_', '-')}", dest=f"corner_{f.name}", type=t, default=None,
+                           metavar=f.name.upper(), help=f"(default {f.default})")
+    cli.add_config_arguments(ap)
+    names = cli.flag_names()
+    for action in ap._actions:  # the generated TrainConfig flags that do not apply: hidden, refused if given
+        if action.dest in names and action.dest not in APPLICABLE:
+            action.help = argparse.SUPPRESS
+    return ap
+
+
+def config_from_args(args):
+    """The CornerConfig of parsed arguments (recipe, then the flags set); UsageError for a
+    TrainConfig flag that does not apply."""
+    from gatejax.corners.train import CornerConfig
+    from gatejax.train import RECIPES
+
+    overrides = cli.config_overrides(args)
+    bad = sorted(o for o in overrides if o not in APPLICABLE)
+    if bad:
+        raise cli.UsageError(f"--{bad[0].replace('_', '-')} does not apply to the corner detector"
+                             + (" (use --steps)" if bad[0] == "epochs" else ""))
+    train = cli.make_config(**{**RECIPES[args.recipe], **overrides})
+    corner = {f.name: getattr(args, f"corner_{f.name}") for f, _ in _corner_fields()
+              if getattr(args, f"corner_{f.name}") is not None}
+    try:
+        return CornerConfig(image_size=train.image_size, train=train, **corner)
+    except ValueError as e:
+        raise cli.UsageError(str(e)) from None
+
+
+@cli.guard
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    config = config_from_args(args)
+    for name in ("steps", "eval_images"):
+        if getattr(args, name) < 1:
+            raise cli.UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.eval_every < 0:
+        raise cli.UsageError(f"--eval-every must be >= 0, got {args.eval_every}")
+    if (args.out / "results.json").exists() and not args.force:
+        raise cli.UsageError(f"{args.out} holds a finished run; pick another --out or add --force")
+    from gatejax.corners import driver
+    from gatejax.data import splits
+
+    data = splits.load_data(args.data, config.image_size)
+    if not driver.has_corner_labels(data.ds):
+        raise cli.UsageError(f"{args.data} has no corner labels (no gate with 'corners_visible'); render a "
+                             "dataset with python -m experiments.make_dataset")
+    if len(data.train) < config.train.batch_size:
+        raise cli.UsageError(f"--batch-size {config.train.batch_size} is larger than the training split of "
+                             f"{args.data} ({len(data.train)} samples)")
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    print("config:", json.dumps(config.to_dict()), flush=True)
+    print(f"data: {args.data} ({len(data.train)} train / {len(data.val)} val / {len(data.test)} test)  "
+          f"out: {args.out}", flush=True)
+    result = driver.train(config, data, args.out, args.steps, args.eval_every, args.eval_images, log)
+    v = result["validations"][-1]
+    print(f"done: {args.steps} steps in {result['wall_s']:.0f} s; val ({v['images']} images): corner error "
+          f"{v['corner_error_mean_px']:.2f} px, gate P {v['gate_precision']:.3f} R {v['gate_recall']:.3f}", flush=True)
+    if args.test and len(data.test):
+        from gatejax.checkpoint import clean_json
+        from gatejax.corners import checkpoint as ck
+
+        variables, _, _, _ = ck.load(args.out)
+        t = driver.assess(variables, config, data.ds, data.test)
+        result["test"] = t
+        (args.out / "results.json").write_text(json.dumps(clean_json(result), indent=1))
+        print(f"test ({t['images']} images): corner error {t['corner_error_mean_px']:.2f} px (median "
+              f"{t['corner_error_median_px']:.2f}), gate P {t['gate_precision']:.3f} R {t['gate_recall']:.3f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""experiments.train_corners end to end on a tiny rendered set, the corner checkpoint, and
+one-line CLI errors."""
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import train_corners
+from gatejax.checkpoint import CheckpointError
+from gatejax.corners import checkpoint as ck
+from gatejax.corners import driver
+from gatejax.corners import model as M
+from gatejax.corners.train import CornerConfig
+from gatejax.data import splits, synthetic
+
+SIZE = (64, 48)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("corners") / "tiny-64x48"
+    synthetic.generate_dataset(root, samples=24, seed=5, size=SIZE, workers=1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def run(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("corners") / "run"
+    rc = train_corners.main(["--data", str(tiny), "--out", str(out), "--steps", "4", "--batch-size", "4", "--image-size", "64x48",
+                             "--depth", "2", "--width", "4", "--eval-every", "2", "--eval-images", "4", "--test",
+                             "--quiet"])
+    return rc, out
+
+
+def test_rendered_data_has_corner_labels(tiny):
+    data = splits.load_data(tiny, SIZE)
+    assert driver.has_corner_labels(data.ds)
+    assert data.ds.corners_px.shape[2:] == (4, 2)
+
+
+def test_a_tiny_run_writes_a_loadable_checkpoint_and_its_results(run, tiny):
+    rc, out = run
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert [v["step"] for v in res["validations"]] == [2, 4]
+    assert res["history"][-1]["step"] == 4 and np.isfinite(res["history"][-1]["loss"])
+    assert res["test"]["images"] == len(np.load(tiny / "test-indices.npy"))
+    variables, config, step, meta = ck.load(out)
+    assert step == 4 and config.depth == 2 and config.width == 4 and config.image_size == SIZE
+    assert meta["camera"]["width"] == SIZE[0]
+    data = splits.load_data(tiny, SIZE)
+    again = driver.assess(variables, config, data.ds, data.test)
+    assert again["loss"] == pytest.approx(res["test"]["loss"], rel=1e-5)
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    config = CornerConfig(depth=1, width=3, image_size=(20, 16))
+    v = M.init_variables(jax.random.PRNGKey(1), config.arch, config.image_size)
+    ck.save(tmp_path / "c", v, config, 7, {"note": "x"})
+    back, cfg, step, meta = ck.load(tmp_path / "c")
+    assert cfg == config and step == 7 and meta["note"] == "x"
+    for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(CheckpointError, match="does not exist"):
+        ck.load(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="no corner checkpoint"):
+        ck.load(tmp_path / "empty")
+
+
+def _error(capsys, argv):
+    rc = train_corners.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_cli_errors_are_one_line(tiny, tmp_path, capsys):
+    base = ["--out", str(tmp_path / "o"), "--steps", "2"]
+    assert "does not exist" in _error(capsys, ["--data", str(tmp_path / "nope"), *base])
+    assert "does not apply" in _error(capsys, ["--data", str(tiny), *base, "--grid", "2x3"])
+    assert "use --steps" in _error(capsys, ["--data", str(tiny), *base, "--epochs", "3"])
+    assert "stride" in _error(capsys, ["--data", str(tiny), *base, "--stride", "3"])
+    assert "--steps must be >= 1" in _error(capsys, ["--data", str(tiny), "--out", str(tmp_path / "o"), "--steps", "0"])
+    assert "larger than the training split" in _error(capsys, ["--data", str(tiny), *base, "--batch-size", "500"])
+    bare = tmp_path / "no-corners"
+    bare.mkdir()
+    doc = json.loads((tiny / "annotations.json").read_text())
+    for sample in doc["annotations"]:
+        for gate in sample["annotations"]:
+            for key in ("corners", "corners_visible", "corners_cam"):
+                gate.pop(key, None)
+    (bare / "annotations.json").write_text(json.dumps(doc))
+    (bare / "images").symlink_to(tiny / "images")
+    for name in ("camera.json", "train-indices.npy", "val-indices.npy", "test-indices.npy"):
+        (bare / name).symlink_to(tiny / name)
+    assert "no corner labels" in _error(capsys, ["--data", str(bare), *base])
