@@ -20,6 +20,13 @@ Studies (all against the true flight):
   unresolved); the lens taken for a pinhole (PnP on raw fisheye pixels, no undistortion);
   the focal length off by 1 %; a map off by ``--map-noise``.
 
+With ``--corners-checkpoint`` (a run of ``experiments.train_corners`` at ``--size``) the
+flight is also rendered (``gatejax.corners.flight.render_flight``), the detector's gates
+are decoded per frame, put in the map gates' slots by an *oracle* association (a detection
+goes to the gate whose true corners agree with >= 2 of its corners within 4 px;
+``gatejax.corners.flight.associate``) and localised like the oracle corners, with PnP's
+covariance scaled by the detector's measured corner error: the ``detector`` table.
+
 Outputs in ``--out``: ``results.json`` (config, every table), ``trajectory.png`` (top view
 and height: truth, PnP per frame, fused; like the thesis's trajectory comparison),
 ``errors.png`` (error over time with the gates used) and ``sources.png`` (error against
@@ -76,6 +83,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="std (m) of the map error of the map-error ablation (yaw: 1 deg per 5 cm)")
     p.add_argument("--seed", type=int, default=0, help="of the noise, the drops and the map error")
     p.add_argument("--out", type=Path, default=Path("results/localise"), help="output folder")
+    p.add_argument("--corners-checkpoint", type=Path, default=None,
+                   help="a corner-detector checkpoint (experiments.train_corners): also localise from its "
+                        "corners on rendered frames (oracle association)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     if not 1 <= args.laps <= 20:
@@ -114,6 +124,7 @@ def run_studies(args):
     from gatejax import flight as fl
     from gatejax import localise as lo
 
+    detector = load_detector(args) if args.corners_checkpoint is not None else None  # bad input fails first
     camera = fisheye.authors_camera(tuple(args.size))
     flight = fl.fly(fl.default_track(), args.laps, args.speed, args.rate)
     corners = lo.flight_corners(flight, camera, progress=progress_bar(args, "corners"))
@@ -147,6 +158,9 @@ def run_studies(args):
                 row["breakdown"] = lo.breakdown(res.estimate, flight, corners, res.visible)
             report["noise" if study == "noise" else "ablations"].append(row)
             results[(study, name)] = res
+        if args.corners_checkpoint is not None:
+            report["detector"], results[("detector", "detector")] = detector_study(
+                args, detector, run, cam64, camera, flight, corners)
     main = results[("ablation", "as configured")]
     report["breakdown"] = report["ablations"][0].pop("breakdown")
     report["flight"] = {"frames": len(flight.time_s), "seconds": float(flight.time_s[-1]),
@@ -154,6 +168,44 @@ def run_studies(args):
                         "frames_with_4_or_more_corners_in_view": int((corners.visible.sum((1, 2)) >= 4).sum()),
                         "mean_gates_in_view": float(corners.visible.any(-1).sum(-1).mean())}
     return report, (flight, corners, main, results)
+
+
+def load_detector(args):
+    """``(variables, config, step)`` of ``--corners-checkpoint``; UsageError for another input size."""
+    from gatejax.corners import checkpoint as cck
+
+    variables, config, step, _ = cck.load(args.corners_checkpoint)
+    if tuple(config.image_size) != tuple(args.size):
+        raise cli.UsageError(f"--corners-checkpoint {args.corners_checkpoint} takes {config.image_size[0]}x"
+                             f"{config.image_size[1]} images, not --size {args.size[0]}x{args.size[1]}")
+    return variables, config, step
+
+
+def detector_study(args, detector, run, cam64, camera, flight, corners):
+    """The flight localised from the corner detector's corners (module docstring)."""
+    from gatejax import localise as lo
+    from gatejax.corners import driver
+    from gatejax.corners import flight as cfl
+
+    variables, config, step = detector
+    frames = cfl.render_flight(flight, camera, progress=progress_bar(args, "render"))
+    t0 = time.perf_counter()
+    outputs = driver.predict(variables, config.arch, frames)
+    gates = driver.detect(outputs, config)
+    seconds = time.perf_counter() - t0
+    found = cfl.associate(gates, corners.corners_px, corners.visible)
+    err = found.errors_px
+    rms = float(np.sqrt(np.mean(err**2) / 2)) if err.size else 1.0  # per coordinate
+    res = cfl.localise_detections(run, cam64, flight, found, sigma_px=rms)
+    row = {"checkpoint": str(args.corners_checkpoint), "step": step, "frames": len(frames),
+           "batch_detect_ms_per_frame": 1e3 * seconds / len(frames),
+           "detections": found.detections, "associated": found.associated, "unassociated": found.unassociated,
+           "true_corners_visible": int(corners.visible.sum()), "corners_used": int(found.visible.sum()),
+           "corner_error_px": ({"mean": float(err.mean()), "median": float(np.median(err)),
+                                "p90": float(np.percentile(err, 90)), "rms_per_coordinate": rms}
+                               if err.size else {}),
+           "pnp": lo.summarise(res.estimate, flight), "fused": lo.fused_summary(res, flight)}
+    return row, res
 
 
 def _fmt(stats: dict, key: str = "mean_m") -> str:
@@ -179,6 +231,17 @@ def print_report(report, args) -> None:
         p, fz = r["pnp"], r["fused"]
         print(f"| {r['setting']} | {p['pose_found']}/{p['frames']} | {_fmt(p['two_or_more_gates'])} | {_fmt(p['all'])} | "
               f"{_fmt(p['all'], 'max_m')} | {_fmt(fz['all_frames'])} |")
+    if "detector" in report:
+        d = report["detector"]
+        e = d["corner_error_px"]
+        print(f"\ncorner detector {d['checkpoint']} (step {d['step']}), oracle association: {d['detections']} gates "
+              f"detected in {d['frames']} frames, {d['associated']} associated ({d['unassociated']} dropped); "
+              f"{d['corners_used']} corners used of {d['true_corners_visible']} visible; corner error "
+              + (f"mean {e['mean']:.2f} / median {e['median']:.2f} / p90 {e['p90']:.2f} px" if e else "-"))
+        p, fz = d["pnp"], d["fused"]
+        print(f"| detector | PnP frames {p['pose_found']}/{p['frames']} | PnP mean, >= 2 gates {_fmt(p['two_or_more_gates'])} "
+              f"| PnP mean, all {_fmt(p['all'])} | fused mean, >= 2 gates {_fmt(fz['two_or_more_gates'])} "
+              f"| fused mean, every frame {_fmt(fz['all_frames'])} |")
     b = report["breakdown"]
     for title, table in (("gates used", b["by_gates_used"]), ("nearest gate", b["by_nearest_gate_distance"]),
                          ("largest corner angle", b["by_largest_corner_angle"])):

@@ -98,3 +98,36 @@ def test_cli_errors_are_one_line(tiny, tmp_path, capsys):
     for name in ("camera.json", "train-indices.npy", "val-indices.npy", "test-indices.npy"):
         (bare / name).symlink_to(tiny / name)
     assert "no corner labels" in _error(capsys, ["--data", str(bare), *base])
+
+
+def test_associate_puts_detections_in_their_gates_slots():
+    from gatejax.corners.decode import Gates
+    from gatejax.corners.flight import associate
+
+    rng = np.random.default_rng(0)
+    true = rng.uniform(0, 150, (2, 3, 4, 2))
+    vis = np.ones((2, 3, 4), bool)
+    vis[1, 2, 3] = False
+    near = true[0, 2] + 0.5  # gate 2, all four corners 0.7 px off
+    part = true[1, 0].copy()
+    part[1] = (0.0, 0.0)  # gate 0 with one corner missing
+    frame0 = Gates(np.stack([near, true[0, 1] + 40.0]), np.ones((2, 4), bool), np.ones(2))  # 2nd: agrees with nothing
+    frame1 = Gates(part[None], np.array([[True, False, True, True]]), np.ones(1))
+    found = associate([frame0, frame1], true, vis)
+    assert (found.detections, found.associated, found.unassociated) == (3, 2, 1)
+    np.testing.assert_allclose(found.corners_px[0, 2], near)
+    assert found.visible[0, 2].all() and not found.visible[0, :2].any()
+    np.testing.assert_array_equal(found.visible[1, 0], [True, False, True, True])
+    np.testing.assert_allclose(np.sort(found.errors_px), np.r_[np.zeros(3), np.full(4, np.sqrt(0.5))], atol=1e-9)
+
+
+def test_localise_refuses_a_detector_of_another_size(tmp_path, capsys):
+    from experiments import localise
+
+    config = CornerConfig(depth=1, width=3, image_size=(40, 32))
+    ck.save(tmp_path / "c", M.init_variables(jax.random.PRNGKey(1), config.arch, config.image_size), config, 1)
+    rc = localise.main(["--corners-checkpoint", str(tmp_path / "c"), "--size", "64x48", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "takes 40x32 images, not --size 64x48" in err and len(err.splitlines()) == 1
+    rc = localise.main(["--corners-checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
