@@ -102,7 +102,7 @@ def main(argv=None) -> int:
 
     data = splits.load_data(args.data, config.image_size)
     if not driver.has_corner_labels(data.ds):
-        raise cli.UsageError(f"{args.data} has no corner labels (no gate with 'corners_visible'); render a "
+        raise cli.UsageError(f"{args.data} has no corner labels (no visible corner in any gate record); render a "
                              "dataset with python -m experiments.make_dataset")
     if len(data.train) < config.train.batch_size:
         raise cli.UsageError(f"--batch-size {config.train.batch_size} is larger than the training split of "

@@ -14,7 +14,10 @@ One concept per module, pure functions of arrays and pytrees (numpy or jnp), no 
   precision / recall;
 * :mod:`~gatejax.corners.train` -- :class:`CornerConfig`, train state, jitted train / eval
   steps on the optimiser and schedule of :mod:`gatejax.train` (a recipe's fields);
-* :mod:`~gatejax.corners.checkpoint` -- the disk edge: a small orbax inference checkpoint.
+* :mod:`~gatejax.corners.flight` -- the detector on a simulated flight: rendered frames,
+  detections put in the map gates' slots (oracle association) and localised by PnP;
+* edge modules: :mod:`~gatejax.corners.checkpoint` (a small orbax inference checkpoint) and
+  :mod:`~gatejax.corners.driver` (the step-limited training / evaluation loop, a log callback).
 
 Coordinates: input pixels with OpenCV's convention (pixel ``(i, j)`` has its centre at
 ``x = j, y = i``). Output cell ``(i, j)`` at stride ``s`` covers input pixels

@@ -46,7 +46,8 @@ def batch_of(ds, indices: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def has_corner_labels(ds) -> bool:
-    """Whether any gate of the dataset carries corner keys (a visible corner)."""
+    """Whether any gate of the dataset has a visible corner label (datasets rendered before
+    the corner keys existed read as all invisible)."""
     return bool(np.asarray(ds.corner_visible).any())
 
 
