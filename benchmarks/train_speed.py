@@ -51,7 +51,9 @@ WORKERS = {
     "gatejax-eigen1": ("jax", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
     "gatejax-fastconv": ("jax-fastconv", {}),
     "gatejax-fastconv-eigen1": ("jax-fastconv", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
-    # TrainConfig(conv_backend="onednn"): the train step's convs by gatejax.onednn (inference stays XLA)
+    # TrainConfig(conv_backend="onednn"): the train step's convs by gatejax.onednn; inference stays
+    # XLA for gatejax-onednn, and is fastconv's folded eval with fused oneDNN conv+bias+ReLU for
+    # gatejax-fastconv-onednn
     "gatejax-onednn": ("jax-onednn", {}),
     "gatejax-fastconv-onednn": ("jax-fastconv-onednn", {}),
     "pytorch": ("torch", {}),
@@ -152,6 +154,11 @@ class _JaxRunner:
             self.state = F.create_train_state(jax.random.PRNGKey(0), config, 100)
             self.step = F.train_step
             apply_eval = F.apply_eval
+            if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU
+                from gatejax import onednn
+
+                def apply_eval(variables, x, grid):
+                    return F.apply_eval(variables, x, grid, conv_bias_relu=onednn.conv3x3_bias_relu)
         else:
             self.state = T.create_train_state(jax.random.PRNGKey(0), config, 100)
             self.step = T.train_step

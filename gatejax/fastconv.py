@@ -141,12 +141,17 @@ def fold_batchnorm(variables: Variables) -> list[tuple[jax.Array, jax.Array]]:
     return out
 
 
-def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int, int]) -> jax.Array:
-    """As :func:`gatejax.model.apply_eval`, with BatchNorm folded into the convs."""
+def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int, int],
+               conv_bias_relu=None) -> jax.Array:
+    """As :func:`gatejax.model.apply_eval`, with BatchNorm folded into the convs.
+
+    ``conv_bias_relu(x, kernel, bias)``: ``relu(conv + bias)`` of each block (default XLA's;
+    :func:`gatejax.onednn.conv3x3_bias_relu` fuses it in one oneDNN primitive).
+    """
     x = images_float01
     folded = fold_batchnorm(variables)
     for i, (kernel, bias) in enumerate(folded):
-        x = jax.nn.relu(_conv(x, kernel) + bias)
+        x = jax.nn.relu(_conv(x, kernel) + bias) if conv_bias_relu is None else conv_bias_relu(x, kernel, bias)
         if i < len(folded) - 1:
             x = max_pool_2x2(x)
     return _head(variables["params"], x, grid)

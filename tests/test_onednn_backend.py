@@ -80,6 +80,39 @@ def test_forward_and_gradients_equal_xla(backend, shape):
     assert uses_onednn(onednn.conv3x3, x, k)
 
 
+@pytest.mark.parametrize("shape", LAYERS[:3] + ODD[:4], ids=lambda s: "x".join(map(str, s)))
+def test_fused_bias_relu_forward_equals_xla(backend, shape):
+    h, w, ci, co = shape
+    x, k, _ = random_inputs(2, h, w, ci, co, seed=7 + h)
+    b = jnp.asarray(np.random.default_rng(h).standard_normal(co), jnp.float32) * 3.0  # some channels all-zero
+    ref = jax.nn.relu(xla_conv(x, k) + b)
+    got = jax.jit(onednn.conv3x3_bias_relu)(x, k, b)
+    assert got.shape == ref.shape
+    assert rel_err(got, ref) <= 1e-5
+    if ref.size > 50:  # the ReLU did clip (and kept the positive part)
+        assert float(jnp.min(got)) == 0.0 and 0.05 < float(jnp.mean(got == 0)) < 0.95
+    assert uses_onednn(onednn.conv3x3_bias_relu, x, k, b)
+    # under vmap (per-item weights and biases)
+    ks, bs = jnp.stack([k, 2 * k]), jnp.stack([b, -b])
+    vm = jax.vmap(onednn.conv3x3_bias_relu, in_axes=(None, 0, 0))(x, ks, bs)
+    assert rel_err(vm[1], jax.nn.relu(xla_conv(x, 2 * k) - b)) <= 1e-5
+
+
+def test_fastconv_eval_with_fused_onednn_blocks_matches(backend):
+    from gatejax import fastconv
+
+    v = model.init_variables(jax.random.PRNGKey(0), (3, 4), (64, 48))
+    stats = jax.tree_util.tree_map(lambda s: s + 0.1 * jax.random.uniform(jax.random.PRNGKey(4), s.shape),
+                                   v["batch_stats"])
+    v = {"params": v["params"], "batch_stats": stats}
+    x = jax.random.uniform(jax.random.PRNGKey(1), (3, 48, 64, 3))
+    ref = jax.jit(lambda v, x: model.apply_eval(v, x, (3, 4)))(v, x)
+    fused = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu)
+    got = jax.jit(fused)(v, x)
+    assert rel_err(got, ref) <= 1e-5
+    assert jax.jit(fused).lower(v, x).as_text().count("custom_call @gatejax_onednn_conv_bias_relu") == 6
+
+
 def test_not_a_copy_of_the_input(backend):
     # a wrong handler (say, one that returned its input or zeros) must fail the comparison
     x, k, dy = random_inputs(2, 7, 9, 5, 5)

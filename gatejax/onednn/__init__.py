@@ -7,7 +7,8 @@ compiled on first use (:mod:`gatejax.onednn.build`) and, when oneDNN or a compil
 """
 
 from gatejax.onednn.build import BackendUnavailable, UnavailableWarning
-from gatejax.onednn.conv import availability, conv3x3, conv_general_dilated, flax_apply_train, load, supported
+from gatejax.onednn.conv import (availability, conv3x3, conv3x3_bias_relu, conv_general_dilated, flax_apply_train, load,
+                                 supported)
 
-__all__ = ["BackendUnavailable", "availability", "conv3x3", "conv_general_dilated", "flax_apply_train", "load",
+__all__ = ["BackendUnavailable", "availability", "conv3x3", "conv3x3_bias_relu", "conv_general_dilated", "flax_apply_train", "load",
            "supported", "UnavailableWarning"]

@@ -8,6 +8,9 @@ where nobody needs it, as for the images). Under ``vmap`` the custom calls get t
 as a leading dim (``vmap_method="expand_dims"``) and loop over it in C++. Reverse mode only:
 ``jax.jvp`` and second derivatives are not defined through it.
 
+:func:`conv3x3_bias_relu` is ``relu(conv3x3(x, w) + b)`` in one primitive, for inference
+with BatchNorm folded (no derivatives).
+
 :func:`conv_general_dilated` has ``lax.conv_general_dilated``'s signature and sends the
 supported case (the above, any spelling of it) to :func:`conv3x3`, everything else to XLA.
 :func:`flax_apply_train` is :func:`gatejax.model.apply_train` with every 3x3 'SAME' ``nn.Conv``
@@ -35,6 +38,7 @@ TARGETS = {  # ffi target name -> symbol in the library
     "gatejax_onednn_conv_fwd": "GatejaxOnednnConvFwd",
     "gatejax_onednn_conv_bwd_data": "GatejaxOnednnConvBwdData",
     "gatejax_onednn_conv_bwd_weights": "GatejaxOnednnConvBwdWeights",
+    "gatejax_onednn_conv_bias_relu": "GatejaxOnednnConvBiasRelu",
 }
 DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
 
@@ -122,6 +126,18 @@ def _conv3x3_bwd(res, dy):
 
 
 conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)
+
+
+def conv3x3_bias_relu(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+    """``relu(conv3x3(x, w) + b)`` as one oneDNN primitive (bias and a ReLU post-op), for eval
+    with BatchNorm folded into ``w`` and ``b`` (:func:`gatejax.fastconv.apply_eval`'s
+    ``conv_bias_relu``). Inference only: it has no derivatives."""
+    _check(x, w)
+    if b.shape != (w.shape[3],) or b.dtype != jnp.float32:
+        raise ValueError(f"conv3x3_bias_relu needs a float32 bias of shape ({w.shape[3]},); got {b.shape} {b.dtype}")
+    if 0 in x.shape or 0 in w.shape:  # nothing for oneDNN to do
+        return jax.nn.relu(lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=DIMENSION_NUMBERS) + b)
+    return _call("gatejax_onednn_conv_bias_relu", x.shape[:3] + (w.shape[3],), x, w, b)
 
 
 def supported(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
