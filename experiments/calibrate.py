@@ -88,10 +88,15 @@ def pipeline_detector(args):
     net = inference.load(args.checkpoint)
     w, h = net.config.image_size
     print(f"note: {net.camera_note}" if net.camera_note else f"pipeline camera: the checkpoint's, {w}x{h}")
-    from experiments.track import network_noise
+    from gatejax import detector_noise as dn
     from gatejax.calibration_studies.pipeline import RATE_HZ
 
-    noise, name = network_noise(args.checkpoint, net, args.detector_noise, None, RATE_HZ)
+    try:
+        noise, name, warning = dn.for_checkpoint(args.checkpoint, net, args.detector_noise, None, RATE_HZ)
+    except dn.NoiseFileError as e:
+        raise UsageError(str(e)) from None
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
     print(f"pipeline measurement noise: {name}")
     return tr.network_detector(net.variables, net.config, net.camera,
                                progress=lambda it: progress_bar(args.quiet)(it, desc="render+GateNet"),

@@ -208,38 +208,17 @@ def make_detector(args):
 
 def network_noise(checkpoint: Path, net, choice: str | None, threshold: float | None,
                   rate_hz: float | None):
-    """``(noise, description)`` of the filter's R for a checkpoint's detections: the fitted
-    file (``choice`` None: ``CKPT/detector_noise.json``, or a path), its stds inflated by
-    the errors' correlation time at ``rate_hz`` (None: not; ``detector_noise.load``), or,
-    for ``choice == 'oracle'``, None (``ekf.default_noise``). Shared with
-    ``experiments.calibrate``."""
+    """``(noise, description)`` of the filter's R for a checkpoint's detections
+    (``gatejax.detector_noise.for_checkpoint``); a file problem is a one-line error."""
     from gatejax import detector_noise as dn
 
-    if choice == "oracle":
-        return None, "the oracle's (ekf.default_noise), not fitted to this network"
-    path = dn.default_path(checkpoint) if choice is None else Path(choice)
-    if choice is None and not path.is_file():
-        raise UsageError(
-            f"{checkpoint} has no fitted detector noise ({path}); fit it with python -m "
-            f"experiments.fit_detector_noise --checkpoint {checkpoint} (on validation data), "
-            f"or pass --detector-noise oracle for the oracle's R")
     try:
-        noise, content = dn.load(path, net.step, net.config.grid, net.config.image_size, rate_hz)
+        noise, description, warning = dn.for_checkpoint(checkpoint, net, choice, threshold, rate_hz)
     except dn.NoiseFileError as e:
         raise UsageError(str(e)) from None
-    used = float(net.config.threshold if threshold is None else threshold)
-    if abs(used - float(content.get("threshold", used))) > 1e-9:
-        print(f"warning: {path} was fitted at threshold {content['threshold']:g}; decoding at {used:g}",
-              file=sys.stderr)
-    corr = content.get("correlation")
-    if rate_hz is None or corr is None:
-        how = "per-frame stds, frames treated as independent"
-    else:
-        how = ("stds x sqrt(correlation time x rate): "
-               + ", ".join(f"{ch} {corr['tau_s'][ch]:.2f} s" for ch in dn.CHANNELS))
-    return noise, (f"fitted to the network's errors ({path}: {content.get('estimator')} on "
-                   f"{content.get('images')} images of {content.get('data')} {content.get('split')}; "
-                   f"{how})")
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    return noise, description
 
 
 def main_flight(args, detector):

@@ -312,3 +312,39 @@ def load(path: str | Path, step: int | None = None, grid: Iterable[int] | None =
             raise NoiseFileError(f"{path}: the correlation times must be finite and >= 0")
         std = std * np.sqrt(np.maximum(1.0, tau_s * float(rate_hz)))[None, :]
     return ekf.FittedNoise(jnp.asarray(knots, jnp.float32), jnp.asarray(std, jnp.float32)), content
+
+
+def for_checkpoint(checkpoint: str | Path, net, choice: str | None = None, threshold: float | None = None,
+                   rate_hz: float | None = None) -> tuple[ekf.FittedNoise | None, str, str | None]:
+    """``(noise, description, warning)``: the filter's R for the detections of ``net``
+    (``gatejax.inference.load(checkpoint)``), as the scripts choose it.
+
+    ``choice``: None for :func:`default_path` of the checkpoint, a file, or ``"oracle"``
+    (noise None: ``ekf.default_noise``). ``rate_hz``: the flight's frame rate for the
+    correlation inflation (:func:`load`; None: per-frame stds). ``warning``: a line to show
+    when the file was fitted at another decode threshold than ``threshold`` (None: the
+    config's). Raises :class:`NoiseFileError` (saying how to make the file when the
+    default one is missing).
+    """
+    if choice == "oracle":
+        return None, "the oracle's (ekf.default_noise), not fitted to this network", None
+    path = default_path(checkpoint) if choice is None else Path(choice)
+    if choice is None and not path.is_file():
+        raise NoiseFileError(
+            f"{checkpoint} has no fitted detector noise ({path}); fit it with python -m "
+            f"experiments.fit_detector_noise --checkpoint {checkpoint} (on validation data), "
+            f"or pass --detector-noise oracle for the oracle's R")
+    noise, content = load(path, net.step, net.config.grid, net.config.image_size, rate_hz)
+    used = float(net.config.threshold if threshold is None else threshold)
+    warning = None
+    if abs(used - float(content.get("threshold", used))) > 1e-9:
+        warning = f"{path} was fitted at threshold {content['threshold']:g}; decoding at {used:g}"
+    corr = content.get("correlation")
+    if rate_hz is None or corr is None:
+        how = "per-frame stds, frames treated as independent"
+    else:
+        how = ("stds x sqrt(correlation time x rate): "
+               + ", ".join(f"{ch} {corr['tau_s'][ch]:.2f} s" for ch in CHANNELS))
+    return noise, (f"fitted to the network's errors ({path}: {content.get('estimator')} on "
+                   f"{content.get('images')} images of {content.get('data')} {content.get('split')}; "
+                   f"{how})"), warning
