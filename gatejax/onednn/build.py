@@ -14,8 +14,8 @@ Where oneDNN comes from, in this order:
 The compiler is ``$CXX`` or ``g++``. The library lands in ``$GATEJAX_ONEDNN_CACHE`` or
 ``<repository>/.cache/onednn_ffi/`` (``~/.cache/gatejax/onednn_ffi`` when the package is not in
 a writable checkout), named by a hash of the source, the compiler's version, the flags, the
-jaxlib FFI headers' version and the oneDNN library found, so a changed source, compiler or
-oneDNN rebuilds. The compile runs under ``nice`` (about 30 s on one core); concurrent builds
+jaxlib version, the oneDNN library found (path, size, mtime) and its headers' version, so a
+changed source, compiler or oneDNN rebuilds. The compile runs under ``nice`` (about 30 s on one core); concurrent builds
 write to temporary names and rename.
 
 Nothing here prints; failures raise :class:`BackendUnavailable` with a one-line reason.
@@ -126,8 +126,10 @@ def build(rebuild: bool = False) -> dict:
     compile_args = [*CXXFLAGS, "-I", ffi_include, "-I", dnnl["include_dir"], str(SOURCE)]
     # DT_RPATH (not RUNPATH): libdnnl's own dependencies (libtbb, libsycl ...) resolve from there too
     link_args = ["-L", dnnl["lib_dir"], "-l:libdnnl.so.3", f"-Wl,--disable-new-dtags,-rpath,{dnnl['lib_dir']}"]
+    version_h = Path(dnnl["include_dir"]) / "oneapi" / "dnnl" / "dnnl_version.h"
     key_parts = [SOURCE.read_text(), version, jaxlib.__version__, *compile_args, *link_args,
-                 str(lib), str(st.st_size), str(st.st_mtime_ns)]
+                 str(lib), str(st.st_size), str(st.st_mtime_ns),
+                 version_h.read_text() if version_h.exists() else "no dnnl_version.h"]
     key = hashlib.sha256("\0".join(key_parts).encode()).hexdigest()[:16]
     out_dir = cache_dir()
     path = out_dir / f"gatejax_onednn_conv-{key}.so"
