@@ -304,6 +304,21 @@ def train(
         raise ValueError("two runs share an output folder")
     if strategy not in parallel.STRATEGIES:
         raise ValueError(f"strategy must be one of {parallel.STRATEGIES}, got {strategy!r}")
+    if any(c.conv_backend == "onednn" for c in configs):
+        import warnings
+
+        from gatejax import onednn
+
+        ok, reason = onednn.availability()
+        log(f"conv_backend onednn: {reason}" if ok else
+            f"notice: conv_backend onednn is unavailable ({reason}); training with XLA's convolutions")
+        with warnings.catch_warnings():  # said once above, not again at every trace
+            warnings.simplefilter("ignore", onednn.UnavailableWarning)
+            return _train_all(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log)
+    return _train_all(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log)
+
+
+def _train_all(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log):
     if strategy == "sequential" or len(configs) == 1:
         metas = []
         for i, (config, out) in enumerate(zip(configs, outs)):

@@ -386,3 +386,21 @@ def test_supported_case_detection():
     assert not C.supported(x, k, (1, 1), "SAME")  # no dimension numbers: lax's NCHW default
     assert not C.supported(x, jax.ShapeDtypeStruct((5, 5, 4, 3), jnp.float32), (1, 1), "SAME", dimension_numbers=DN)
     assert not C.supported(jax.ShapeDtypeStruct((2, 8, 6, 4), jnp.bfloat16), k, (1, 1), "SAME", dimension_numbers=DN)
+
+
+def test_driver_says_the_fallback_in_one_line_and_trains_on_xla(monkeypatch, tmp_path):
+    from gatejax import driver
+    from gatejax.data import splits, synthetic
+
+    monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
+    root = tmp_path / "d"
+    synthetic.generate_dataset(root, samples=24, seed=3, size=(64, 48), workers=1, progress=False)
+    data = splits.load_data(root, (64, 48))
+    config = T.TrainConfig(image_size=(64, 48), batch_size=5, epochs=1, conv_backend="onednn", bn_recalibration_batches=1)
+    logs = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", onednn.UnavailableWarning)  # no second notice as a warning
+        meta, = driver.train([config], data, [tmp_path / "r"], progress=False, log=logs.append)
+    notices = [line for line in logs if "conv_backend onednn" in line]
+    assert len(notices) == 1 and "unavailable (no oneDNN here (test))" in notices[0] and "\n" not in notices[0]
+    assert meta["finished"] and np.isfinite(meta["history"][-1]["train"]["loss"])
