@@ -63,7 +63,7 @@ def parse_args(argv=None):
                          "time (0: none; the filter then treats frames as independent) (default 2)")
     ap.add_argument("--flight-seed", type=int, default=99,
                     help="seed of the calibration flight's track and room (default 99; "
-                         "experiments.track flies the default track in room 0)")
+                         "experiments.track flies the default track in rooms drawn from its --seed)")
     ap.add_argument("--max-lag", type=float, default=2.0,
                     help="longest lag (s) summed into the correlation time (default 2)")
     ap.add_argument("--out", type=Path, default=None, help="output file (default CKPT/detector_noise.json)")
