@@ -15,7 +15,11 @@ sensitivity: d(back-projected world gate position)/d(calibration) over the image
   distance; world error of a 1% intrinsic error and a 1-degree mount-pitch error.
 pipeline: a perturbed calibration fed through detections and the EKF gate map (oracle
   detections, or a trained GateNet with --checkpoint; a checkpoint without a camera falls
-  back to the authors' calibration scaled to its input size, and says so).
+  back to the authors' calibration scaled to its input size, and says so). With
+  --checkpoint the filter uses the network's fitted noise (CKPT/detector_noise.json, from
+  experiments.fit_detector_noise; --detector-noise oracle for the oracle's R), and the study
+  runs again on oracle detections, printed beside the network's in one table and written to
+  pipeline_oracle.json (--no-oracle: not).
 
 The computations are gatejax.calibration_studies.<study>.run; this script parses the
 options, prints, plots and writes the JSON.
@@ -235,6 +239,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--detector-noise", default=None, metavar="FILE|oracle",
                     help="pipeline with --checkpoint: the filter's measurement noise, a file of "
                          "experiments.fit_detector_noise (default CKPT/detector_noise.json) or 'oracle'")
+    ap.add_argument("--no-oracle", action="store_true",
+                    help="pipeline with --checkpoint: do not run the oracle's detections beside the network's")
     ap.add_argument("--pipeline-seeds", type=int, default=Config.pipeline_seeds,
                     help="pipeline: detection-noise and coarse-map draws (default 4)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -301,7 +307,36 @@ def main(argv=None) -> int:
             written = plot(result, cfg, args.out, plt)
             print(f"\n=== {name} ({wall:.1f} s) ===\n{result.text}")
             print(f"wrote {path} and " + ", ".join(str(args.out / p) for p in written))
+            if name == "pipeline" and args.checkpoint is not None and not args.no_oracle:
+                beside_oracle(args, cfg, result, progress, machine)
     return 0
+
+
+def beside_oracle(args, cfg: Config, network, progress, machine) -> None:
+    """The pipeline study again with oracle detections (same flight, coarse maps and
+    calibrations), and one table setting the network's numbers beside the oracle's."""
+    from dataclasses import replace
+
+    from gatejax import fisheye
+    from gatejax import track as tr
+    from gatejax.calibration_studies import pipeline
+    from gatejax.calibration_studies.common import format_table
+
+    t0 = time.perf_counter()
+    oracle = pipeline.run(replace(cfg, checkpoint=None), tr.oracle_detector(fisheye.authors_camera((160, 120)), 1.0),
+                          progress)
+    path = args.out / "pipeline_oracle.json"
+    path.write_text(json.dumps({"study": "pipeline", "config": asdict(replace(cfg, checkpoint=None)),
+                                "machine": machine, "study_wall_s": time.perf_counter() - t0, **oracle.payload},
+                               indent=2, default=_json_default))
+    net_rows = {r[0]: r for r in network.payload["table_rows"]}
+    rows = [[r[0], *net_rows[r[0]][1:4], *r[1:4]] for r in oracle.payload["table_rows"] if r[0] in net_rows]
+    print("\n" + format_table(
+        ["calibration used by the filter", "GateNet: final map err m", "vs truth m", "next-gate err m",
+         "oracle: final map err m", "vs truth m", "next-gate err m"], rows,
+        title=f"pipeline, the network's detections ({args.checkpoint}, its fitted noise) beside the oracle's "
+              f"(truth + 1 px / 2% / 0.03 rad noise), the same flight, coarse maps and calibrations"))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """gatejax.calibration: recovery of known calibrations, agreement with cv2.fisheye.calibrate,
 exact Jacobians, and the solver's building blocks on problems with known answers."""
 
+import json
 import math
 
 import cv2
@@ -299,3 +300,18 @@ def test_world_covariance_is_jacobian_sandwich():
                                          fe.Pose(position_m=jnp.zeros(3)), size)
         # on the optical axis a pitch error moves the point by d * dpitch, perpendicular
         assert float(jnp.trace(world_cov)) == pytest.approx((5.0 * 0.01) ** 2, rel=1e-9)
+
+
+def test_pipeline_with_a_checkpoint_sets_the_oracle_beside_it(capsys, tmp_path):
+    from experiments import calibrate
+
+    write_checkpoint(tmp_path / "run", grid=(2, 2))
+    out = tmp_path / "o"
+    assert calibrate.main(["--study", "pipeline", "--checkpoint", str(tmp_path / "run"), "--detector-noise",
+                           "oracle", "--pipeline-seeds", "1", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "beside the oracle's" in text and "oracle: final map err m" in text
+    net = json.loads((out / "pipeline.json").read_text())
+    oracle = json.loads((out / "pipeline_oracle.json").read_text())
+    assert net["checkpoint"] == str(tmp_path / "run") and oracle["checkpoint"] is None
+    assert [r[0] for r in net["table_rows"]] == [r[0] for r in oracle["table_rows"]]
