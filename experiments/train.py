@@ -1,6 +1,6 @@
 """Train GateNet from scratch (or resume an interrupted run).
 
-    python -m experiments.train --data DIR --out checkpoints/NAME [--recipe authors|paper]
+    python -m experiments.train --data DIR --out checkpoints/NAME [--recipe gatejax|authors|paper]
         [--epochs N --grid RxC --lambda-coord 5 ... --lr 1e-2 --seed S ...] [--max-minutes M]
 
 Every field of ``gatejax.train.TrainConfig`` has a flag (``--help`` lists them); unset

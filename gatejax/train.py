@@ -185,8 +185,11 @@ RECIPES: dict[str, dict[str, Any]] = {
     "authors": {},
     # the paper's text: the same with base rate 1e-2
     "paper": {"learning_rate": 1e-2},
+    # ours, the default (benchmarks/README.md, "Time to accuracy"): the paper's rate, its drops
+    # moved to epochs 12 and 16, and the faster formulation of the same network
+    "gatejax": {"learning_rate": 1e-2, "lr_boundaries": (12, 16), "kernels": "fastconv"},
 }
-DEFAULT_RECIPE = "authors"
+DEFAULT_RECIPE = "gatejax"
 
 
 class Program(NamedTuple):

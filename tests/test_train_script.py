@@ -121,7 +121,9 @@ def test_tensorboard_events_read_back_with_tensorboards_reader(full_run):
         assert f"val/{name}" in tags["scalars"], name
     assert [e.step for e in acc.Scalars("val/loss")] == [3, 6, 9]
     lr = acc.Scalars("train/learning_rate")
-    assert lr[-1].value == pytest.approx(1e-3)
+    config = config_for(full_run, full_run)  # the default recipe's rate: no drop within these 3 epochs
+    assert config.lr_boundaries[0] > 3
+    assert lr[-1].value == pytest.approx(config.learning_rate)
     assert "val/centres" in tags["images"]
     image = acc.Images("val/centres")[-1]
     assert image.height == 60 * 3 and image.width > 80 * 3
