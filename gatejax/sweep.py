@@ -23,21 +23,23 @@ from gatejax import cli
 METRIC_KEYS = ("e_c", "e_d", "e_theta", "precision", "recall", "false_negative_pct")
 SWEEP_KEYS = ("samples", "seeds", "mode", "recipe", "data", "data_seed", "strategy", "out")
 
-# The default sweep: small enough for 10 minutes on 2 CPU cores, wide enough to show trends.
+# The default sweep: about 10 minutes on 2 CPU cores. Six configurations (lambda_coord and
+# lambda_ori at 1 / 5 / 20, the 6x8 grid beside 3x4) with two seeds each, so that the report
+# can tell differences beyond the seed spread from noise; from scratch on the default recipe,
+# its rate drops fitted to the 4 epochs (README, "The default sweep", has what it shows).
 DEFAULTS: dict[str, Any] = {
-    "samples": 1500, "seeds": [0], "mode": "ablation", "recipe": "authors", "data": None, "data_seed": 0,
+    "samples": 1500, "seeds": [0, 1], "mode": "ablation", "recipe": "gatejax", "data": None, "data_seed": 0,
     "strategy": "auto", "out": None,
-    "base": {"epochs": 3, "patience": 3},
-    "vary": {"lambda_coord": [1.0, 5.0, 20.0], "lambda_dist": [1.0, 5.0, 20.0], "lambda_ori": [1.0, 5.0, 20.0],
-             "grid": [(2, 3), (3, 4), (6, 8)]},
+    "base": {"epochs": 4, "patience": 4, "lr_boundaries": (3, 4)},
+    "vary": {"lambda_coord": [1.0, 5.0, 20.0], "lambda_ori": [1.0, 5.0, 20.0], "grid": [(3, 4), (6, 8)]},
 }
 PRESETS: dict[str, dict[str, Any]] = {
     # the paper's scale: AU-DR-sized data, up to 300 epochs with early stopping, 3 seeds
-    "paper": {"samples": 30000, "seeds": [0, 1, 2], "base": {"epochs": 300, "patience": 10},
+    "paper": {"samples": 30000, "seeds": [0, 1, 2], "base": {"epochs": 300, "patience": 10, "lr_boundaries": (12, 16)},
               "vary": {"lambda_coord": [1.0, 2.5, 5.0, 10.0, 20.0], "lambda_dist": [1.0, 2.5, 5.0, 10.0, 20.0],
                        "lambda_ori": [1.0, 2.5, 5.0, 10.0, 20.0], "grid": [(2, 3), (3, 4), (6, 8), (9, 12)]}},
     # a smoke test: seconds, not minutes
-    "tiny": {"samples": 240, "base": {"epochs": 1, "patience": 1},
+    "tiny": {"samples": 240, "seeds": [0], "base": {"epochs": 1, "patience": 1},
              "vary": {"lambda_coord": [1.0, 5.0], "grid": [(3, 4)]}},
 }
 
@@ -164,7 +166,9 @@ def build_runs(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """
     from gatejax.train import RECIPES
 
-    recipe = spec.get("recipe", "authors")
+    from gatejax.train import DEFAULT_RECIPE
+
+    recipe = spec.get("recipe", DEFAULT_RECIPE)
     if recipe not in RECIPES:
         raise cli.UsageError(f"unknown recipe {recipe!r}; expected one of {sorted(RECIPES)}")
     base_options = {**RECIPES[recipe], **spec["base"]}

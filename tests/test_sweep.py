@@ -26,23 +26,26 @@ def _spec(**kw):
 
 
 def test_ablation_varies_one_field_at_a_time_and_dedups_the_base():
-    runs = sweep.build_runs(_spec())
-    # base + 2 other values for each of coord, dist, ori + 2 other grids = 9
-    assert len(runs) == 9
+    runs = sweep.build_runs(_spec(seeds=[0]))
+    # base + 2 other values for each of coord, ori + 1 other grid = 6
+    assert len(runs) == 6
     base = [r for r in runs if r["varied"] == "base"]
     assert len(base) == 1 and base[0]["config"].grid == (3, 4) and base[0]["config"].lambdas == train.LossWeights()
+    # the default recipe with the base's rate drops fitted to the 4 epochs
+    assert base[0]["config"].learning_rate == train.RECIPES[train.DEFAULT_RECIPE]["learning_rate"]
+    assert base[0]["config"].lr_boundaries == (3, 4) and base[0]["config"].kernels == "fastconv"
     for r in runs:
         c = r["config"]
         diff = [n for n in train.LossWeights._fields if getattr(c.lambdas, n) != getattr(train.LossWeights(), n)]
         assert len(diff) + (c.grid != (3, 4)) <= 1
-        assert c.epochs == 3 and c.patience == 3  # the default sweep's base
+        assert c.epochs == 4 and c.patience == 4  # the default sweep's base
     assert len({r["name"] for r in runs}) == len(runs)
-    two_seeds = sweep.build_runs(_spec(seeds=[0, 1]))
-    assert len(two_seeds) == 18 and {r["config"].seed for r in two_seeds} == {0, 1}
+    two_seeds = sweep.build_runs(_spec())  # the default: two seeds
+    assert len(two_seeds) == 12 and {r["config"].seed for r in two_seeds} == {0, 1}
 
 
 def test_any_field_can_vary_grid_mode_is_the_full_product_and_bad_values_are_rejected():
-    spec = {**_spec(mode="grid"), "vary": {"lambda_coord": [1.0, 5.0], "learning_rate": [1e-3, 1e-2, 3e-2],
+    spec = {**_spec(mode="grid", seeds=[0]), "vary": {"lambda_coord": [1.0, 5.0], "learning_rate": [1e-3, 1e-2, 3e-2],
                                            "grid": [(3, 4), (2, 3)]}}
     runs = sweep.build_runs(spec)
     assert len(runs) == 2 * 3 * 2
@@ -195,6 +198,7 @@ def test_end_to_end_outputs_checkpoints_hparams_and_resume(tiny_data, tmp_path, 
     assert len({r["params"] for r in rows if r["grid"] == "3x4"}) == 1
     md = (out / "results.md").read_text()
     assert "±" in md and "single" in md
+    assert "Differences from `coord5-grid3x4`" in md and "Beyond the seed spread:" in md
     assert (out / "plots" / "lambda_coord.png").stat().st_size > 1000
     assert (out / "plots" / "grid.png").stat().st_size > 1000
 
@@ -229,7 +233,7 @@ def test_end_to_end_outputs_checkpoints_hparams_and_resume(tiny_data, tmp_path, 
     assert list(csv.DictReader(open(out / "results.csv"))) == [
         {**row, "train_seconds": row["train_seconds"]} for row in rows]
     # ... and with other settings stops with a message naming what differs (never a stale result)
-    assert sweep.main([*argv[:-1], "0,1", "--learning-rate", "0.01"]) == 2
+    assert sweep.main([*argv[:-1], "0,1", "--learning-rate", "0.003"]) == 2
     err = capsys.readouterr().err
     assert "another config" in err and "learning_rate" in err and "Traceback" not in err
 
@@ -240,7 +244,7 @@ def test_one_config_sweep_equals_train_and_reports_what_evaluate_says(tiny_data,
     from experiments import train as train_cli
 
     monkeypatch.chdir(tmp_path)
-    common = ["--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--lambda-coord", "2",
+    common = ["--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--lambda-coord", "2", "--lr-boundaries", "3,4",
               "--seed", "4", "--patience", "10", "--bn-recalibration-batches", "2", "--quiet"]
     assert train_cli.main(["--data", str(tiny_data), "--out", str(tmp_path / "tr"), *common]) == 0
     assert sweep.main(["--data", str(tiny_data), "--out", str(tmp_path / "sw"), *common[:-1],
