@@ -98,16 +98,22 @@ def find_onednn() -> dict:
 
 
 def find_compiler() -> str:
-    cxx = os.environ.get("CXX") or "g++"
-    path = shutil.which(cxx)
-    if path is None:
-        raise UsageError(f"no C++ compiler: {cxx!r} is not on PATH (install g++ or set CXX)")
-    return path
+    """The C++ compiler (``$CXX`` or g++), found as the backend finds it (``gatejax.onednn.build``)."""
+    from gatejax.onednn import build
+
+    try:
+        return build.find_compiler()
+    except build.BackendUnavailable as e:
+        raise UsageError(str(e)) from None
 
 
 def compiler_version(cxx: str) -> str:
-    out = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False).stdout
-    return out.splitlines()[0].strip() if out else "unknown"
+    from gatejax.onednn import build
+
+    try:
+        return build.compiler_version(cxx)
+    except build.BackendUnavailable as e:
+        raise UsageError(str(e)) from None
 
 
 def build(cache_dir: Path = DEFAULT_CACHE, rebuild: bool = False, quiet: bool = False) -> dict:

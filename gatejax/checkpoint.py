@@ -173,10 +173,15 @@ def save_inference(directory: Path, variables: dict[str, Any], step: int, meta: 
     ``meta`` must hold ``config`` (a TrainConfig dict); put the camera of the data in
     ``meta["camera"]``. Readable by :func:`restore_for_inference` and :func:`read_meta`.
     """
+    save_variables(directory, variables, step, {**meta, "format": INFERENCE_FORMAT})
+
+
+def save_variables(directory: Path, variables: dict[str, Any], step: int, meta: dict[str, Any]) -> None:
+    """The only checkpoint under ``directory``: ``{step, params, batch_stats}`` and JSON ``meta``
+    (any format: GateNet's inference checkpoints, the corner detector's)."""
     mngr = _manager(Path(directory), create=True)
     tree = {"step": np.asarray(step, np.int32), "params": variables["params"],
             "batch_stats": variables["batch_stats"]}
-    meta = {**meta, "format": INFERENCE_FORMAT}
     if int(step) in mngr.all_steps():
         mngr.delete(int(step))
     mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from gatejax.checkpoint import CheckpointError, clean_json
+from gatejax.checkpoint import CheckpointError, save_variables
 from gatejax.corners import model as M
 from gatejax.corners.train import CornerConfig
 
@@ -33,15 +33,7 @@ def _manager(directory: Path, create: bool):
 def save(directory: str | Path, variables: dict[str, Any], config: CornerConfig, step: int,
          meta: dict[str, Any] | None = None) -> None:
     """Write the only checkpoint under ``directory`` (its step folder is ``step``)."""
-    mngr = _manager(Path(directory), create=True)
-    tree = {"step": np.asarray(step, np.int32), "params": variables["params"], "batch_stats": variables["batch_stats"]}
-    meta = {**(meta or {}), "format": FORMAT, "config": config.to_dict()}
-    if int(step) in mngr.all_steps():
-        mngr.delete(int(step))
-    mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                                  meta=ocp.args.JsonSave(clean_json(meta))), force=True)
-    mngr.wait_until_finished()
-    mngr.close()
+    save_variables(Path(directory), variables, step, {**(meta or {}), "format": FORMAT, "config": config.to_dict()})
 
 
 def _step_dir(path: Path) -> Path:
