@@ -55,7 +55,8 @@ def _point(record: dict, t0: float, c0: float) -> dict:
     val = record["val"]
     single = val.get("labels", {}).get("single", {})
     return {"step": record["step"], "images": record["images"], "wall_s": time.perf_counter() - t0,
-            "cpu_s": time.process_time() - c0, "eval_s": record["eval_seconds"], "val_loss": val["loss"],
+            "cpu_s": time.process_time() - c0, "eval_s": record["eval_seconds"],
+            "train_loss": record.get("train", {}).get("loss"), "val_loss": val["loss"],
             "single_e_c": single.get("e_c"), "single_e_d": single.get("e_d"), "single_e_theta": single.get("e_theta"),
             "e_c": val["e_c"], "e_d": val["e_d"], "e_theta": val["e_theta"],
             "precision": val["precision"], "recall": val["recall"], "met": target_met(val)}
@@ -113,17 +114,22 @@ def plot(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     keys = [("single_e_c", TARGET["single"]["e_c"]), ("single_e_d", TARGET["single"]["e_d"]),
-            ("single_e_theta", TARGET["single"]["e_theta"]), ("precision", 0.9), ("recall", 0.9)]
+            ("single_e_theta", TARGET["single"]["e_theta"]), ("precision", 0.9), ("recall", 0.9),
+            ("val_loss", None)]
     fig, axs = plt.subplots(2, len(keys), figsize=(3.3 * len(keys), 6.2))
     for row, xkey in enumerate(("wall_s", "step")):
         for ax, (key, goal) in zip(axs[row], keys):
             for r in results:
                 xs = [p[xkey] / (60.0 if xkey == "wall_s" else 1.0) for p in r["curve"]]
-                ax.plot(xs, [p[key] for p in r["curve"]], marker=".", label=r["recipe"])
-            ax.axhline(goal, color="k", ls="--", lw=0.8)
+                line, = ax.plot(xs, [p[key] for p in r["curve"]], marker=".", label=r["recipe"])
+                if key == "val_loss":  # train loss (dashed) beside it: the overfitting gap
+                    ax.plot(xs, [p.get("train_loss") for p in r["curve"]], ls="--", color=line.get_color())
+            if goal is not None:
+                ax.axhline(goal, color="k", ls="--", lw=0.8)
             ax.set_xlabel("wall time (min)" if xkey == "wall_s" else "steps")
-            ax.set_title(key.replace("single_", "single ") + ("" if key in ("precision", "recall") else " (val)"))
-            if key.startswith("single_"):
+            ax.set_title("loss (val; train dashed)" if key == "val_loss" else
+                         key.replace("single_", "single ") + ("" if key in ("precision", "recall") else " (val)"))
+            if key.startswith("single_") or key == "val_loss":
                 ax.set_yscale("log")
             ax.grid(alpha=0.3)
     axs[0][0].legend()

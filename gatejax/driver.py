@@ -359,7 +359,7 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
     for r in active:
         r.open_writer()
 
-    def validate_run(i: int, r: _Run, epoch_end: bool, t_epoch: float):
+    def validate_run(i: int, r: _Run, epoch_end: bool, t_epoch: float, train: dict | None = None):
         t0 = time.perf_counter()
         r.state, val, pred, target = validate(r.state, r.train_config, data)
         step = int(r.state.step)
@@ -378,6 +378,8 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                   "wall_seconds": r.meta["train_seconds"] + (time.perf_counter() - t_epoch),
                   "cpu_seconds": r.meta["cpu_seconds"] + (time.process_time() - cpu_epoch),
                   "eval_seconds": r.meta["eval_seconds"], "val": val}
+        if train:  # the train metrics of the steps since the last validation (of this epoch)
+            record["train"] = train
         r.meta["history"].append(record)
         improved = r.meta["best_val_loss"] is None or val["loss"] < r.meta["best_val_loss"]
         if improved:
@@ -415,7 +417,9 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                 pending.append(m)
                 step = epoch * steps_per_epoch + s + 1
                 last = s == steps_per_epoch - 1
-                if len(pending) == LOG_EVERY or last:
+                every = [r.config.eval_every_steps for r in live]
+                due = not last and any(e and step % e == 0 for e in every)
+                if len(pending) == LOG_EVERY or last or due:  # a validation reports the train loss so far
                     fetched = jax.device_get(pending)
                     for j, r in enumerate(live):
                         per = [{k: float(np.asarray(v).reshape(-1)[j] if stacked else v) for k, v in f.items()}
@@ -429,14 +433,15 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                     pending = []
                 if on_step is not None:
                     on_step(0, step)
-                every = [r.config.eval_every_steps for r in live]
-                if not last and any(e and step % e == 0 for e in every):
+                if due:
                     if stacked:
                         for j, st in enumerate(parallel.unstack(states, len(live))):
                             live[j].state = st
                     for j, r in enumerate(live):
                         if r.config.eval_every_steps and step % r.config.eval_every_steps == 0 and r.active:
-                            imp, _ = validate_run(runs.index(r), r, False, t_epoch)
+                            recent = histories[j][-r.config.eval_every_steps:]
+                            imp, _ = validate_run(runs.index(r), r, False, t_epoch,
+                                                  T.mean_metrics(recent) if recent else None)
                             if imp:
                                 ck.save_checkpoint(r.out / ck.BEST, r.state, r.meta)
                             if not r.active:
@@ -457,7 +462,7 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                     ck.save_checkpoint(r.out / ck.LATEST, r.state, r.meta)
                     continue
                 train_mean = T.mean_metrics(histories[j])
-                improved, val = validate_run(runs.index(r), r, True, t_epoch)
+                improved, val = validate_run(runs.index(r), r, True, t_epoch, train_mean)
                 seconds = time.perf_counter() - t_epoch
                 r.meta["train_seconds"] += seconds
                 r.meta["cpu_seconds"] += time.process_time() - cpu_epoch

@@ -50,19 +50,23 @@ def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
     return {jax.tree_util.keystr(path, simple=True, separator="/"): tuple(np.shape(x)) for path, x in flat}
 
 
-def check_variables(variables: Mapping[str, Any], grid: tuple[int, int], image_size: tuple[int, int]) -> None:
-    """Raise ``ValueError`` naming the first mismatch if ``variables`` do not fit ``grid``/``image_size``.
+def check_variables(variables: Mapping[str, Any], grid: tuple[int, int], image_size: tuple[int, int],
+                    filters: Sequence[int] = model.FILTERS) -> None:
+    """Raise ``ValueError`` naming the first mismatch if ``variables`` do not fit
+    ``grid``/``image_size``/``filters`` (the conv blocks' widths, from the saved config).
 
     Only R*C (the head's width) and the input size (the head's fan-in) show in the weights,
     so a 3x4 and a 2x6 checkpoint are told apart only by their saved config.
     """
-    grid, image_size = tuple(grid), tuple(image_size)
+    grid, image_size, filters = tuple(grid), tuple(image_size), model.check_filters(filters)
     expected = _shapes(
-        jax.eval_shape(lambda k: model.init_variables(k, grid, image_size), jax.random.PRNGKey(0))
+        jax.eval_shape(lambda k: model.init_variables(k, grid, image_size, filters), jax.random.PRNGKey(0))
     )
     got = _shapes({k: variables[k] for k in ("params", "batch_stats") if k in variables})
     rows, cols = grid
     where = f"grid {rows}x{cols} at input {image_size[0]}x{image_size[1]}"
+    if filters != tuple(model.FILTERS):
+        where += f" and filters {','.join(map(str, filters))}"
     missing = sorted(set(expected) - set(got))
     if missing:
         raise ValueError(f"variables lack {missing[:4]} needed by GateNet with {where}")

@@ -3,13 +3,18 @@
 The network is a Flax ``linen`` module used only through pure functions of
 ``variables = {"params": ..., "batch_stats": ...}``:
 
-* :func:`init_variables` -- fresh He-normal variables for a grid and an input size;
+* :func:`init_variables` -- fresh He-normal variables for a grid, an input size and the
+  filters of the six conv blocks (the paper's 16-32-16-16-16-16 by default; wider variants
+  for the width study of ``benchmarks/README.md``);
 * :func:`apply_train` -- BatchNorm in train mode (batch statistics), returns the updated
   ``batch_stats``;
 * :func:`apply_eval` -- BatchNorm in eval mode (running statistics); the inference function
   that the ONNX exporter and the evaluator use;
 * :func:`batch_moments` -- the BatchNorm moments of one batch (for re-estimating the
   running statistics).
+
+The other functions read the filters from the variables (:func:`filters_of`), so a wider
+network's checkpoint needs nothing but its variables and grid.
 
 Images are NHWC float32 in [0, 1]; the output channel order is
 ``[confidence, x_offset, y_offset, distance_m, yaw_rad]`` (``gatejax.encoding``).
@@ -90,18 +95,42 @@ def feature_shape(image_size: tuple[int, int], n_pool: int = len(FILTERS) - 1) -
     return h, w
 
 
-def init_variables(rng: jax.Array, grid: tuple[int, int], image_size: tuple[int, int]) -> Variables:
-    """Fresh variables ``{"params", "batch_stats"}`` for ``grid=(R, C)`` and ``image_size=(W, H)``."""
-    feature_shape(image_size)
+def check_filters(filters: Sequence[int]) -> tuple[int, ...]:
+    """``filters`` as a tuple of positive ints; ValueError otherwise."""
+    try:
+        out = tuple(int(f) for f in filters)
+    except (TypeError, ValueError):
+        raise ValueError(f"filters must be a list of positive integers, got {filters!r}") from None
+    if not out or min(out) < 1 or any(int(f) != f for f in filters):
+        raise ValueError(f"filters must be a non-empty list of positive integers, got {list(filters)!r}")
+    return out
+
+
+def filters_of(variables: Variables) -> tuple[int, ...]:
+    """The output channels of the conv blocks ``conv0, conv1, ...`` of ``variables``."""
+    params = variables["params"]
+    n = sum(1 for k in params if k.startswith("conv"))
+    try:
+        return tuple(int(params[f"conv{i}"]["kernel"].shape[-1]) for i in range(n))
+    except KeyError as e:
+        raise ValueError(f"variables lack conv block {e}: conv blocks must be numbered 0..{n - 1}") from None
+
+
+def init_variables(rng: jax.Array, grid: tuple[int, int], image_size: tuple[int, int],
+                   filters: Sequence[int] = FILTERS) -> Variables:
+    """Fresh variables ``{"params", "batch_stats"}`` for ``grid=(R, C)``, ``image_size=(W, H)``
+    and ``filters`` (output channels per conv block; ``len(filters) - 1`` poolings)."""
+    filters = check_filters(filters)
+    feature_shape(image_size, len(filters) - 1)
     w, h = image_size
     dummy = jnp.zeros((1, h, w, 3), jnp.float32)
-    return _init(rng, dummy, tuple(grid))
+    return _init(rng, dummy, tuple(grid), filters)
 
 
-@functools.partial(jax.jit, static_argnums=(2,))
-def _init(rng: jax.Array, dummy: jax.Array, grid: tuple[int, int]) -> Variables:
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _init(rng: jax.Array, dummy: jax.Array, grid: tuple[int, int], filters: tuple[int, ...]) -> Variables:
     # Jitted: eager init would dispatch (and compile) every initializer op separately.
-    variables = GateNet(grid=grid).init(rng, dummy, train=False)
+    variables = GateNet(grid=grid, filters=filters).init(rng, dummy, train=False)
     return {"params": variables["params"], "batch_stats": variables["batch_stats"]}
 
 
@@ -109,7 +138,7 @@ def apply_train(
     variables: Variables, images: jax.Array, grid: tuple[int, int]
 ) -> tuple[jax.Array, Any]:
     """Forward pass in train mode: (B, H, W, 3) float [0, 1] -> ((B, R, C, 5), new batch_stats)."""
-    pred, updates = GateNet(grid=tuple(grid)).apply(
+    pred, updates = GateNet(grid=tuple(grid), filters=filters_of(variables)).apply(
         variables, images, train=True, mutable=["batch_stats"]
     )
     return pred, updates["batch_stats"]
@@ -121,7 +150,7 @@ def batch_moments(variables: Variables, images: jax.Array, grid: tuple[int, int]
     Same tree as ``variables["batch_stats"]``; averaging it over many batches gives the
     population statistics of "precise BatchNorm" (``gatejax.train.recalibrate_batch_stats``).
     """
-    _, updates = GateNet(grid=tuple(grid), bn_momentum=0.0).apply(
+    _, updates = GateNet(grid=tuple(grid), filters=filters_of(variables), bn_momentum=0.0).apply(
         variables, images, train=True, mutable=["batch_stats"]
     )
     return updates["batch_stats"]
@@ -133,7 +162,7 @@ def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int,
     ``grid`` is static (bind it with ``functools.partial`` before ``jax.jit``/export); the
     head's size fixes only R*C, so it cannot be read back from ``variables``.
     """
-    return GateNet(grid=tuple(grid)).apply(variables, images_float01, train=False)
+    return GateNet(grid=tuple(grid), filters=filters_of(variables)).apply(variables, images_float01, train=False)
 
 
 def count_params(tree: Any) -> int:

@@ -4,7 +4,8 @@ Everything here is a pure function of pytrees:
 
 * :class:`TrainConfig` -- one frozen, hashable dataclass of hyper-parameters (model grid and
   input size, Adam, learning-rate schedule, L2, default lambdas, augmentation, seed, early
-  stopping). Only its :data:`STATIC_FIELDS` (grid, input size, batch size, kernels) are
+  stopping). Only its :data:`STATIC_FIELDS` (grid, input size, batch size, kernels, conv
+  backend, filters) are
   static under ``jit`` (:class:`Program`); the rest travel in the state as data
   (:func:`make_hparams`) or stay on the host, so changing a seed, a lambda, the learning
   rate, the epochs or the patience never recompiles the step.
@@ -57,7 +58,7 @@ KERNELS = ("flax", "fastconv")  # gatejax.model or gatejax.fastconv (same math)
 CONV_BACKENDS = ("xla", "onednn")  # XLA's convolutions or gatejax.onednn's custom calls (same math)
 # Fields that fix the compiled program (shapes, or which functions are traced). Everything
 # else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
-STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend")
+STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters")
 
 
 def _finite(name: str, value: float, low: float | None = None, high: float | None = None,
@@ -85,6 +86,7 @@ class TrainConfig:
 
     grid: tuple[int, int] = (3, 4)  # (R, C)
     image_size: tuple[int, int] = (160, 120)  # (W, H) of the network input
+    filters: tuple[int, ...] = model.FILTERS  # output channels of the conv blocks (the paper's 16-32-16-16-16-16)
     batch_size: int = 32
     epochs: int = 300
     learning_rate: float = 1e-3
@@ -116,6 +118,7 @@ class TrainConfig:
         object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         object.__setattr__(self, "lr_boundaries", tuple(int(v) for v in self.lr_boundaries))
+        object.__setattr__(self, "filters", model.check_filters(self.filters))
         object.__setattr__(self, "lr_multipliers", tuple(float(v) for v in self.lr_multipliers))
         lambdas = self.lambdas
         if isinstance(lambdas, Mapping):
@@ -157,7 +160,7 @@ class TrainConfig:
         for name in ("brightness", "contrast", "saturation"):
             _finite(name, getattr(self, name), 0.0, 1.0)
         _finite("threshold", self.threshold, 0.0, 1.0, low_open=True, high_open=True)
-        model.feature_shape(self.image_size)
+        model.feature_shape(self.image_size, len(self.filters) - 1)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists, lambdas by name)."""
@@ -176,7 +179,7 @@ class TrainConfig:
 
     @property
     def program(self) -> "Program":
-        return Program(self.grid, self.image_size, self.batch_size, self.kernels, self.conv_backend)
+        return Program(self.grid, self.image_size, self.batch_size, self.kernels, self.conv_backend, self.filters)
 
 
 # Named recipes: flat TrainConfig options over the defaults (``gatejax.cli.make_config``).
@@ -200,6 +203,7 @@ class Program(NamedTuple):
     batch_size: int
     kernels: str = "flax"
     conv_backend: str = "xla"
+    filters: tuple[int, ...] = model.FILTERS
 
 
 def make_hparams(config: TrainConfig, steps_per_epoch: int) -> dict[str, jax.Array]:
@@ -308,7 +312,7 @@ def create_train_state(rng: jax.Array, config: TrainConfig, steps_per_epoch: int
     into steps.
     """
     init_rng, aug_rng = jax.random.split(rng)
-    variables = model.init_variables(init_rng, config.grid, config.image_size)
+    variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters)
     hparams = make_hparams(config, steps_per_epoch)
     return TrainState(
         step=jnp.zeros((), jnp.int32),

@@ -14,12 +14,12 @@ from gatejax import checkpoint, model, train
 from gatejax.train import TrainConfig
 
 
-def perturbed_variables(grid, seed, image_size=(160, 120)):
+def perturbed_variables(grid, seed, image_size=(160, 120), filters=model.FILTERS):
     """He-normal weights with BatchNorm statistics / scale / offset far from their initial
     values, drawn with numpy from the model's variable shapes (no init pass to compile)."""
     rng = np.random.default_rng(seed)
-    shapes = jax.eval_shape(functools.partial(model.init_variables, grid=tuple(grid), image_size=tuple(image_size)),
-                            jax.random.PRNGKey(0))
+    shapes = jax.eval_shape(functools.partial(model.init_variables, grid=tuple(grid), image_size=tuple(image_size),
+                                              filters=tuple(filters)), jax.random.PRNGKey(0))
 
     def draw(path, leaf):
         name = jax.tree_util.keystr(path, simple=True, separator="/")
@@ -38,10 +38,11 @@ def perturbed_variables(grid, seed, image_size=(160, 120)):
     return jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, np.float32), tree)
 
 
-def write_checkpoint(run_dir: Path, grid=(2, 2), camera: dict | None = None, seed: int = 5, step: int = 0) -> TrainConfig:
+def write_checkpoint(run_dir: Path, grid=(2, 2), camera: dict | None = None, seed: int = 5, step: int = 0,
+                     filters=model.FILTERS) -> TrainConfig:
     """A run folder with a ``best`` checkpoint of random (perturbed) weights; returns its config."""
-    config = TrainConfig(grid=tuple(grid))
-    v = perturbed_variables(config.grid, seed, config.image_size)
+    config = TrainConfig(grid=tuple(grid), filters=tuple(filters))
+    v = perturbed_variables(config.grid, seed, config.image_size, config.filters)
     fresh = train.create_train_state(jax.random.PRNGKey(seed), config, 1)
     state = fresh.replace(step=jax.numpy.asarray(step, jax.numpy.int32), params=v["params"],
                           batch_stats=v["batch_stats"])

@@ -40,6 +40,9 @@ def test_validation_every_n_steps_feeds_history_callback_and_best(data_root, tmp
     assert [h["epoch_end"] for h in meta["history"]] == [False, True, False, True]
     for h in meta["history"]:
         assert h["images"] == h["step"] * 8 and h["wall_seconds"] > 0 and h["cpu_seconds"] > 0
+        assert np.isfinite(h["train"]["loss"]) and h["train"]["loss"] > 0  # the train loss beside the val loss
+    # mid-epoch: the mean of the epoch's steps so far (2 steps); epoch end: the whole epoch's (3)
+    assert meta["history"][0]["train"] != meta["history"][1]["train"]
     best = min(meta["history"], key=lambda h: h["val"]["loss"])
     assert meta["best_step"] == best["step"] and steps == 3
     state, _ = ck.restore_checkpoint(tmp_path / "r" / "best")

@@ -166,6 +166,26 @@ def test_variables_of_another_grid_or_size_are_rejected():
         gx.check_variables(broken, (3, 4), SIZE)
 
 
+def test_a_wider_network_exports_from_its_checkpoint_and_matches_onnxruntime(tmp_path, images):
+    """The filters travel in the checkpoint's config; restore, export and check need nothing else."""
+    from gatejax import checkpoint
+
+    filters = (16, 32, 32, 64, 64, 64)
+    write_checkpoint(tmp_path / "run", grid=(3, 4), filters=filters, seed=8)
+    variables, config, _ = checkpoint.restore_for_inference(tmp_path / "run")
+    assert config.filters == filters and model.filters_of(variables) == filters
+    with pytest.raises(ValueError, match=r"has shape .* filters 16,32,32,64,64,64"):
+        gx.check_variables(variable_shapes((3, 4)), (3, 4), SIZE, filters)
+    gx.check_variables(variables, config.grid, SIZE, config.filters)
+    x = images[:8].astype(np.float32) / 255.0
+    for fold in (False, True):
+        m = ex.convert(variables, config, fold_bn=fold)
+        assert ex.graph_problems(m, config.grid, SIZE) == []
+        assert ex.read_metadata(m)["gatejax.train_config"]["filters"] == list(filters)
+        np.testing.assert_allclose(ex.run_onnx(ex.session(m), x), ex.run_jax(variables, config.grid, x),
+                                   atol=ex.ATOL, rtol=0)
+
+
 # ------------------------------------------------------------------ checkpoints and the CLI
 
 

@@ -16,17 +16,17 @@ def shapes(rng, grid, image_size):
     return jax.eval_shape(partial(model.init_variables, grid=grid, image_size=image_size), rng)
 
 
-def expected_params(grid, image_size):
+def expected_params(grid, image_size, filters=(16, 32, 16, 16, 16, 16)):
     """Closed-form count from the REFERENCE.md architecture (conv + BN scale/offset + head)."""
-    filters, c_in, total = (16, 32, 16, 16, 16, 16), 3, 0
+    c_in, total = 3, 0
     for f in filters:
         total += 3 * 3 * c_in * f + f + 2 * f
         c_in = f
     w, h = image_size
-    for _ in range(5):
+    for _ in range(len(filters) - 1):
         w, h = w // 2, h // 2
     rows, cols = grid
-    return total + (h * w * 16 + 1) * rows * cols * 5
+    return total + (h * w * filters[-1] + 1) * rows * cols * 5
 
 
 def test_gatenet_3x4_160x120_has_31356_trainable_parameters():
@@ -49,6 +49,35 @@ def test_output_shape_and_parameter_count(grid, image_size):
     pred, stats = jax.eval_shape(partial(model.apply_train, grid=grid), variables, images)
     assert pred.shape == (2, *grid, 5)
     assert jax.tree_util.tree_structure(stats) == jax.tree_util.tree_structure(variables["batch_stats"])
+
+
+@pytest.mark.parametrize("filters", [(32, 64, 32, 32, 32, 32), (16, 32, 32, 64, 64, 64), (8, 8, 8, 8), (24,)])
+def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filters):
+    """init_variables builds any widths/depth; apply_* and fastconv take them from the variables."""
+    from gatejax import fastconv
+
+    size = (96, 64)
+    variables = model.init_variables(jax.random.PRNGKey(2), (2, 3), size, filters)
+    assert model.filters_of(variables) == filters
+    assert model.count_params(variables["params"]) == expected_params((2, 3), size, filters)
+    assert model.count_params(variables["batch_stats"]) == 2 * sum(filters)
+    images = jax.random.uniform(jax.random.PRNGKey(3), (3, 64, 96, 3))
+    ref = model.apply_eval(variables, images, (2, 3))
+    assert ref.shape == (3, 2, 3, 5)
+    np.testing.assert_allclose(fastconv.apply_eval(variables, images, (2, 3)), ref, rtol=2e-4, atol=2e-4)
+    pred, stats = model.apply_train(variables, images, (2, 3))
+    pred_f, stats_f = fastconv.apply_train(variables, images, (2, 3))
+    np.testing.assert_allclose(pred_f, pred, rtol=2e-4, atol=2e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(stats_f), jax.tree_util.tree_leaves(stats)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    moments = model.batch_moments(variables, images, (2, 3))
+    assert jax.tree_util.tree_structure(moments) == jax.tree_util.tree_structure(variables["batch_stats"])
+
+
+@pytest.mark.parametrize("filters", [(), (16, 0), (16, -2), (16, 1.5), ("a",)])
+def test_bad_filters_are_rejected(filters):
+    with pytest.raises(ValueError, match="filters"):
+        model.init_variables(jax.random.PRNGKey(0), (3, 4), (160, 120), filters)
 
 
 def test_too_small_input_is_rejected():

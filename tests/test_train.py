@@ -196,6 +196,12 @@ def test_only_shape_fields_are_static_other_fields_never_recompile_the_step():
     other = T.TrainConfig(image_size=SIZE, batch_size=8, grid=(2, 2))
     T.train_step(T.create_train_state(jax.random.PRNGKey(0), other, 4), batch)
     assert T.train_step._cache_size() == size + 1
+    # so do the filters, and a wider config is its own program (a sweep never stacks the two)
+    wide = T.TrainConfig(image_size=SIZE, batch_size=8, filters=(8, 16, 16, 32, 32, 32))
+    assert wide.program != base.program and wide.program.filters == (8, 16, 16, 32, 32, 32)
+    state, m = T.train_step(T.create_train_state(jax.random.PRNGKey(0), wide, 4), batch)
+    assert np.isfinite(float(m["loss"])) and state.params["conv5"]["kernel"].shape == (3, 3, 32, 32)
+    assert T.train_step._cache_size() == size + 2
 
 
 def test_schedules_warmup_and_cosine():
@@ -249,6 +255,10 @@ def test_photometric_jitter_is_identity_at_zero_and_bounded():
     ("threshold", 1.0, "threshold"),
     ("lr_schedule", "linear", "lr_schedule"),
     ("adam_b2", float("nan"), "adam_b2"),
+    ("filters", (), "filters"),
+    ("filters", (16, 0, 16), "filters"),
+    ("filters", (16, 32.5), "filters"),
+    ("filters", (8,) * 9, "too small"),  # eight poolings of 160x120
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value, message):
     with pytest.raises(ValueError, match=message):
