@@ -215,19 +215,24 @@ def main(argv=None) -> int:
           f"{machine['cores']} cores, jax {machine['jax']}; load {os.getloadavg()[0]:.2f}", flush=True)
     overrides = {} if args.epochs is None else {"epochs": args.epochs}
     results = []
+
+    def write_json():
+        out = {"machine": machine, "data": str(root), "target": TARGET, "threshold": THRESHOLD,
+               "minutes": args.minutes, "eval_every": args.eval_every, "results": results}
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+
     with tempfile.TemporaryDirectory() as tmp:
         work = args.workdir or Path(tmp)
         for name in names:
             print(f"recipe {name}: {json.dumps({**recipes[name], **overrides})}", flush=True)
             results.append(run_recipe(name, recipes[name], overrides, data, args.minutes, args.eval_every,
                                       args.max_steps, work, log=lambda s: print(s, flush=True)))
+            if args.json:
+                write_json()  # after every recipe: an interrupted comparison keeps the recipes it finished
     print()
     print(_table(results))
-    out = {"machine": machine, "data": str(root), "target": TARGET, "threshold": THRESHOLD,
-           "minutes": args.minutes, "eval_every": args.eval_every, "results": results}
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
         print(f"wrote {args.json}")
     if args.plot:
         args.plot.parent.mkdir(parents=True, exist_ok=True)
