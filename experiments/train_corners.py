@@ -2,16 +2,20 @@
 
     python -m experiments.train_corners --data DIR --out checkpoints/NAME --steps N
         [--recipe paper] [--depth 3 --width 8 --stride 2 ...] [--lr 1e-2 --batch-size 16 ...]
-        [--eval-every 100 --eval-images 200] [--test]
+        [--eval-every 100 --eval-images 200] [--checkpoint-every 100] [--test]
 
 The dataset must carry corner labels (``corners``/``corners_visible`` per gate: datasets
 rendered by ``python -m experiments.make_dataset`` since issue 15). The optimiser, schedule,
 L2 and augmentation come from a GateNet recipe (``gatejax.train.RECIPES``, default
 ``paper``: Adam 1e-2, x0.1 from epoch 5, x0.01 from epoch 8) and the TrainConfig flags that
 apply; the corner flags set ``gatejax.corners.train.CornerConfig``. Training is
-step-limited (``--steps``; cosine schedules run over them); every validation writes the
-inference checkpoint ``OUT/<step>`` and ``OUT/results.json`` is written at the end (no
-resume).
+step-limited (``--steps``; cosine schedules run over them), so the same weights result on
+any machine. Every validation writes the inference checkpoint ``OUT/<step>``; the training
+state goes to ``OUT/latest`` every ``--checkpoint-every`` steps and at every validation;
+``OUT/results.json`` is written at the end. Starting the same command again after the
+process died continues from ``OUT/latest`` with the same result as an uninterrupted run; a
+finished run is not retrained; other arguments or data in an existing ``--out`` are an error
+naming what differs (``--force`` starts over).
 """
 
 from __future__ import annotations
@@ -52,8 +56,11 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--eval-every", type=int, default=0, help="validate every this many steps (0: at the end)")
     ap.add_argument("--eval-images", type=int, default=200, help="validation images assessed (default 200)")
     ap.add_argument("--test", action="store_true", help="also assess the whole test split at the end")
-    ap.add_argument("--force", action="store_true", help="write into an --out that holds a run")
-    ap.add_argument("--quiet", action="store_true", help="no per-step log")
+    ap.add_argument("--checkpoint-every", type=int, default=100,
+                    help="write the resume checkpoint every this many steps (default 100; also at validations)")
+    ap.add_argument("--force", action="store_true", help="discard the run in --out and start over")
+    ap.add_argument("--no-progress", action="store_true", help="a log line every 10 steps instead of a progress bar")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar, no per-step log")
     group = ap.add_argument_group("corner detector (gatejax.corners.train.CornerConfig)")
     for f, t in _corner_fields():
         group.add_argument(f"--{f.name.replace('_', '-')}", dest=f"corner_{f.name}", type=t, default=None,
@@ -86,17 +93,20 @@ def config_from_args(args):
         raise cli.UsageError(str(e)) from None
 
 
+def _num(v, digits: int = 3) -> str:
+    """A metric for the console; ``n/a`` when undefined (NaN, or None as results.json stores it)."""
+    return "n/a" if v is None or v != v else f"{v:.{digits}f}"
+
+
 @cli.guard
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     config = config_from_args(args)
-    for name in ("steps", "eval_images"):
+    for name in ("steps", "eval_images", "checkpoint_every"):
         if getattr(args, name) < 1:
             raise cli.UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.eval_every < 0:
         raise cli.UsageError(f"--eval-every must be >= 0, got {args.eval_every}")
-    if (args.out / "results.json").exists() and not args.force:
-        raise cli.UsageError(f"{args.out} holds a finished run; pick another --out or add --force")
     from gatejax.corners import driver
     from gatejax.data import splits
 
@@ -107,15 +117,25 @@ def main(argv=None) -> int:
     if len(data.train) < config.train.batch_size:
         raise cli.UsageError(f"--batch-size {config.train.batch_size} is larger than the training split of "
                              f"{args.data} ({len(data.train)} samples)")
-    log = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    progress = not (args.quiet or args.no_progress)
+    if args.quiet:
+        log = lambda s: None  # noqa: E731
+    elif progress:  # printed above the bar
+        from tqdm import tqdm
+
+        log = tqdm.write
+    else:
+        log = lambda s: print(s, flush=True)  # noqa: E731
     print("config:", json.dumps(config.to_dict()), flush=True)
     print(f"data: {args.data} ({len(data.train)} train / {len(data.val)} val / {len(data.test)} test)  "
           f"out: {args.out}", flush=True)
-    result = driver.train(config, data, args.out, args.steps, args.eval_every, args.eval_images, log)
+    result = driver.train(config, data, args.out, args.steps, args.eval_every, args.eval_images, log,
+                          checkpoint_every=args.checkpoint_every, progress=progress, force=args.force)
     v = result["validations"][-1]
     print(f"done: {args.steps} steps in {result['wall_s']:.0f} s; val ({v['images']} images): corner error "
-          f"{v['corner_error_mean_px']:.2f} px, gate P {v['gate_precision']:.3f} R {v['gate_recall']:.3f}", flush=True)
-    if args.test and len(data.test):
+          f"{_num(v['corner_error_mean_px'], 2)} px, gate P {_num(v['gate_precision'])} R {_num(v['gate_recall'])}",
+          flush=True)
+    if args.test and len(data.test) and "test" not in result:
         from gatejax.checkpoint import clean_json
         from gatejax.corners import checkpoint as ck
 
@@ -123,8 +143,9 @@ def main(argv=None) -> int:
         t = driver.assess(variables, config, data.ds, data.test)
         result["test"] = t
         (args.out / "results.json").write_text(json.dumps(clean_json(result), indent=1))
-        print(f"test ({t['images']} images): corner error {t['corner_error_mean_px']:.2f} px (median "
-              f"{t['corner_error_median_px']:.2f}), gate P {t['gate_precision']:.3f} R {t['gate_recall']:.3f}", flush=True)
+        print(f"test ({t['images']} images): corner error {_num(t['corner_error_mean_px'], 2)} px (median "
+              f"{_num(t['corner_error_median_px'], 2)}), gate P {_num(t['gate_precision'])} R {_num(t['gate_recall'])}",
+              flush=True)
     return 0
 
 

@@ -179,15 +179,29 @@ def save_inference(directory: Path, variables: dict[str, Any], step: int, meta: 
 def save_variables(directory: Path, variables: dict[str, Any], step: int, meta: dict[str, Any]) -> None:
     """The only checkpoint under ``directory``: ``{step, params, batch_stats}`` and JSON ``meta``
     (any format: GateNet's inference checkpoints, the corner detector's)."""
-    mngr = _manager(Path(directory), create=True)
     tree = {"step": np.asarray(step, np.int32), "params": variables["params"],
             "batch_stats": variables["batch_stats"]}
+    save_tree(directory, tree, step, meta)
+
+
+def save_tree(directory: Path, tree: Any, step: int, meta: dict[str, Any]) -> None:
+    """The only checkpoint under ``directory`` (step folder ``step``): any pytree of arrays as
+    ``state`` and JSON ``meta`` (any format; e.g. the corner detector's training state)."""
+    mngr = _manager(Path(directory), create=True)
     if int(step) in mngr.all_steps():
         mngr.delete(int(step))
     mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
                                                   meta=ocp.args.JsonSave(clean_json(meta))), force=True)
     mngr.wait_until_finished()
     mngr.close()
+
+
+def restore_tree(path: str | Path, abstract: Any) -> tuple[Any, int]:
+    """``(state, step)`` of any checkpoint written by this module (a step folder, or a folder
+    of steps: its latest), restored into the shapes of ``abstract``; the caller reads and
+    checks the metadata. :class:`CheckpointError` when missing or damaged."""
+    directory, step = _resolve(Path(path))
+    return _restore_tree(directory, step, abstract), step
 
 
 def restore_for_inference(path: str | Path) -> tuple[dict[str, Any], T.TrainConfig, int]:

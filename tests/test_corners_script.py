@@ -131,3 +131,93 @@ def test_localise_refuses_a_detector_of_another_size(tmp_path, capsys):
     assert rc == 2 and "takes 40x32 images, not --size 64x48" in err and len(err.splitlines()) == 1
     rc = localise.main(["--corners-checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
     assert rc == 2 and "does not exist" in capsys.readouterr().err
+
+
+RESUME_ARGS = ["--steps", "7", "--batch-size", "4", "--image-size", "64x48", "--depth", "2", "--width", "4",
+               "--eval-every", "3", "--eval-images", "4", "--checkpoint-every", "2", "--quiet"]
+
+
+class Interrupted(Exception):
+    pass
+
+
+def _timeless(records):
+    """The records without their timings, NaN as None (results.json's JSON)."""
+    from gatejax.checkpoint import clean_json
+
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in clean_json(records)]
+
+
+def _leaves(out):
+    state, _, meta = ck.restore_training(out / driver.LATEST)
+    return int(state.step), jax.tree.leaves((state.params, state.batch_stats, state.opt_state, state.rng)), meta
+
+
+def test_an_interrupted_run_resumes_to_the_uninterrupted_runs_weights(tiny, tmp_path, capsys):
+    """7 steps over 3 epochs (3 steps each), validations at 3 and 7, resume checkpoints every 2:
+    interrupted after step 5 (its checkpoint is step 4, mid-epoch 2), the same command again
+    continues from step 4 and ends with the uninterrupted run's weights, Adam state, loss
+    history and validations, bit for bit."""
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert train_corners.main(["--data", str(tiny), "--out", str(full), *RESUME_ARGS]) == 0
+
+    args = train_corners.build_parser().parse_args(["--data", str(tiny), "--out", str(part), *RESUME_ARGS])
+    config = train_corners.config_from_args(args)
+    data = splits.load_data(tiny, config.image_size)
+    assert driver.batching.num_batches(len(data.train), 4) == 3
+
+    def stop(step):
+        if step == 5:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        driver.train(config, data, part, 7, 3, 4, checkpoint_every=2, on_step=stop)
+    step, _, meta = _leaves(part)
+    assert step == 4 and not meta["finished"] and [v["step"] for v in meta["validations"]] == [3]
+    assert not (part / "results.json").exists()
+
+    messages = []
+    again = driver.train(config, data, part, 7, 3, 4, checkpoint_every=2, log=messages.append)
+    assert any("resuming" in m and "step 4 of 7" in m for m in messages), messages
+    a_step, a, a_meta = _leaves(part)
+    b_step, b, b_meta = _leaves(full)
+    assert a_step == b_step == 7 and a_meta["finished"]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    expected = json.loads((full / "results.json").read_text())
+    assert _timeless(again["history"]) == _timeless(expected["history"])
+    assert [h["step"] for h in again["history"]] == [7]  # LOG_EVERY 10: the window crossed the interruption
+    assert _timeless(again["validations"]) == _timeless(expected["validations"])
+    va, _, sa, _ = ck.load(part)
+    vb, _, sb, _ = ck.load(full)
+    assert sa == sb == 7
+    for x, y in zip(jax.tree.leaves(va), jax.tree.leaves(vb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    # a finished run is not retrained; the same command says so and succeeds
+    before = (full / "results.json").read_text()
+    capsys.readouterr()
+    assert train_corners.main(["--data", str(tiny), "--out", str(full), *RESUME_ARGS]) == 0
+    assert (full / "results.json").read_text() == before
+
+
+def test_resume_with_other_arguments_names_what_differs(tiny, tmp_path, capsys):
+    out = tmp_path / "r"
+    base = ["--data", str(tiny), "--out", str(out)]
+    args = [a for a in RESUME_ARGS]
+    args[args.index("--steps") + 1] = "2"
+    assert train_corners.main([*base, *args]) == 0
+    err = _error(capsys, [*base, *args, "--lr", "0.001"])
+    assert "other settings" in err and "config.train.learning_rate: 0.01 -> 0.001" in err, err
+    longer = [a if a != "2" else "4" for a in args]
+    err = _error(capsys, [*base, *longer])
+    assert "steps: 2 -> 4" in err and "learning_rate" not in err, err
+    err = _error(capsys, [*base, *args, "--depth", "1"])
+    assert "config.depth: 2 -> 1" in err, err
+    assert train_corners.main([*base, *args, "--lr", "0.001", "--force"]) == 0  # starts over
+    assert ck.read_meta(out / driver.LATEST)["config"]["train"]["learning_rate"] == 0.001
+    assert _error(capsys, [*base, *args, "--checkpoint-every", "0"]).endswith("--checkpoint-every must be >= 1, got 0")
+    old = tmp_path / "old"  # a finished run from before resume existed
+    old.mkdir()
+    (old / "results.json").write_text("{}")
+    assert "without a resume checkpoint" in _error(capsys, ["--data", str(tiny), "--out", str(old), *args])

@@ -1,11 +1,18 @@
-"""Inference checkpoints of the corner UNet (a disk edge, like :mod:`gatejax.checkpoint`).
+"""Checkpoints of the corner UNet (a disk edge, like :mod:`gatejax.checkpoint`, whose orbax
+writer and reader it uses: :func:`gatejax.checkpoint.save_tree` / ``restore_tree``).
 
-Layout: ``DIR/<step>/{state,meta}`` (orbax; one step kept). ``state`` holds ``params``,
-``batch_stats`` and ``step``; ``meta`` is JSON with ``format`` (:data:`FORMAT`), ``config``
-(:meth:`CornerConfig.to_dict`) and whatever the trainer adds (camera, data, history). The
-weights' shapes are rebuilt from the config, so a checkpoint restores without the code
-that wrote it knowing more than its config. No optimiser state: these are for inference
-and evaluation, not for resuming.
+Two kinds, each ``DIR/<step>/{state,meta}`` with one step kept; ``meta`` is JSON with
+``format``, ``config`` (:meth:`CornerConfig.to_dict`) and whatever the trainer adds
+(camera, data, history):
+
+* inference (:data:`FORMAT`, :func:`save` / :func:`load`): ``state`` holds ``params``,
+  ``batch_stats`` and ``step``; for evaluation, localisation and shipping;
+* training (:data:`TRAIN_FORMAT`, :func:`save_training` / :func:`restore_training`): also
+  ``opt_state`` and ``rng``, and in ``meta`` the schedule's ``steps_per_epoch`` and
+  ``total_steps``: the resume point of :func:`gatejax.corners.driver.train`.
+
+The shapes are rebuilt from the config, so a checkpoint restores without the code that
+wrote it knowing more than its config. :func:`load` reads the weights of either kind.
 """
 
 from __future__ import annotations
@@ -16,24 +23,35 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
-from gatejax.checkpoint import CheckpointError, save_variables
+from gatejax.checkpoint import CheckpointError, restore_tree, save_tree, save_variables
 from gatejax.corners import model as M
+from gatejax.corners import train as CT
 from gatejax.corners.train import CornerConfig
 
 FORMAT = "gatejax-corners-inference-v1"
-
-
-def _manager(directory: Path, create: bool):
-    options = ocp.CheckpointManagerOptions(max_to_keep=1, create=create, enable_async_checkpointing=False)
-    return ocp.CheckpointManager(Path(directory).absolute(), options=options)
+TRAIN_FORMAT = "gatejax-corners-train-v1"
 
 
 def save(directory: str | Path, variables: dict[str, Any], config: CornerConfig, step: int,
          meta: dict[str, Any] | None = None) -> None:
-    """Write the only checkpoint under ``directory`` (its step folder is ``step``)."""
+    """Write the only inference checkpoint under ``directory`` (its step folder is ``step``)."""
     save_variables(Path(directory), variables, step, {**(meta or {}), "format": FORMAT, "config": config.to_dict()})
+
+
+def _state_tree(state: CT.CornerState) -> dict[str, Any]:
+    return {"step": state.step, "params": state.params, "batch_stats": state.batch_stats,
+            "opt_state": state.opt_state, "rng": state.rng}
+
+
+def save_training(directory: str | Path, state: CT.CornerState, config: CornerConfig, steps_per_epoch: int,
+                  total_steps: int, meta: dict[str, Any] | None = None) -> None:
+    """Write ``state`` (weights, optimiser, step, rng) as the only training checkpoint under
+    ``directory``; ``steps_per_epoch`` and ``total_steps`` are those it was created with
+    (:func:`gatejax.corners.train.create_state`)."""
+    save_tree(Path(directory), _state_tree(state), int(state.step),
+              {**(meta or {}), "format": TRAIN_FORMAT, "config": config.to_dict(),
+               "steps_per_epoch": int(steps_per_epoch), "total_steps": int(total_steps)})
 
 
 def _step_dir(path: Path) -> Path:
@@ -47,8 +65,8 @@ def _step_dir(path: Path) -> Path:
     return path / str(steps[-1])
 
 
-def read_meta(path: str | Path) -> dict[str, Any]:
-    """The JSON metadata of a corner checkpoint (its folder or a step folder)."""
+def read_meta(path: str | Path, formats: tuple[str, ...] = (FORMAT, TRAIN_FORMAT)) -> dict[str, Any]:
+    """The JSON metadata of a corner checkpoint (its folder or a step folder) of one of ``formats``."""
     step_dir = _step_dir(Path(path))
     meta_file = step_dir / "meta" / "metadata"
     try:
@@ -57,26 +75,44 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{step_dir} has no metadata ({meta_file} missing)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{meta_file} is corrupted: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{step_dir} is not a corner-detector checkpoint ({FORMAT}); "
+    if not isinstance(meta, dict) or meta.get("format") not in formats:
+        raise CheckpointError(f"{step_dir} is not a corner-detector checkpoint ({' or '.join(formats)}); "
                               "GateNet checkpoints are read by gatejax.inference")
     return meta
 
 
+def _config_of(meta: dict[str, Any], where: Path) -> CornerConfig:
+    try:
+        return CornerConfig.from_dict(meta["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{where}: bad config in its metadata: {e}") from None
+
+
+def restore_training(path: str | Path) -> tuple[CT.CornerState, CornerConfig, dict[str, Any]]:
+    """``(state, config, meta)`` of a training checkpoint, the state's hyper-parameters
+    rebuilt from the recorded config and schedule length; :class:`CheckpointError` if bad."""
+    step_dir = _step_dir(Path(path))
+    meta = read_meta(step_dir, (TRAIN_FORMAT,))
+    config = _config_of(meta, step_dir)
+    try:
+        steps_per_epoch, total = int(meta["steps_per_epoch"]), int(meta["total_steps"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{step_dir}: bad steps_per_epoch / total_steps in its metadata: {e}") from None
+    fresh = jax.eval_shape(lambda k: CT.create_state(k, config, steps_per_epoch, total), jax.random.PRNGKey(0))
+    tree, _ = restore_tree(step_dir, _state_tree(fresh))
+    state = CT.CornerState(**tree, hparams=CT.make_hparams(config, steps_per_epoch, total), program=config.program)
+    return state, config, meta
+
+
 def load(path: str | Path) -> tuple[dict[str, Any], CornerConfig, int, dict[str, Any]]:
-    """``(variables, config, step, meta)`` of a corner checkpoint; :class:`CheckpointError` if bad."""
+    """``(variables, config, step, meta)`` of a corner checkpoint of either kind;
+    :class:`CheckpointError` if bad."""
     step_dir = _step_dir(Path(path))
     meta = read_meta(step_dir)
-    try:
-        config = CornerConfig.from_dict(meta["config"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{step_dir}: bad config in its metadata: {e}") from None
+    if meta["format"] == TRAIN_FORMAT:
+        state, config, meta = restore_training(step_dir)
+        return state.variables, config, int(state.step), meta
+    config = _config_of(meta, step_dir)
     fresh = jax.eval_shape(lambda k: M.init_variables(k, config.arch, config.image_size), jax.random.PRNGKey(0))
-    abstract = {"step": jax.ShapeDtypeStruct((), np.int32), **fresh}
-    try:
-        mngr = _manager(step_dir.parent, create=False)
-        tree = mngr.restore(int(step_dir.name), args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
-        mngr.close()
-    except Exception as e:  # orbax / tensorstore raise many types for damaged files
-        raise CheckpointError(f"{step_dir} could not be restored ({type(e).__name__}: {str(e)[:300]})") from None
+    tree, _ = restore_tree(step_dir, {"step": jax.ShapeDtypeStruct((), np.int32), **fresh})
     return {"params": tree["params"], "batch_stats": tree["batch_stats"]}, config, int(tree["step"]), meta

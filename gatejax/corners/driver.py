@@ -3,18 +3,22 @@
 The pure pieces are :mod:`gatejax.corners.train` (steps), :mod:`~gatejax.corners.decode`
 and :mod:`~gatejax.corners.metrics`; this module loops them over a dataset
 (:class:`gatejax.data.splits.Data`, which reads the corner labels), in the shape of
-:mod:`gatejax.driver` but step-limited and without resume or early stopping.
+:mod:`gatejax.driver` but step-limited (the same weights on any machine) and without early
+stopping; an interrupted run resumes from its latest checkpoint (:func:`train`).
 
 Layout of a run folder::
 
-    OUT/<step>/{state,meta}   the inference checkpoint of the last validation (gatejax.corners.checkpoint)
-    OUT/config.json           the CornerConfig of the run
-    OUT/results.json          history (loss per logged step, validation metrics), final test metrics, timings
+    OUT/latest/<step>/{state,meta}  the training checkpoint: weights, Adam, step, rng; the run's
+                                    settings, history and timings (gatejax.corners.checkpoint)
+    OUT/<step>/{state,meta}         the inference checkpoint of the last validation
+    OUT/config.json                 the CornerConfig of the run
+    OUT/results.json                history (loss per logged step, validation metrics), final test metrics, timings
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import time
 from pathlib import Path
@@ -25,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gatejax import fisheye
-from gatejax.checkpoint import clean_json
+from gatejax.checkpoint import CheckpointError, clean_json
 from gatejax.corners import checkpoint as ck
 from gatejax.corners import decode as D
 from gatejax.corners import metrics as CM
@@ -37,6 +41,7 @@ from gatejax.data import batching
 
 Log = Callable[[str], None]
 LOG_EVERY = 10
+LATEST = "latest"  # OUT/latest/<step>: the training checkpoint (resume point)
 
 
 def batch_of(ds, indices: np.ndarray) -> dict[str, np.ndarray]:
@@ -101,60 +106,196 @@ def assess(variables, config: CT.CornerConfig, ds, indices: np.ndarray, radius_p
     return {**result, **CM.summarise(counts), "radius_px": radius_px}
 
 
-def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every: int = 0,
-          eval_images: int = 200, log: Log = lambda s: None, camera: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Train ``steps`` Adam steps on ``data.train``; validate on up to ``eval_images`` of
-    ``data.val`` every ``eval_every`` steps (0: at the end only), writing the checkpoint each
-    time; returns (and writes) ``results.json``'s dict."""
+class ResumeError(CheckpointError):
+    """A run folder that holds another run (other settings or data) or one that cannot be resumed."""
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+    """``"name: saved -> wanted"`` for every (nested, dotted) key whose values differ."""
+    a, b = _flat(saved), _flat(wanted)
+    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def run_settings(config: CT.CornerConfig, data, steps: int, eval_every: int, eval_images: int) -> dict[str, Any]:
+    """What fixes a run's result, and must agree for a resume: the config, the number of
+    steps (the schedule's length), the validation plan and the data's fingerprint."""
+    return {"config": config.to_dict(), "steps": int(steps), "eval_every": int(eval_every),
+            "eval_images": int(eval_images), "data_fingerprint": data.fingerprint}
+
+
+def clear(out: str | Path) -> None:
+    """Remove a run's files from ``out`` (its checkpoints, config and results); other files stay."""
+    import shutil
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    for p in out.iterdir() if out.is_dir() else ():
+        if p.is_dir() and (p.name == LATEST or p.name.isdigit()):
+            shutil.rmtree(p)
+        elif p.name in ("config.json", "results.json"):
+            p.unlink()
+
+
+def _refuse(out: Path, diff: list[str], what: str, data_path: str | None = None):
+    raise ResumeError(f"{out} holds a run with other {what} ({'; '.join(diff)}"
+                      + (f"; its data: {data_path}" if data_path else "")
+                      + "); rerun with the same arguments, or use another --out, or --force to start over")
+
+
+def _resume(out: Path, settings: dict[str, Any]) -> tuple[CT.CornerState | None, dict[str, Any] | None]:
+    """The state and metadata to continue from, ``(None, None)`` for a fresh start."""
+    latest = out / LATEST
+    if not (latest.is_dir() and any(p.name.isdigit() for p in latest.iterdir())):
+        if (out / "results.json").exists():
+            raise ResumeError(f"{out} holds a finished run without a resume checkpoint ({out / LATEST} missing: "
+                              "written before resume existed); use another --out, or --force to start over")
+        if (out / "config.json").exists():  # killed before its first checkpoint: nothing to lose
+            try:
+                saved = json.loads((out / "config.json").read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise ResumeError(f"{out / 'config.json'} is corrupted ({e}); use --force to start over") from None
+            diff = differences(saved, settings["config"])
+            if diff:
+                _refuse(out, diff, "settings")
+        return None, None
+    state, _, meta = ck.restore_training(latest)
+    diff = differences(meta.get("settings", {}), settings)
+    if diff:
+        if all(d.startswith("data_fingerprint") for d in diff):
+            _refuse(out, diff, "data", meta.get("data"))
+        _refuse(out, diff, "settings")
+    return state, meta
+
+
+def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every: int = 0,
+          eval_images: int = 200, log: Log = lambda s: None, camera: dict[str, Any] | None = None,
+          checkpoint_every: int = 100, progress: bool = False, force: bool = False,
+          on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Train ``steps`` Adam steps on ``data.train`` (or resume them); returns (and writes)
+    ``results.json``'s dict.
+
+    Validates on up to ``eval_images`` of ``data.val`` every ``eval_every`` steps (0: at the
+    end only), writing the inference checkpoint ``OUT/<step>`` each time. The training state
+    (weights, Adam, step, rng) and the history go to ``OUT/latest`` every
+    ``checkpoint_every`` steps, at every validation and at the end. Called again on the same
+    ``out`` with the same settings (:func:`run_settings`), it continues from ``OUT/latest``;
+    the batch order depends only on ``(seed, epoch)`` and the augmentation keys on
+    ``(rng, step)``, so the result is the uninterrupted run's, bit for bit. Other settings
+    or data raise :class:`ResumeError` naming what differs; ``force`` starts over. A
+    finished run is returned as it is. ``progress``: a tqdm bar (else a ``log`` line every
+    ``LOG_EVERY`` steps); ``on_step(step)`` after every step (tests interrupt there).
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
     ds = data.ds
     bs = config.train.batch_size
     steps_per_epoch = batching.num_batches(len(data.train), bs)
     if steps_per_epoch < 1:
         raise ValueError(f"batch size {bs} is larger than the training split ({len(data.train)} samples)")
+    if checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
+    settings = run_settings(config, data, steps, eval_every, eval_images)
+    if force:
+        clear(out)
+    state, meta = _resume(out, settings)
+    if meta is not None and meta.get("finished"):
+        log(f"{out}: run already finished ({meta['steps']} steps)")
+        results = out / "results.json"
+        return json.loads(results.read_text()) if results.exists() else _result(meta, out)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config.to_dict(), indent=1))
-    state = CT.create_state(jax.random.PRNGKey(config.train.seed), config, steps_per_epoch, total_steps=steps)
+    if state is None:
+        state = CT.create_state(jax.random.PRNGKey(config.train.seed), config, steps_per_epoch, total_steps=steps)
+        cam = camera or (fisheye.camera_to_dict(ds.camera) if ds.camera is not None else None)
+        meta = {"settings": settings, "steps": int(steps), "data": str(data.root), "camera": cam,
+                "train_samples": len(data.train), "history": [], "validations": [], "window": [],
+                "wall_s": 0.0, "cpu_s": 0.0, "finished": False}
+    else:
+        log(f"resuming {out} at step {int(state.step)} of {steps}")
     val = np.asarray(data.val[:eval_images] if len(data.val) else data.train[:eval_images])
-    cam = camera or (fisheye.camera_to_dict(ds.camera) if ds.camera is not None else None)
-    history, validations = [], []
+    meta["val_samples_assessed"] = len(val)
     t0, cpu0 = time.perf_counter(), time.process_time()
-    step, epoch, window = 0, 0, []
+    wall0, cpu_before = meta["wall_s"], meta["cpu_s"]
+    window: list[dict[str, Any]] = list(meta["window"])  # metrics since the last log entry
+    step = step0 = int(state.step)
+
+    def clock():
+        meta["wall_s"] = wall0 + time.perf_counter() - t0
+        meta["cpu_s"] = cpu_before + time.process_time() - cpu0
+
+    def checkpoint():
+        clock()
+        meta["window"] = [{k: float(v) for k, v in w.items()} for w in window]
+        ck.save_training(out / LATEST, state, config, steps_per_epoch, steps, meta)
 
     def validate():
+        clock()
         v = assess(state.variables, config, ds, val)
-        v.update(step=step, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - cpu0)
-        validations.append(v)
+        v.update(step=step, wall_s=meta["wall_s"], cpu_s=meta["cpu_s"])
+        meta["validations"].append(v)
         log(f"step {step}: val loss {v['loss']:.3f} (heatmap {v['heatmap']:.3f}, paf {v['paf']:.3f}); corners "
             f"error {v['corner_error_mean_px']:.2f} px (median {v['corner_error_median_px']:.2f}), P "
             f"{v['corner_precision']:.3f} R {v['corner_recall']:.3f}; gates P {v['gate_precision']:.3f} "
             f"R {v['gate_recall']:.3f} ({v['gates_detected']}/{v['gates_labelled']})")
-        ck.save(out, state.variables, config, step, {"camera": cam, "data": data.root,
+        ck.save(out, state.variables, config, step, {"camera": meta["camera"], "data": str(data.root),
                                                      "data_fingerprint": data.fingerprint, "validation": v})
 
-    while step < steps:
-        for idx in batching.batches(len(data.train), bs, config.train.seed, epoch):
-            if step >= steps:
-                break
-            state, m = CT.train_step(state, batch_of(ds, data.train[idx]))
-            window.append(m)
-            step += 1
-            if step % LOG_EVERY == 0 or step == steps:
-                mean = {k: float(np.mean([float(w[k]) for w in window])) for k in window[0]}
-                history.append({"step": step, **mean, "wall_s": time.perf_counter() - t0})
-                log(f"step {step}/{steps}: loss {mean['loss']:.3f} (heatmap {mean['heatmap']:.3f}, paf "
-                    f"{mean['paf']:.3f}) lr {mean['learning_rate']:.2e}  {step / (time.perf_counter() - t0):.2f} steps/s")
-                window = []
-            if eval_every and step % eval_every == 0 and step < steps:
-                validate()
-        epoch += 1
+    bar = tqdm(total=steps, initial=step, desc="corner steps", disable=not progress, dynamic_ncols=True,
+               leave=False)
+    try:
+        while step < steps:
+            epoch, done = divmod(step, steps_per_epoch)
+            for idx in itertools.islice(batching.batches(len(data.train), bs, config.train.seed, epoch), done, None):
+                state, m = CT.train_step(state, batch_of(ds, data.train[idx]))
+                window.append(m)
+                step += 1
+                bar.update(1)
+                if step % LOG_EVERY == 0 or step == steps:
+                    mean = {k: float(np.mean([float(w[k]) for w in window])) for k in window[0]}
+                    clock()
+                    meta["history"].append({"step": step, **mean, "wall_s": meta["wall_s"]})
+                    window = []
+                    bar.set_postfix({k: f"{mean[k]:.3g}" for k in ("loss", "heatmap", "paf")}, refresh=False)
+                    if not progress:
+                        log(f"step {step}/{steps}: loss {mean['loss']:.3f} (heatmap {mean['heatmap']:.3f}, paf "
+                            f"{mean['paf']:.3f}) lr {mean['learning_rate']:.2e}  "
+                            f"{(step - step0) / (time.perf_counter() - t0):.2f} steps/s")
+                validated = bool(eval_every) and step % eval_every == 0 and step < steps
+                if validated:
+                    validate()
+                if validated or step % checkpoint_every == 0:
+                    checkpoint()
+                if on_step is not None:
+                    on_step(step)
+                if step >= steps:
+                    break
+    finally:
+        bar.close()
     validate()
-    result = {"config": config.to_dict(), "steps": steps, "data": data.root, "train_samples": len(data.train),
-              "val_samples_assessed": len(val), "history": history, "validations": validations,
-              "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0,
-              "devices": [str(d) for d in jax.devices()]}
+    meta["finished"] = True
+    checkpoint()
+    result = _result(meta, out)
     (out / "results.json").write_text(json.dumps(clean_json(result), indent=1))
     return result
+
+
+def _result(meta: dict[str, Any], out: Path) -> dict[str, Any]:
+    s = meta["settings"]
+    return {"config": s["config"], "steps": meta["steps"], "data": meta["data"],
+            "data_fingerprint": s["data_fingerprint"], "eval_every": s["eval_every"],
+            "train_samples": meta["train_samples"], "val_samples_assessed": meta["val_samples_assessed"],
+            "history": meta["history"], "validations": meta["validations"], "wall_s": meta["wall_s"],
+            "cpu_s": meta["cpu_s"], "devices": [str(d) for d in jax.devices()]}
 
 
 def throughput(variables, config: CT.CornerConfig, frames: Sequence[np.ndarray], repeats: int = 100) -> dict[str, float]:
