@@ -103,11 +103,15 @@ def _n_blocks(params) -> int:
     return sum(1 for k in params if k.startswith("conv"))
 
 
-def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], conv=None) -> tuple[jax.Array, Any]:
+def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], conv=None,
+                block=None) -> tuple[jax.Array, Any]:
     """As :func:`gatejax.model.apply_train`: ((B, R, C, 5), new batch_stats).
 
     ``conv(x, kernel)``: the 3x3 'SAME' NHWC/HWIO convolution (default XLA's; the oneDNN
-    backend passes :func:`gatejax.onednn.conv3x3`).
+    backend passes :func:`gatejax.onednn.conv3x3`). ``block(x, kernel, bias, scale, shift,
+    pool) -> (out, mean, var)``: a whole block instead (conv + bias, BatchNorm + ReLU, then the
+    max-pool if ``pool``; ``mean``/``var`` the batch moments of conv + bias, for the running
+    averages), e.g. :func:`gatejax.onednn.block_train`; ``conv`` is then unused.
     """
     conv_fn = _conv if conv is None else conv
     params, stats = variables["params"], variables["batch_stats"]
@@ -117,15 +121,18 @@ def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], 
     blocks = _n_blocks(params)
     for i in range(blocks):
         conv, bn = params[f"conv{i}"], params[f"bn{i}"]
-        x = conv_fn(x, conv["kernel"]) + conv["bias"]
-        mean, var = _moments(x)
-        x = bn_relu_train(x, bn["scale"], bn["bias"], mean, var)
+        if block is not None:
+            x, mean, var = block(x, conv["kernel"], conv["bias"], bn["scale"], bn["bias"], i < blocks - 1)
+        else:
+            x = conv_fn(x, conv["kernel"]) + conv["bias"]
+            mean, var = _moments(x)
+            x = bn_relu_train(x, bn["scale"], bn["bias"], mean, var)
         old = stats[f"bn{i}"]
         new_stats[f"bn{i}"] = {
             "mean": m * old["mean"] + (1 - m) * jax.lax.stop_gradient(mean),
             "var": m * old["var"] + (1 - m) * jax.lax.stop_gradient(var),
         }
-        if i < blocks - 1:
+        if i < blocks - 1 and block is None:
             x = max_pool_2x2(x)
     return _head(params, x, grid), new_stats
 

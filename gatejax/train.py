@@ -430,7 +430,9 @@ def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
             if kernels == "fastconv":
                 from gatejax import fastconv
 
-                return functools.partial(fastconv.apply_train, conv=onednn.conv3x3)
+                # whole blocks (conv, BatchNorm + ReLU, pool) unless GATEJAX_ONEDNN_FUSED=0: convs only
+                block = onednn.block_train if onednn.fused_blocks() else None
+                return functools.partial(fastconv.apply_train, conv=onednn.conv3x3, block=block)
             return onednn.flax_apply_train
         import warnings
 

@@ -3,12 +3,16 @@
 ``TrainConfig(conv_backend="onednn")`` trains with them (``gatejax.train``); the library is
 compiled on first use (:mod:`gatejax.onednn.build`) and, when oneDNN or a compiler is missing,
 :func:`availability` says why and training stays on XLA's convolutions. Same math as
-``lax.conv_general_dilated`` within float32 round-off (``tests/test_onednn_backend.py``).
+``lax.conv_general_dilated`` within float32 round-off (``tests/test_onednn_backend.py``). With
+``kernels="fastconv"`` the train step's blocks also run BatchNorm, ReLU and pooling in oneDNN
+(:mod:`gatejax.onednn.fused`, ``tests/test_onednn_fused.py``).
 """
 
 from gatejax.onednn.build import BackendUnavailable, UnavailableWarning
 from gatejax.onednn.conv import (availability, conv3x3, conv3x3_bias_relu, conv_general_dilated, flax_apply_train, load,
                                  supported)
+from gatejax.onednn.fused import block_train, bn_relu_pool
+from gatejax.onednn.fused import enabled as fused_blocks
 
-__all__ = ["BackendUnavailable", "availability", "conv3x3", "conv3x3_bias_relu", "conv_general_dilated", "flax_apply_train", "load",
-           "supported", "UnavailableWarning"]
+__all__ = ["BackendUnavailable", "availability", "block_train", "bn_relu_pool", "conv3x3", "conv3x3_bias_relu", "conv_general_dilated", "flax_apply_train", "fused_blocks",
+           "load", "supported", "UnavailableWarning"]

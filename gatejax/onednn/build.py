@@ -1,4 +1,4 @@
-"""Find oneDNN and a C++ compiler, and build ``csrc/conv_ffi.cpp`` into a cached shared library.
+"""Find oneDNN and a C++ compiler, and build ``csrc/*.cpp`` into a cached shared library.
 
 Where oneDNN comes from, in this order:
 
@@ -13,7 +13,7 @@ Where oneDNN comes from, in this order:
 
 The compiler is ``$CXX`` or ``g++``. The library lands in ``$GATEJAX_ONEDNN_CACHE`` or
 ``<repository>/.cache/onednn_ffi/`` (``~/.cache/gatejax/onednn_ffi`` when the package is not in
-a writable checkout), named by a hash of the source, the compiler's version, the flags, the
+a writable checkout), named by a hash of the sources (``csrc/*.cpp``, ``*.h``), the compiler's version, the flags, the
 jaxlib version, the oneDNN library found (path, size, mtime) and its headers' version, so a
 changed source, compiler or oneDNN rebuilds. The compile runs under ``nice`` (about 30 s on one core); concurrent builds
 write to temporary names and rename.
@@ -32,7 +32,9 @@ import tempfile
 import time
 from pathlib import Path
 
-SOURCE = Path(__file__).resolve().parent / "csrc" / "conv_ffi.cpp"
+CSRC = Path(__file__).resolve().parent / "csrc"
+# the convolutions (conv_ffi.cpp) and the BatchNorm + ReLU + pool of a train block (block_ffi.cpp)
+SOURCES = (CSRC / "conv_ffi.cpp", CSRC / "block_ffi.cpp")
 CXXFLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared")
 # (runtime wheel, headers wheel), preferred first; see the module docstring
 WHEELS = (("onednn-cpu-gomp", "onednn-devel-cpu-gomp"), ("onednn", "onednn-devel"))
@@ -123,11 +125,12 @@ def build(rebuild: bool = False) -> dict:
     ffi_include = jax.ffi.include_dir()
     lib = Path(dnnl["library"])
     st = lib.stat()
-    compile_args = [*CXXFLAGS, "-I", ffi_include, "-I", dnnl["include_dir"], str(SOURCE)]
+    compile_args = [*CXXFLAGS, "-I", ffi_include, "-I", dnnl["include_dir"], *map(str, SOURCES)]
     # DT_RPATH (not RUNPATH): libdnnl's own dependencies (libtbb, libsycl ...) resolve from there too
     link_args = ["-L", dnnl["lib_dir"], "-l:libdnnl.so.3", f"-Wl,--disable-new-dtags,-rpath,{dnnl['lib_dir']}"]
     version_h = Path(dnnl["include_dir"]) / "oneapi" / "dnnl" / "dnnl_version.h"
-    key_parts = [SOURCE.read_text(), version, jaxlib.__version__, *compile_args, *link_args,
+    sources = [f.read_text() for f in sorted(CSRC.iterdir()) if f.suffix in (".cpp", ".h")]  # headers too
+    key_parts = [*sources, version, jaxlib.__version__, *compile_args, *link_args,
                  str(lib), str(st.st_size), str(st.st_mtime_ns),
                  version_h.read_text() if version_h.exists() else "no dnnl_version.h"]
     key = hashlib.sha256("\0".join(key_parts).encode()).hexdigest()[:16]
@@ -150,12 +153,12 @@ def build(rebuild: bool = False) -> dict:
                               timeout=900)
     except (OSError, subprocess.SubprocessError) as e:
         Path(tmp).unlink(missing_ok=True)
-        raise BackendUnavailable(f"compiling {SOURCE.name} failed: {e}") from None
+        raise BackendUnavailable(f"compiling {CSRC.name}/*.cpp failed: {e}") from None
     if proc.returncode != 0:
         Path(tmp).unlink(missing_ok=True)
         lines = proc.stderr.splitlines()
         first = next((line for line in lines if "error" in line), (lines or ["no output"])[0])
-        raise BackendUnavailable(f"compiling {SOURCE.name} failed: {first.strip()}")
+        raise BackendUnavailable(f"compiling {CSRC.name}/*.cpp failed: {first.strip()}")
     os.replace(tmp, path)
     info.update(built=True, build_s=time.perf_counter() - t0)
     return info

@@ -39,6 +39,9 @@ TARGETS = {  # ffi target name -> symbol in the library
     "gatejax_onednn_conv_bwd_data": "GatejaxOnednnConvBwdData",
     "gatejax_onednn_conv_bwd_weights": "GatejaxOnednnConvBwdWeights",
     "gatejax_onednn_conv_bias_relu": "GatejaxOnednnConvBiasRelu",
+    # BatchNorm + ReLU (+ pool) of a train block and its backward (gatejax.onednn.fused)
+    "gatejax_onednn_bn_relu_pool_fwd": "GatejaxOnednnBnReluPoolFwd",
+    "gatejax_onednn_bn_relu_pool_bwd": "GatejaxOnednnBnReluPoolBwd",
 }
 DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
 

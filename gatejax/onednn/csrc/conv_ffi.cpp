@@ -23,9 +23,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstdio>
-#include <cstdlib>
 #include <cstring>
-#include <new>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -34,29 +32,20 @@
 #include <unordered_map>
 #include <vector>
 
+#include "common.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
+using namespace gatejax_onednn;
 using dnnl::memory;
 using tag = memory::format_tag;
 using dt = memory::data_type;
 
 // kFwdBiasRelu: relu(conv(x, w) + b), inference only (forward_inference, bias and a ReLU post-op)
 enum Direction { kFwd = 0, kBwdData = 1, kBwdWeights = 2, kFwdBiasRelu = 3 };
-
-dnnl::engine& cpu_engine() {
-  static dnnl::engine eng(dnnl::engine::kind::cpu, 0);
-  return eng;
-}
-
-// One stream per calling thread (XLA may run independent custom calls concurrently).
-dnnl::stream& thread_stream() {
-  thread_local dnnl::stream strm(cpu_engine());
-  return strm;
-}
 
 struct Shape {
   int64_t n, h, w, ic, oc;
@@ -154,29 +143,6 @@ std::shared_ptr<const Plan> get_plan(Direction dir, const Shape& s) {
   return cache.emplace(key, plan).first->second;
 }
 
-// A 64-byte aligned buffer that only grows: per calling thread, for the scratchpad and the
-// reordered weights, so that a call allocates nothing once its thread has seen the shape.
-class Buffer64 {
- public:
-  ~Buffer64() { std::free(ptr_); }
-  void* get(size_t bytes) {
-    if (bytes > size_) {
-      std::free(ptr_);
-      size_ = (bytes + 63) / 64 * 64;
-      ptr_ = std::aligned_alloc(64, size_);
-      if (ptr_ == nullptr) {
-        size_ = 0;
-        throw std::bad_alloc();
-      }
-    }
-    return ptr_;
-  }
-
- private:
-  void* ptr_ = nullptr;
-  size_t size_ = 0;
-};
-
 // One convolution on raw pointers. a, b (, c): the inputs (see the handlers), out: the result.
 void run_one(Direction dir, const Plan& p, const float* a, const float* b, const float* c, float* out) {
   auto& eng = cpu_engine();
@@ -211,28 +177,6 @@ void run_one(Direction dir, const Plan& p, const float* a, const float* b, const
     if (p.needs_reorder) p.w_reorder.execute(strm, dw, dw_user);
   }
   strm.wait();
-}
-
-std::string dims_str(ffi::Span<const int64_t> d) {
-  std::string s = "(";
-  for (size_t k = 0; k < d.size(); ++k) s += (k ? ", " : "") + std::to_string(d[k]);
-  return s + ")";
-}
-
-// Leading (vmap) dims of an operand of the given core rank; checks every core dim is positive.
-struct Operand {
-  std::vector<int64_t> lead;  // leading dims
-  std::vector<int64_t> core;  // the last `core_rank` dims
-  int64_t core_size = 1;
-};
-
-Operand split(ffi::Span<const int64_t> d, size_t core_rank) {
-  Operand o;
-  if (d.size() < core_rank) throw std::invalid_argument("rank " + std::to_string(d.size()) + " < " + std::to_string(core_rank));
-  o.lead.assign(d.begin(), d.end() - core_rank);
-  o.core.assign(d.end() - core_rank, d.end());
-  for (int64_t v : o.core) o.core_size *= v;
-  return o;
 }
 
 // Runs `dir` once per index of the result's leading dims, broadcasting size-1 leading dims.
