@@ -24,7 +24,8 @@ load from other processes on a shared machine hits them alike. Per worker:
 Medians over steps and rounds; ratios are to ``keras`` (TensorFlow's graph executor with
 oneDNN, ``jit_compile=False``), measured in the same run. Variants of gatejax differ by
 ``XLA_FLAGS``, formulation (``gatejax.fastconv``) or the train step's convolutions
-(``*-onednn``: ``TrainConfig(conv_backend="onednn")``, skipped when it cannot be built); see
+(``*-onednn``: ``TrainConfig(conv_backend="onednn")``, skipped when it cannot be built;
+``-onednn-convs``: ``GATEJAX_ONEDNN_FUSED=0``, only the convolutions in oneDNN); see
 the "Training speed" section of ``benchmarks/README.md``. Peers are skipped with a message when their package is missing
 (``pip install -e .[bench]``).
 """
@@ -53,9 +54,11 @@ WORKERS = {
     "gatejax-fastconv-eigen1": ("jax-fastconv", {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}),
     # TrainConfig(conv_backend="onednn"): the train step's convs by gatejax.onednn; inference stays
     # XLA for gatejax-onednn, and is fastconv's folded eval with fused oneDNN conv+bias+ReLU for
-    # gatejax-fastconv-onednn
+    # gatejax-fastconv-onednn, whose train blocks are whole oneDNN blocks (conv, BatchNorm + ReLU,
+    # pool: gatejax.onednn.fused); -convs keeps only its convolutions in oneDNN (the path before)
     "gatejax-onednn": ("jax-onednn", {}),
-    "gatejax-fastconv-onednn": ("jax-fastconv-onednn", {}),
+    "gatejax-fastconv-onednn": ("jax-fastconv-onednn", {"GATEJAX_ONEDNN_FUSED": "1"}),
+    "gatejax-fastconv-onednn-convs": ("jax-fastconv-onednn", {"GATEJAX_ONEDNN_FUSED": "0"}),
     "pytorch": ("torch", {}),
     "pytorch-1thread": ("torch", {"GATEJAX_BENCH_TORCH_THREADS": "1"}),
     "keras": ("keras", {}),
@@ -146,7 +149,7 @@ class _JaxRunner:
             ok, reason = onednn.availability()
             if not ok:  # measure oneDNN or nothing, not a silent XLA fallback
                 raise RuntimeError(f"oneDNN backend unavailable: {reason}")
-            self.version += f" + {reason}"
+            self.version += f" + {reason}" + (", fused blocks" if fastconv and onednn.fused_blocks() else "")
         config = T.TrainConfig(batch_size=len(batch["images"]), conv_backend=conv_backend)
         if fastconv:
             from gatejax import fastconv as F
