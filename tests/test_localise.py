@@ -178,3 +178,138 @@ def test_script_help(capsys):
     assert localise.main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "--noise-levels" in out and "--drop" in out and "--size" in out
+
+
+# ----------------------------------------------------------------------------- association without the truth
+
+from gatejax import association as A  # noqa: E402
+from gatejax.corners.decode import Gates  # noqa: E402
+
+FLIGHT_10HZ = fl.fly(fl.default_track(), 1, rate_hz=10.0)
+
+
+def _pose(t, shift_m=(0.0, 0.0, 0.0), yaw_off=0.0):
+    f = FLIGHT_10HZ
+    return pnp.camera_pose_of_drone(fisheye.Pose(jnp.asarray(f.position_m[t] + np.asarray(shift_m)),
+                                                 jnp.asarray(f.ypr_rad[t, 0] + yaw_off), *(jnp.asarray(v) for v in f.ypr_rad[t, 1:])))
+
+
+def _view(t, seed=0, sigma_px=1.0):
+    """Frame t's detections: the map gates' corners projected from the true pose, those inside
+    the image, 1 px noise, gates with >= 2 corners in shuffled order; and their true gates."""
+    rng = np.random.default_rng(seed)
+    px, ok = (np.asarray(a) for a in A.predict(CAM64, _pose(t), GATES))
+    on = ok & (px[..., 0] >= 0) & (px[..., 0] <= 159) & (px[..., 1] >= 0) & (px[..., 1] <= 119)
+    seen = rng.permutation(np.flatnonzero(on.sum(-1) >= 2))
+    return px[seen] + sigma_px * rng.normal(size=(len(seen), 4, 2)), on[seen], seen
+
+
+with jax.enable_x64(True):
+    CAM64 = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), CAMERA)
+    GATES = jnp.asarray(fl.default_track(), jnp.float64)
+
+
+@pytest.fixture()
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def test_association_from_the_last_pose_and_without_one(x64):
+    """Four gates in view, detections shuffled: from the last frame's pose the prediction
+    matches them all; without any pose the search finds the same assignment, unambiguous."""
+    px, on, truth = _view(0)
+    assert len(truth) == 4
+    fa = A.associate_frame(CAM64, GATES, px, on, _pose(0, (0.1, -0.1, 0.05), 0.03))
+    assert fa.source == A.PREDICTED and not fa.ambiguous
+    np.testing.assert_array_equal(fa.assignment, truth)
+    assert fa.visible.sum() == on.sum() and fa.rms_px < 2.5
+    for g_idx, d in zip(truth, range(len(truth))):
+        np.testing.assert_allclose(fa.corners_px[g_idx][on[d]], px[d][on[d]])
+    cold = A.associate_frame(CAM64, GATES, px, on, None)
+    assert cold.source == A.SEARCH and not cold.ambiguous
+    np.testing.assert_array_equal(cold.assignment, truth)
+    centre = np.asarray(pnp.camera_center(cold.pose))
+    assert np.linalg.norm(centre - np.asarray(pnp.camera_center(_pose(0)))) < 0.2
+
+
+@pytest.mark.parametrize("prior", ["last pose", "none"])
+def test_a_false_detection_is_rejected(prior, x64):
+    """A fifth gate-like detection where no map gate projects (a real gate's shape moved 25 px)
+    is associated with nothing; the real ones keep their gates."""
+    px, on, truth = _view(70)
+    assert len(truth) >= 2
+    fake = px[:1] + np.array([25.0, 18.0])
+    det_px, det_on = np.concatenate([px, fake]), np.concatenate([on, np.ones((1, 4), bool)])
+    fa = A.associate_frame(CAM64, GATES, det_px, det_on, _pose(69) if prior == "last pose" else None)
+    np.testing.assert_array_equal(fa.assignment, np.r_[truth, -1])
+
+
+def test_a_far_off_last_pose_falls_back_to_the_search(x64):
+    """The last pose 3 m and 80 deg off: the prediction matches nothing that verifies, the
+    search recovers the true assignment and pose."""
+    px, on, truth = _view(0)
+    fa = A.associate_frame(CAM64, GATES, px, on, _pose(0, (3.0, -2.0, 0.5), 1.4))
+    assert fa.source == A.SEARCH and not fa.ambiguous
+    np.testing.assert_array_equal(fa.assignment, truth)
+    assert np.linalg.norm(np.asarray(pnp.camera_center(fa.pose)) - np.asarray(pnp.camera_center(_pose(0)))) < 0.2
+
+
+def test_a_lone_gate_is_ambiguous_without_a_last_pose_and_resolved_with_one(x64):
+    """One gate fits every map gate from either side equally well: without a pose there is no
+    association (never a confident wrong one); with the last pose the nearest reading wins."""
+    px, on, truth = _view(42)
+    assert len(truth) == 1 and on.all()
+    cold = A.associate_frame(CAM64, GATES, px, on, None)
+    assert cold.ambiguous and cold.source == A.NONE and np.all(cold.assignment == -1) and cold.pose is None
+    far = A.associate_frame(CAM64, GATES, px, on, _pose(42, (0.5, 0.5, 0.0), 1.2))  # prediction fails, search ties
+    assert far.source == A.SEARCH and far.ambiguous
+    np.testing.assert_array_equal(far.assignment, truth)
+
+
+def test_too_few_corners_give_no_association(x64):
+    px, on, _ = _view(0)
+    on = on & (np.arange(4) < 1)  # one corner per gate
+    fa = A.associate_frame(CAM64, GATES, px, on, _pose(0))
+    assert fa.source == A.NONE and np.all(fa.assignment == -1) and not fa.visible.any()
+    assert A.associate_frame(CAM64, GATES, np.zeros((0, 4, 2)), np.zeros((0, 4), bool), None).source == A.NONE
+
+
+def test_compare_counts_each_kind_of_error():
+    c = A.compare([np.array([0, 1, -1, 2]), np.array([-1, 3])], [np.array([0, 2, 1, -1]), np.array([-1, 3])])
+    assert (c["correct"], c["wrong_gate"], c["missed"], c["false_accepted"], c["rejected"]) == (2, 1, 1, 1, 1)
+    assert c["frames_wrong"] == 1 and c["wrong_rate"] == pytest.approx(2 / 4)
+    with pytest.raises(ValueError, match="inlier_px"):
+        A.AssociationConfig(inlier_px=0)
+    assert A.AssociationConfig().scaled(720).inlier_px == pytest.approx(4.0 * 4.5)
+
+
+def test_flight_association_is_never_wrong_and_localises_like_the_truths(short_flight, runs):
+    """The 10 Hz lap's renderer corners with 1 px noise and 10 % dropped, each frame's gates
+    (>= 2 corners) as shuffled detections, associated from the known start pose on (the last
+    pose forgotten after 1 s): no detection goes to a wrong gate (the track is nearly
+    point-symmetric and lone gates fit any map gate, so after a loss it rather associates
+    nothing), about half are associated, and PnP on them meets the 0.25 m goal with >= 2 gates."""
+    f, corners = short_flight
+    res = runs["1 px"]
+    with jax.enable_x64(True):
+        px, _ = lo.corrupt(jax.random.PRNGKey(3), jnp.asarray(corners.corners_px, jnp.float64),
+                           jnp.asarray(corners.visible), 1.0, 0.1)
+        px, vis = np.asarray(px), res.visible  # the same draws as the "1 px" run
+        rng = np.random.default_rng(1)
+        dets, truth = [], []
+        for t in range(len(f.time_s)):
+            seen = rng.permutation(np.flatnonzero(vis[t].sum(-1) >= 2))
+            dets.append(Gates(px[t][seen], vis[t][seen], np.ones(len(seen))))
+            truth.append(seen)
+        start = pnp.camera_pose_of_drone(fisheye.Pose(jnp.asarray(f.position_m[0]), *(jnp.asarray(v) for v in f.ypr_rad[0])))
+        found = A.associate_flight(CAM64, f.gates_true, dets, start, max_age=10)
+        c = A.compare(found.assignments, truth)
+        assert c["wrong_gate"] == 0 and c["false_accepted"] == 0, c
+        assert c["recall"] > 0.45, c
+        assert (found.source == A.PREDICTED).sum() > 0.8 * (found.source != A.NONE).sum()
+        from gatejax.corners.flight import localise_detections
+
+        ours = localise_detections(lo.make_localiser(), CAM64, f, found, sigma_px=1.0)
+    s = lo.summarise(ours.estimate, f)
+    assert s["two_or_more_gates"]["frames"] >= 25 and s["two_or_more_gates"]["mean_m"] < 0.25, s

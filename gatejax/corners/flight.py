@@ -47,6 +47,7 @@ class Associated(NamedTuple):
     detections: int  # detected gates (with >= min_agree corners)
     associated: int
     unassociated: int  # agreeing with no map gate: dropped
+    assignments: list  # per frame (D_t,): the map gate of each detection, -1: none (or fewer than min_agree corners)
 
 
 def associate(gates: Sequence[Gates], true_px: np.ndarray, true_visible: np.ndarray, radius_px: float = 4.0,
@@ -56,11 +57,13 @@ def associate(gates: Sequence[Gates], true_px: np.ndarray, true_visible: np.ndar
     t_count, g_count = true_px.shape[:2]
     out_px = np.zeros((t_count, g_count, 4, 2), np.float64)
     out_vis = np.zeros((t_count, g_count, 4), bool)
-    errors, detections, associated = [], 0, 0
+    errors, detections, associated, assignments = [], 0, 0, []
     for t, det in enumerate(gates):
-        keep = det.present.sum(1) >= min_agree
+        keep = np.asarray(det.present).sum(1) >= min_agree
         d_px, d_on = np.asarray(det.corners_px, np.float64)[keep], np.asarray(det.present, bool)[keep]
         detections += len(d_px)
+        assignment = np.full(len(keep), -1)
+        assignments.append(assignment)
         if not len(d_px):
             continue
         dist = np.linalg.norm(d_px[:, None] - true_px[t][None], axis=-1)  # (D, G, 4)
@@ -74,10 +77,11 @@ def associate(gates: Sequence[Gates], true_px: np.ndarray, true_visible: np.ndar
                 continue
             used_d.add(i)
             used_g.add(g)
+            assignment[np.flatnonzero(keep)[i]] = g
             out_px[t, g], out_vis[t, g] = d_px[i], d_on[i]
             errors += list(dist[i, g][d_on[i]])
         associated += len(used_d)
-    return Associated(out_px, out_vis, np.asarray(errors), detections, associated, detections - associated)
+    return Associated(out_px, out_vis, np.asarray(errors), detections, associated, detections - associated, assignments)
 
 
 def localise_detections(run, camera, flight, found: Associated, sigma_px: float, use_last_pose: bool = True,
