@@ -27,6 +27,15 @@ goes to the gate whose true corners agree with >= 2 of its corners within 4 px;
 ``gatejax.corners.flight.associate``) and localised like the oracle corners, with PnP's
 covariance scaled by the detector's measured corner error: the ``detector`` table.
 
+``--association predicted`` associates without the truth (``gatejax.association``): each
+frame's gates (>= 2 corners) go to map gates by matching the map projected from the last
+pose (extrapolated at constant velocity), verified by PnP, with a search over hypotheses
+after a loss; ambiguous frames (a lone gate, the nearly point-symmetric track) stay
+unassociated. It adds the ablation "association without the truth" (the configured
+corners, shuffled per frame) and, with ``--corners-checkpoint``, associates the detector's
+gates the same way; both report how often the association is wrong against the truth
+(a detection put in another gate's slot, or a false one accepted) and how many it misses.
+
 Outputs in ``--out``: ``results.json`` (config, every table), ``trajectory.png`` (top view
 and height: truth, PnP per frame, fused; like the thesis's trajectory comparison),
 ``errors.png`` (error over time with the gates used) and ``sources.png`` (error against
@@ -85,7 +94,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("results/localise"), help="output folder")
     p.add_argument("--corners-checkpoint", type=Path, default=None,
                    help="a corner-detector checkpoint (experiments.train_corners): also localise from its "
-                        "corners on rendered frames (oracle association)")
+                        "corners on rendered frames (associated as --association says)")
+    p.add_argument("--association", choices=("oracle", "predicted"), default="oracle",
+                   help="how detections go to map gates: the truth's, or predicted from the last pose "
+                        "without the truth (gatejax.association; adds an ablation row)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     if not 1 <= args.laps <= 20:
@@ -158,6 +170,10 @@ def run_studies(args):
                 row["breakdown"] = lo.breakdown(res.estimate, flight, corners, res.visible)
             report["noise" if study == "noise" else "ablations"].append(row)
             results[(study, name)] = res
+        if args.association == "predicted":
+            row, res = association_study(args, run, cam64, flight, corners, key)
+            report["ablations"].append(row)
+            results[("ablation", row["setting"])] = res
         if args.corners_checkpoint is not None:
             report["detector"], results[("detector", "detector")] = detector_study(
                 args, detector, run, cam64, camera, flight, corners)
@@ -168,6 +184,61 @@ def run_studies(args):
                         "frames_with_4_or_more_corners_in_view": int((corners.visible.sum((1, 2)) >= 4).sum()),
                         "mean_gates_in_view": float(corners.visible.any(-1).sum(-1).mean())}
     return report, (flight, corners, main, results)
+
+
+ASSOCIATION = "association without the truth (predicted from the last pose)"
+
+
+def associate(args, cam64, flight, detections):
+    """``gatejax.association.associate_flight`` of per-frame detections from the flight's
+    start pose (the last pose forgotten after 1 s), thresholds scaled to ``--size``."""
+    import jax.numpy as jnp
+
+    from gatejax import association as A
+    from gatejax import fisheye, pnp
+
+    start = pnp.camera_pose_of_drone(fisheye.Pose(jnp.asarray(flight.position_m[0], jnp.float64),
+                                                  *(jnp.asarray(v, jnp.float64) for v in flight.ypr_rad[0])))
+    return A.associate_flight(cam64, flight.gates_true, detections, start, A.AssociationConfig().scaled(args.size[0]),
+                              max_age=max(1, round(args.rate)), progress=progress_bar(args, "association"))
+
+
+def association_counts(found, reference) -> dict:
+    """How the association went against ``reference`` assignments (the truth's)."""
+    from gatejax import association as A
+
+    c = A.compare(found.assignments, reference)
+    c["frames_by_source"] = {name: int((found.source == i).sum()) for i, name in enumerate(A.SOURCES)}
+    c["frames_ambiguous"] = int(found.ambiguous.sum())
+    return c
+
+
+def association_study(args, run, cam64, flight, corners, key):
+    """The configured corners (noise, drops: the same draws as the ablations) as shuffled
+    per-frame detections, associated without the truth, then PnP and the filter."""
+    import jax.numpy as jnp
+
+    from gatejax import localise as lo
+    from gatejax.corners.decode import Gates
+    from gatejax.corners.flight import localise_detections
+
+    px, vis = lo.corrupt(key, jnp.asarray(corners.corners_px, jnp.float64), jnp.asarray(corners.visible),
+                         args.sigma, args.drop)
+    px, vis = np.asarray(px), np.asarray(vis)
+    rng = np.random.default_rng(args.seed)
+    detections, truth = [], []
+    for t in range(len(px)):
+        seen = rng.permutation(np.flatnonzero(vis[t].sum(-1) >= 2))
+        detections.append(Gates(px[t][seen], vis[t][seen], np.ones(len(seen))))
+        truth.append(seen)
+    t0 = time.perf_counter()
+    found = associate(args, cam64, flight, detections)
+    seconds = time.perf_counter() - t0
+    res = localise_detections(run, cam64, flight, found, sigma_px=max(args.sigma, 1e-3))
+    row = {"setting": ASSOCIATION, "sigma_px": args.sigma, "drop_prob": args.drop,
+           "association": {**association_counts(found, truth), "ms_per_frame": 1e3 * seconds / len(px)},
+           "pnp": lo.summarise(res.estimate, flight), "fused": lo.fused_summary(res, flight)}
+    return row, res
 
 
 def load_detector(args):
@@ -196,8 +267,14 @@ def detector_study(args, detector, run, cam64, camera, flight, corners):
     found = cfl.associate(gates, corners.corners_px, corners.visible)
     err = found.errors_px
     rms = float(np.sqrt(np.mean(err**2) / 2)) if err.size else 1.0  # per coordinate
-    res = cfl.localise_detections(run, cam64, flight, found, sigma_px=rms)
-    row = {"checkpoint": str(args.corners_checkpoint), "step": step, "frames": len(frames),
+    association = {"kind": "oracle"}
+    if args.association == "predicted":  # the oracle's association is the truth it is scored against
+        ours = associate(args, cam64, flight, gates)
+        association = {"kind": "predicted", **association_counts(ours, found.assignments)}
+        res = cfl.localise_detections(run, cam64, flight, ours, sigma_px=rms)
+    else:
+        res = cfl.localise_detections(run, cam64, flight, found, sigma_px=rms)
+    row = {"checkpoint": str(args.corners_checkpoint), "step": step, "frames": len(frames), "association": association,
            "batch_detect_ms_per_frame": 1e3 * seconds / len(frames),
            "detections": found.detections, "associated": found.associated, "unassociated": found.unassociated,
            "true_corners_visible": int(corners.visible.sum()), "corners_used": int(found.visible.sum()),
@@ -206,6 +283,15 @@ def detector_study(args, detector, run, cam64, camera, flight, corners):
                                if err.size else {}),
            "pnp": lo.summarise(res.estimate, flight), "fused": lo.fused_summary(res, flight)}
     return row, res
+
+
+def print_association(name: str, c: dict) -> None:
+    f = c["frames_by_source"]
+    print(f"{name}: {c['correct']} detections right, {c['wrong_gate']} in a wrong gate's slot, "
+          f"{c['false_accepted']} false ones accepted ({100 * c['wrong_rate']:.1f} % wrong), {c['missed']} missed "
+          f"(recall {c['recall']:.2f}), {c['rejected']} rejected that the truth rejects too; frames: "
+          f"{f['predicted']} predicted, {f['search']} by search, {f['none']} none ({c['frames_ambiguous']} ambiguous), "
+          f"{c['frames_wrong']} with a wrong association")
 
 
 def _fmt(stats: dict, key: str = "mean_m") -> str:
@@ -231,15 +317,20 @@ def print_report(report, args) -> None:
         p, fz = r["pnp"], r["fused"]
         print(f"| {r['setting']} | {p['pose_found']}/{p['frames']} | {_fmt(p['two_or_more_gates'])} | {_fmt(p['all'])} | "
               f"{_fmt(p['all'], 'max_m')} | {_fmt(fz['all_frames'])} |")
+    for r in report["ablations"]:
+        if "association" in r:
+            print_association(r["setting"], r["association"])
     if "detector" in report:
         d = report["detector"]
         e = d["corner_error_px"]
         print(f"\ncorner detector {d['checkpoint']} (step {d['step']}), oracle association: {d['detections']} gates "
-              f"detected in {d['frames']} frames, {d['associated']} associated ({d['unassociated']} dropped); "
+              f"detected in {d['frames']} frames, {d['associated']} associated by the truth ({d['unassociated']} dropped); "
               f"{d['corners_used']} corners used of {d['true_corners_visible']} visible; corner error "
               + (f"mean {e['mean']:.2f} / median {e['median']:.2f} / p90 {e['p90']:.2f} px" if e else "-"))
+        if d["association"]["kind"] == "predicted":
+            print_association("detector, " + ASSOCIATION, d["association"])
         p, fz = d["pnp"], d["fused"]
-        print(f"| detector | PnP frames {p['pose_found']}/{p['frames']} | PnP mean, >= 2 gates {_fmt(p['two_or_more_gates'])} "
+        print(f"| detector ({d['association']['kind']} association) | PnP frames {p['pose_found']}/{p['frames']} | PnP mean, >= 2 gates {_fmt(p['two_or_more_gates'])} "
               f"| PnP mean, all {_fmt(p['all'])} | fused mean, >= 2 gates {_fmt(fz['two_or_more_gates'])} "
               f"| fused mean, every frame {_fmt(fz['all_frames'])} |")
     b = report["breakdown"]

@@ -9,7 +9,9 @@
   corners within ``radius_px`` (greedy, most agreeing first). PnP then uses every corner
   of the associated detection, outliers included; detections that agree with no gate are
   counted and dropped. This isolates the corners' accuracy from the data association,
-  which a deployed system must do from the last pose.
+  which a deployed system must do from the last pose (:mod:`gatejax.association`, whose
+  ``associate_flight`` returns the same slots without the truth; the oracle's
+  per-detection ``assignments`` are the reference it is scored against).
 
 Pure (numpy); the progress bar is the caller's.
 """
