@@ -18,7 +18,9 @@ calls (``block_until_ready``), wall and process CPU time:
 3. **whole train steps** (``gatejax.train``'s ``_train_step``, ``kernels=fastconv``, donated
    state, one batch already on the device) on XLA, with oneDNN convs only, and with the fused
    oneDNN blocks: ``--rounds`` interleaved rounds of ``--repeats`` steps each, so load from other
-   processes hits them alike; ratios are to the convs-only step of the same run.
+   processes hits them alike; ratios are to the convs-only step of the same run. Also the
+   minor page faults and the system CPU time per step (``getrusage``): XLA maps its temporary
+   buffers afresh for every execution, and the kernel zero-fills each page on first touch.
 
 Ops timed alone do not add up to a step exactly (XLA fuses across them inside a step, and each
 call pays a dispatch). Needs the oneDNN backend (``pip install -e '.[onednn-cpu]'`` or
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import time
@@ -206,15 +209,23 @@ def step_times(batch: int, repeats: int, rounds: int, rng) -> dict[str, dict[str
     os.environ.pop("GATEJAX_ONEDNN_FUSED")
     walls = {k: [] for k in steps}
     cpus = {k: [] for k in steps}
+    faults = {k: [0, 0.0, 0] for k in steps}  # minor page faults, system CPU s, steps
     for _ in range(rounds):
         for name, holder in steps.items():
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
             for _ in range(repeats):
                 t, c = time.perf_counter(), time.process_time()
                 holder[1], m = holder[0](holder[1], raw)
                 jax.block_until_ready(m)
                 walls[name].append(1e3 * (time.perf_counter() - t))
                 cpus[name].append(1e3 * (time.process_time() - c))
-    return {k: {"ms": statistics.median(walls[k]), "cpu_ms": statistics.median(cpus[k])} for k in steps}
+            r1 = resource.getrusage(resource.RUSAGE_SELF)
+            faults[name][0] += r1.ru_minflt - r0.ru_minflt
+            faults[name][1] += r1.ru_stime - r0.ru_stime
+            faults[name][2] += repeats
+    return {k: {"ms": statistics.median(walls[k]), "cpu_ms": statistics.median(cpus[k]),
+                "minor_faults": faults[k][0] / faults[k][2], "sys_cpu_ms": 1e3 * faults[k][1] / faults[k][2]}
+            for k in steps}
 
 
 def _fmt(v) -> str:
@@ -274,13 +285,15 @@ def main(argv=None) -> int:
     print()
     print(f"Whole train step (kernels=fastconv, batch {args.batch}; {args.rounds} interleaved rounds x {args.repeats}):")
     print()
-    print("| step | wall ms | CPU ms | wall / convs-only | CPU / convs-only | rest (wall - convs) ms |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| step | wall ms | CPU ms | wall / convs-only | CPU / convs-only | rest (wall - convs) ms "
+          "| minor page faults | of the CPU: system ms |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     base = steps["onednn-convs"]
     for name, t in steps.items():
         conv_ms = convs["xla"] if name == "xla" else convs["onednn"]
         print(f"| {name} | {t['ms']:.1f} | {t['cpu_ms']:.1f} | {t['ms'] / base['ms']:.2f} | "
-              f"{t['cpu_ms'] / base['cpu_ms']:.2f} | {t['ms'] - conv_ms:.1f} |")
+              f"{t['cpu_ms'] / base['cpu_ms']:.2f} | {t['ms'] - conv_ms:.1f} | {t['minor_faults']:.0f} | "
+              f"{t['sys_cpu_ms']:.1f} |")
     print(f"load average: {load0:.2f} before, {load1:.2f} after (1-min; {os.cpu_count()} cores)")
     if args.json:
         with open(args.json, "w") as f:
