@@ -397,7 +397,15 @@ def photometric(images: jax.Array, rng: jax.Array, brightness, contrast, saturat
 
     Factors are ``1 + U(-a, a)`` for amplitudes ``a``; a stage whose amplitude is 0 is the
     identity exactly (selected, not multiplied by 1). Jittered values are clipped to [0, 1].
+    With all three amplitudes 0 (the default) the images pass through a ``lax.cond`` without
+    being touched: the selects alone cost four passes over the batch (~10 ms of a ~190 ms
+    oneDNN step). Under ``vmap`` over configurations the cond becomes a select (both sides).
     """
+    active = (jnp.asarray(brightness) > 0) | (jnp.asarray(contrast) > 0) | (jnp.asarray(saturation) > 0)
+    return jax.lax.cond(active, lambda x: _jitter(x, rng, brightness, contrast, saturation), lambda x: x, images)
+
+
+def _jitter(images: jax.Array, rng: jax.Array, brightness, contrast, saturation) -> jax.Array:
     kb, kc, ks = jax.random.split(rng, 3)
     b = images.shape[0]
 
