@@ -59,6 +59,15 @@ filter is tested; the one-detection-per-filter choice is made among the accepted
 Euclidean distance as before. The gate is data, not a static flag: ``inf`` (the
 :func:`default_config`) switches it off and gives exactly the ungated filter.
 
+Crowded detections (optional, ``MapConfig.crowd_radius_px``): a grid network reports one
+gate per cell, and where two gates meet in the image (a far gate seen through or beside a
+near one) its output blends them: centre and distance are off by a multiple of their usual
+error, the same way frame after frame. A detection whose centre has two or more gates of
+the *predicted* map within ``crowd_radius_px`` pixels (:func:`crowded_detections`) is
+therefore fused nowhere and counted as crowded. ``0`` (the :func:`default_config`)
+switches it off; the radius of a trained network is fitted on its validation split
+(``gatejax.detector_noise.fit_crowding``).
+
 Everything is pure ``jax.numpy`` with fixed-size padded arrays: ``lax.scan`` over time,
 ``vmap`` over gates and over independent flights; dtypes follow the inputs.
 """
@@ -559,8 +568,9 @@ def detections_to_world(frame: FrameDetections, camera: fisheye.Camera,
 class Association(NamedTuple):
     """Result of :func:`associate` for G gates and K detections.
 
-    Every valid detection is exactly one of: fused, rejected (by the outlier gate), or
-    unmatched (no gate within the threshold, or its gate took a nearer detection).
+    Every valid detection is exactly one of: fused, rejected (by the outlier gate),
+    crowded (not considered: :func:`crowded_detections`) or unmatched (no gate within the
+    threshold, or its gate took a nearer detection).
     """
 
     det_of_gate: Array  # (G,) int32: index of the detection fused into each gate
@@ -571,6 +581,8 @@ class Association(NamedTuple):
     det_rejected: Array  # (K,) bool: tested and above the outlier gate
     rejected_of_gate: Array  # (G,) int32: detections each gate's filter rejected this frame
     n_rejected: Array  # int32
+    det_crowded: Array = None  # (K,) bool: valid, but crowded (:func:`crowded_detections`)
+    n_crowded: Array = None  # int32
 
 
 def nearest_gate(gate_positions_m: Array, det_positions_m: Array) -> tuple[Array, Array]:
@@ -582,7 +594,7 @@ def nearest_gate(gate_positions_m: Array, det_positions_m: Array) -> tuple[Array
 
 def associate(gate_positions_m: Array, det_positions_m: Array, det_valid: Array,
               threshold_m: Array, innovation_d2: Array | None = None,
-              chi2_threshold: Array = math.inf) -> Association:
+              chi2_threshold: Array = math.inf, crowded: Array | None = None) -> Association:
     """Nearest-gate association (paper: coarse map, nearest by Euclidean distance), with an
     optional outlier gate on the innovation.
 
@@ -594,9 +606,11 @@ def associate(gate_positions_m: Array, det_positions_m: Array, det_valid: Array,
         of its :func:`nearest_gate` (:func:`mahalanobis2`); None: no outlier gate.
       chi2_threshold: a detection whose ``innovation_d2`` is at or above this is rejected;
         ``inf`` (the default) rejects none, whatever the distances (nan included).
+      crowded: ``(K,)`` bool, detections left out (counted as crowded); None: none.
     """
     nearest, d_near = nearest_gate(gate_positions_m, det_positions_m)
-    in_reach = det_valid & (d_near < threshold_m)
+    crowded = jnp.zeros(d_near.shape, bool) if crowded is None else det_valid & crowded
+    in_reach = det_valid & ~crowded & (d_near < threshold_m)
     num_gates = gate_positions_m.shape[0]
     if innovation_d2 is None:
         d2 = jnp.full(d_near.shape, jnp.inf, d_near.dtype)
@@ -618,13 +632,36 @@ def associate(gate_positions_m: Array, det_positions_m: Array, det_valid: Array,
         det_of_gate=det_of_gate,
         gate_mask=gate_mask,
         gate_of_det=jnp.where(fused, nearest, -1).astype(jnp.int32),
-        n_unmatched=jnp.sum(det_valid & ~fused & ~rejected).astype(jnp.int32),
+        n_unmatched=jnp.sum(det_valid & ~fused & ~rejected & ~crowded).astype(jnp.int32),
         det_mahalanobis2=d2,
         det_rejected=rejected,
         rejected_of_gate=jnp.sum(rejected[:, None] & (nearest[:, None] == gate_ids),
                                  axis=0).astype(jnp.int32),
         n_rejected=jnp.sum(rejected).astype(jnp.int32),
+        det_crowded=crowded,
+        n_crowded=jnp.sum(crowded).astype(jnp.int32),
     )
+
+
+# a gate nearer than this is being flown through: its projection sweeps the whole image
+CROWD_MIN_DISTANCE_M = 0.3
+
+
+def crowded_detections(frame: FrameDetections, gates_mean: Array, camera: fisheye.Camera,
+                       radius_px: Array, mount: fisheye.Mount | None = None) -> Array:
+    """``(K,)`` bool: the detection's centre has two or more of the gates ``gates_mean (G, 4)``
+    (the predicted map) within ``radius_px`` pixels, counting the gates that project inside
+    the image from in front of the lens and farther than :data:`CROWD_MIN_DISTANCE_M`.
+    ``radius_px`` 0: none is crowded."""
+    p_cam = fisheye.world_to_camera(gates_mean[:, :3], frame.pose, _mount(mount))
+    px = fisheye.project(camera, p_cam)
+    width, height = camera.size
+    seen = (fisheye.project_valid(camera, p_cam)
+            & (jnp.linalg.norm(p_cam, axis=-1) > CROWD_MIN_DISTANCE_M)
+            & (px[:, 0] >= 0) & (px[:, 0] < width) & (px[:, 1] >= 0) & (px[:, 1] < height))
+    d_px = jnp.linalg.norm(frame.raw[:, None, :2] - px[None, :, :], axis=-1)  # (K, G)
+    near = seen[None, :] & (d_px < jnp.asarray(radius_px, d_px.dtype))
+    return jnp.sum(near, axis=1) >= 2
 
 
 class MapConfig(NamedTuple):
@@ -635,17 +672,20 @@ class MapConfig(NamedTuple):
     gate_threshold_m: Array  # association threshold (see module docstring)
     yaw_period_rad: Array  # pi: gates are symmetric
     innovation_gate_chi2: Array  # outlier gate on y^T S^-1 y (inf: off; see module docstring)
+    crowd_radius_px: Array = 0.0  # crowded detections are not fused (0: off; module docstring)
 
 
 def default_config(frame_rate_hz: float = 50.0,
                    innovation_gate_prob: float | None = None,
-                   noise: NoiseModel | FittedNoise | None = None) -> MapConfig:
+                   noise: NoiseModel | FittedNoise | None = None,
+                   crowd_radius_px: float = 0.0) -> MapConfig:
     """Q: random walk of 0.05 m/sqrt(s) in position and 0.02 rad/sqrt(s) in yaw.
 
     ``innovation_gate_prob``: the outlier gate keeps a detection whose innovation is below
     the chi-square quantile at this probability (4 dof; 0.997 -> 16.01); None: no gate.
     ``noise``: the measurement noise; None: :func:`default_noise` (set for the oracle
     detector); a trained network's is fitted to its errors (:class:`FittedNoise`).
+    ``crowd_radius_px``: :func:`crowded_detections` are not fused (0: off, the oracle's).
     """
     if innovation_gate_prob is None:
         chi2 = jnp.asarray(math.inf)
@@ -658,7 +698,8 @@ def default_config(frame_rate_hz: float = 50.0,
                      noise=default_noise() if noise is None else noise,
                      gate_threshold_m=jnp.asarray(2.25),
                      yaw_period_rad=jnp.asarray(math.pi),
-                     innovation_gate_chi2=chi2)
+                     innovation_gate_chi2=chi2,
+                     crowd_radius_px=jnp.asarray(float(crowd_radius_px)))
 
 
 class StepOutput(NamedTuple):
@@ -676,7 +717,8 @@ def map_step(gates: GaussState, frame: FrameDetections, camera: fisheye.Camera,
     """One frame for a map of G gates: predict all, associate, update the matched ones.
 
     ``gates``: ``mean (G, 4)``, ``cov (G, 4, 4)``. The association uses the back-projected
-    positions in both models; the outlier gate and the update use the world measurement
+    positions in both models, after leaving out the detections crowded among the predicted
+    gates (``config.crowd_radius_px``); the outlier gate and the update use the world measurement
     (model ``"world"``) or the raw network output (model ``"camera"``) of a detection.
     """
     prior = predict(gates, config.Q)
@@ -691,8 +733,9 @@ def map_step(gates: GaussState, frame: FrameDetections, camera: fisheye.Camera,
     nearest, _ = nearest_gate(prior.mean[:, :3], det_world[:, :3])
     d2 = mahalanobis2(z_all, R_all, hx[nearest], projected_cov(prior.cov, H)[nearest],
                       config.yaw_period_rad)
+    crowded = crowded_detections(frame, prior.mean, camera, config.crowd_radius_px, mount)
     assoc = associate(prior.mean[:, :3], det_world[:, :3], det_valid,
-                      config.gate_threshold_m, d2, config.innovation_gate_chi2)
+                      config.gate_threshold_m, d2, config.innovation_gate_chi2, crowded)
     z = z_all[assoc.det_of_gate]
     R = R_all[assoc.det_of_gate]
     post = _update_linearised(prior, z, R, hx, H, assoc.gate_mask, config.yaw_period_rad)

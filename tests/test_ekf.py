@@ -613,3 +613,40 @@ def test_rejection_rate_of_a_consistent_filter_is_one_minus_prob(model):
     print(f"{model}: {rejected} of {n} rejected, expected {expected:.0f} +- {sd:.0f}; mean d2 {d2[tested].mean():.3f}")
     assert abs(rejected - expected) < 4 * sd
     assert abs(d2[tested].mean() - 4.0) < 0.15  # the mean of chi-square(4)
+
+
+def test_crowded_detections_need_two_predicted_gates_near_the_detection():
+    """A detection is crowded when two or more predicted gates project within the radius of
+    its centre (in front of the lens, inside the image, beyond 0.3 m); crowded detections are
+    fused nowhere and counted apart, and radius 0 is the plain filter."""
+    camera = fe.authors_camera((160, 120))
+    pose = fe.Pose(jnp.array([0.0, 0.0, 1.5]), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.0))
+    gates = jnp.array([[3.0, 0.0, 1.5, 0.0],  # ahead
+                       [7.0, 1.0, 1.5, 0.0],  # behind it, ~10 px beside
+                       [2.0, 3.0, 1.5, 0.0],  # far to the left in the image
+                       [-3.0, 0.05, 1.5, 0.0]])  # behind the drone: never counted
+    px = np.asarray(fe.world_to_pixels(camera, gates[:, :3], pose))
+    sep = float(np.linalg.norm(px[0] - px[1]))
+    assert 2.0 < sep < 30.0 and np.linalg.norm(px[0] - px[2]) > 60.0
+    raw = jnp.asarray(np.array([[*px[0], 3.0, 0.0], [*px[2], 4.2, 0.0]]), jnp.float32)
+    frame = ekf.FrameDetections(raw, jnp.ones(2, bool), pose)
+    crowded = jax.jit(ekf.crowded_detections)
+    np.testing.assert_array_equal(crowded(frame, gates, camera, sep + 1.0), [True, False])
+    np.testing.assert_array_equal(crowded(frame, gates, camera, sep - 1.0), [False, False])
+    np.testing.assert_array_equal(crowded(frame, gates, camera, 0.0), [False, False])
+    np.testing.assert_array_equal(crowded(frame, gates, camera, 500.0), [True, True])  # 3 seen gates
+    np.testing.assert_array_equal(crowded(frame, gates[jnp.array([0, 3])], camera, 500.0), [False, False])
+
+    # in the map step: the crowded detection is neither fused nor unmatched
+    init = ekf.initial_map(gates, 0.3, 0.1)
+    world, _ = ekf.detections_to_world(frame, camera)
+    for radius, fused in ((0.0, [True, False, True, False]), (sep + 1.0, [False, False, True, False])):
+        config = ekf.default_config(crowd_radius_px=radius)
+        post, out = jax.jit(ekf.map_step)(init, frame, camera, config)
+        a = out.association
+        np.testing.assert_array_equal(a.gate_mask, fused)
+        assert int(a.n_crowded) == (radius > 0) and bool(a.det_crowded[0]) == (radius > 0)
+        assert int(a.gate_mask.sum() + a.n_unmatched + a.n_rejected + a.n_crowded) == 2
+        moved = np.linalg.norm(np.asarray(post.mean[0, :3] - init.mean[0, :3]))
+        assert (moved > 1e-3) == (radius == 0)
+    assert float(ekf.default_config().crowd_radius_px) == 0.0
