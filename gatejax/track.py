@@ -147,7 +147,9 @@ class Detector:
     ``predict(key, gates_true, poses) -> (T, R, C, 5)`` output grids; ``noise``: the
     measurement noise the filter uses with these detections (``ekf.FittedNoise`` fitted
     to a network's errors, ``gatejax.detector_noise``), None for ``ekf.default_noise``
-    (the oracle's).
+    (the oracle's); ``crowd_radius_px``: the filter does not fuse a detection with two or
+    more predicted gates within this many pixels (``gatejax.ekf.crowded_detections``,
+    fitted to a network by ``gatejax.detector_noise.fit_crowding``); 0: off.
     """
 
     camera: fisheye.Camera
@@ -156,6 +158,7 @@ class Detector:
     predict: Callable[..., Any]
     decode: Callable[..., Any]
     noise: Any = None
+    crowd_radius_px: float = 0.0
 
     def __call__(self, key, gates_true, poses) -> ekf.FrameDetections:
         return self.decode(self.predict(key, gates_true, poses), poses)
@@ -172,7 +175,7 @@ def oracle_detector(camera: fisheye.Camera, sigma: float, grid: tuple[int, int] 
 
 def network_detector(variables, config, camera: fisheye.Camera, threshold: float | None = None,
                      progress: Callable[..., Iterable] = _no_progress, batch: int = 128,
-                     noise: Any = None) -> Detector:
+                     noise: Any = None, crowd_radius_px: float = 0.0) -> Detector:
     """A trained GateNet on rendered frames (``gatejax.data.synthetic.ViewRenderer``).
 
     Args:
@@ -184,6 +187,7 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
       batch: frames per network call.
       noise: the filter's measurement noise for this network (``ekf.FittedNoise``, from
         ``gatejax.detector_noise.load``); None: ``ekf.default_noise``, the oracle's.
+      crowd_radius_px: see :class:`Detector` (``gatejax.detector_noise.crowd_radius_px``).
 
     The render seed of a flight is the last word of its key: the room is the same along a
     flight, the sensor noise changes per frame. ~25 ms per 160x120 frame on one CPU core.
@@ -212,7 +216,8 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
                 frames = []
         return jnp.asarray(np.concatenate(preds))
 
-    return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera), noise)
+    return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera), noise,
+                    float(crowd_radius_px))
 
 
 # ------------------------------------------------------------------------ filtering
@@ -227,8 +232,8 @@ def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detecto
     Flights are padded to the longest (:func:`gatejax.flight.pad_flights`); padded frames
     have no detections. The filters start from ``coarse_maps`` (F of ``(G, 4)``) with prior
     std ``position_std_m`` / ``yaw_std_rad``; ``ekf.default_config(rate_hz,
-    innovation_gate_prob, detector.noise)`` otherwise (None: no outlier gate; the
-    detector's measurement noise).
+    innovation_gate_prob, detector.noise, detector.crowd_radius_px)`` otherwise (None: no
+    outlier gate; the detector's measurement noise and crowding radius).
 
     Returns:
       the EKF's ``StepOutput`` as numpy with leading ``(F, T)`` axes, and the true gates
@@ -245,7 +250,8 @@ def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detecto
     frames = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
     init = ekf.initial_map(jnp.asarray(np.stack(coarse_maps), jnp.float32), position_std_m, yaw_std_rad)
     run = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
-    out = run(init, frames, detector.camera, ekf.default_config(rate_hz, innovation_gate_prob, detector.noise), model)
+    config = ekf.default_config(rate_hz, innovation_gate_prob, detector.noise, detector.crowd_radius_px)
+    out = run(init, frames, detector.camera, config, model)
     return jax.tree_util.tree_map(np.asarray, out), gates
 
 
@@ -281,8 +287,8 @@ def next_gate_errors(flight: fl.Flight, mean: np.ndarray, gates_true: np.ndarray
 def flight_summary(flight: fl.Flight, gates: np.ndarray, cmap: np.ndarray, out: ekf.StepOutput,
                    gates_true: np.ndarray) -> dict:
     """What one filtered flight (``out`` and ``gates_true`` without the flight axis) achieved:
-    ``summary`` (counts: detections = fused + unmatched + rejected by the outlier gate,
-    also per gate; next-gate error at each pass, final map error), the per-pass
+    ``summary`` (counts: detections = fused + unmatched + rejected by the outlier gate +
+    crowded (``gatejax.ekf.crowded_detections``), rejected also per gate; next-gate error at each pass, final map error), the per-pass
     ``next_gate_at_pass`` rows and the map error every 10 frames."""
     mean = out.posterior.mean
     pos, yaw = map_errors(mean, gates_true)
@@ -299,6 +305,7 @@ def flight_summary(flight: fl.Flight, gates: np.ndarray, cmap: np.ndarray, out: 
         "unmatched": int(out.association.n_unmatched.sum()),
         "rejected": int(out.association.n_rejected.sum()),
         "rejected_by_gate": [int(v) for v in out.association.rejected_of_gate.sum(axis=0)],
+        "crowded": int(out.association.n_crowded.sum()),
         "next_gate_error_at_pass_m": {"mean": float(errs.mean()), "max": float(errs.max()),
                                       "fraction_below_0.25m": float(np.mean(errs < 0.25))},
         "next_gate_error_at_pass_max_by_lap_m": {str(k): float(max(v)) for k, v in by_lap.items()},

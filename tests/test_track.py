@@ -239,3 +239,28 @@ def test_outlier_flags_end_to_end(tmp_path, capsys):
     assert report["config"]["innovation_gate"] is None and report["config"]["innovation_chi2"] is None
     assert report["summary"]["rejected"] == 0 and report["summary"]["unmatched"] > 0
     assert "0 rejected by the outlier gate (off;" in capsys.readouterr().out
+
+
+def test_crowded_detections_are_counted_and_radius_zero_is_the_plain_filter():
+    """On the default track gates meet in the image (the next one seen beside the one ahead):
+    a crowding radius leaves some detections out and the summary counts them; radius 0 gives
+    exactly the filter without the rule."""
+    import dataclasses
+
+    gates = fl.default_track()
+    flight = fl.fly(gates, 1, 2.0, 25.0)
+    cmap = fl.coarse_map(np.random.default_rng(0), gates, 0.4, 0.15)
+    plain = tr.oracle_detector(fisheye.authors_camera((160, 120)), 1.0)
+    runs = {}
+    for radius in (0.0, 40.0):
+        detector = dataclasses.replace(plain, crowd_radius_px=radius)
+        out, gates_true = tr.run_flights([flight], [cmap], detector, rate_hz=25.0, seed=1)
+        one = jax.tree_util.tree_map(lambda a: a[0], out)
+        runs[radius] = (one, tr.flight_summary(flight, gates, cmap, one, gates_true[0])["summary"])
+    base, _ = tr.run_flights([flight], [cmap], plain, rate_hz=25.0, seed=1)
+    np.testing.assert_array_equal(runs[0.0][0].posterior.mean, base.posterior.mean[0])
+    s0, s40 = runs[0.0][1], runs[40.0][1]
+    assert s0["crowded"] == 0 and 0 < s40["crowded"] < 0.5 * s40["detections"]
+    for s in (s0, s40):
+        assert s["detections"] == s["fused"] + s["unmatched"] + s["rejected"] + s["crowded"]
+    assert s40["fused"] < s0["fused"]
