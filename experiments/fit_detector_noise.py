@@ -23,6 +23,14 @@ room: ``--flight-seed``) measures each channel's integrated autocorrelation time
 ``--max-lag``). ``experiments.track`` multiplies the std by ``sqrt(tau x frame rate)``
 (``--no-noise-correlation``: not).
 
+Where two gates meet in the image the network (one gate per grid cell) blends them. On the
+same validation images, each detection's errors (in fitted stds) are binned by the distance
+from its centre to the second-nearest labelled gate centre and compared with those of the
+detections alone in their image; the crowding radius is the upper edge of the run of bins,
+from the nearest, in which a position channel errs more than ``--crowd-factor`` (1.5) times
+as much (``gatejax.detector_noise.fit_crowding``). ``experiments.track`` then fuses no
+detection with two or more predicted gates within that radius (``--no-crowding``: it does).
+
 ``--estimator rms`` (default): root mean square about zero, bias and tails included;
 ``robust``: 1.4826 x the median absolute deviation, the core only (the chi-square gate then
 treats the tails as outliers).
@@ -66,6 +74,9 @@ def parse_args(argv=None):
                          "experiments.track flies the default track in rooms drawn from its --seed)")
     ap.add_argument("--max-lag", type=float, default=2.0,
                     help="longest lag (s) summed into the correlation time (default 2)")
+    ap.add_argument("--crowd-factor", type=float, default=1.5,
+                    help="a bin of the distance to the second-nearest gate is crowded when a position "
+                         "channel errs more than this many times as much as alone (default 1.5)")
     ap.add_argument("--out", type=Path, default=None, help="output file (default CKPT/detector_noise.json)")
     args = ap.parse_args(argv)
     if args.threshold is not None and not 0 < args.threshold < 1:
@@ -74,6 +85,8 @@ def parse_args(argv=None):
         ap.error(f"--flight-laps must be in [0, 10], got {args.flight_laps}")
     if not 0 < args.max_lag <= 10:
         ap.error(f"--max-lag must be in (0, 10] s, got {args.max_lag}")
+    if not 1 < args.crowd_factor <= 10:
+        ap.error(f"--crowd-factor must be in (1, 10], got {args.crowd_factor}")
     if args.min_per_bin < 2:
         ap.error(f"--min-per-bin must be >= 2, got {args.min_per_bin}")
     if args.edges is not None:
@@ -93,7 +106,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     import numpy as np
 
-    from gatejax import checkpoint, detector_noise as dn, driver, inference
+    import jax.numpy as jnp
+
+    from gatejax import checkpoint, detector_noise as dn, driver, ekf, inference
     from gatejax.data import splits
 
     net = inference.load(args.checkpoint)
@@ -119,7 +134,8 @@ def main(argv=None) -> int:
         print("warning: fitting on the split the network was trained on underestimates its errors",
               file=sys.stderr)
     pred, target, _ = driver.predict(state, data, indices)
-    found = dn.matched_errors(pred, target, threshold, tuple(config.image_size), net.camera)
+    found = dn.matched_errors(pred, target, threshold, tuple(config.image_size), net.camera,
+                              np.asarray(data.arrays["center_px"])[indices], np.asarray(data.arrays["mask"])[indices])
     edges = dn.DEFAULT_EDGES_M if args.edges is None else args.edges
     try:
         bins = dn.fit(found["errors"], found["measured_distance_m"], edges, args.estimator,
@@ -135,6 +151,13 @@ def main(argv=None) -> int:
         "command": "python -m experiments.fit_detector_noise " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     content = dn.to_json(bins, **provenance)
+    std = np.asarray(ekf.fitted_raw_std(jnp.asarray(found["measured_distance_m"], jnp.float32), dn.to_noise(bins)))
+    z = found["errors"][:, :3] / std[:, :3]
+    try:
+        content["crowding"] = dn.fit_crowding(z, found["second_gate_px"], factor=args.crowd_factor,
+                                              min_per_bin=args.min_per_bin)
+    except ValueError as e:
+        raise cli.UsageError(f"{data_root} {args.split} split: {e}") from None
     content["correlation"] = (None if args.flight_laps == 0 else
                               flight_correlation(args, net, dn.to_noise(bins), threshold))
     out = args.out or dn.default_path(args.checkpoint)
@@ -157,6 +180,15 @@ def main(argv=None) -> int:
     norm = np.linalg.norm(found["position_error_m"], axis=-1)
     print(f"3-D position error of the matched detections (optical frame): median {np.median(norm):.3f} m, "
           f"mean {norm.mean():.3f} m, 90th percentile {np.percentile(norm, 90):.3f} m")
+    crowd = content["crowding"]
+    print(f"crowding: errors (rms, in fitted stds) by the distance from a detection to the second-nearest "
+          f"gate centre, relative to the {crowd['alone']['n']} detections alone in their image:")
+    for b in crowd["bins"]:
+        hi = "inf" if b["hi_px"] is None or b["hi_px"] == float("inf") else f"{b['hi_px']:g}"
+        ratios = " ".join(f"{b['ratio'][ch]:5.2f}" for ch in dn.CROWD_CHANNELS)
+        print(f"  {b['lo_px']:>5g}-{hi:<5} px  n {b['n']:>4}  cx/cy/d x {ratios}")
+    print(f"  crowding radius {crowd['radius_px']:g} px (the run of bins from the nearest erring more than "
+          f"{crowd['factor']:g}x): the filter fuses no detection with two or more predicted gates that near")
     corr = content["correlation"]
     if corr is None:
         print("no calibration flight (--flight-laps 0): the filter will treat frames as independent")

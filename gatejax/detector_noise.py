@@ -20,6 +20,14 @@ split of its training data; never the test split that scores it):
   their integrated autocorrelation time per channel, measured on a calibration flight
   (:func:`calibration_track`, another room), which :func:`load` turns into an inflation
   of ``R`` for a given frame rate.
+* :func:`second_gate_px`, :func:`fit_crowding` -- a grid network reports one gate per
+  cell; where two gates meet in the image its output blends them. Per bin of the distance
+  from a detection to the second-nearest labelled gate centre, how much larger its errors
+  are than those of detections with no other gate in the image; the crowding radius is
+  where they stop being :data:`CROWD_FACTOR` times larger. The filter then fuses no
+  detection with two or more predicted gates within that radius
+  (``gatejax.ekf.crowded_detections``; :func:`crowd_radius_px` reads it back, 0 from a
+  file fitted before it existed).
 * :func:`to_json` / :func:`load` -- the fitted table as ``detector_noise.json`` next to the
   checkpoint (:func:`default_path`), and back as a ``gatejax.ekf.FittedNoise``; :func:`load`
   refuses a file fitted for another checkpoint step, grid or input size.
@@ -49,6 +57,12 @@ ESTIMATORS = ("rms", "robust")
 # bins of the measured distance (m); the last is open
 DEFAULT_EDGES_M = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 13.0, math.inf)
 MIN_PER_BIN = 30
+# bins (px) of the distance from a detection to the second-nearest gate centre; the last is open
+DEFAULT_CROWD_EDGES_PX = (0.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 80.0, 120.0, math.inf)
+# a bin is crowded when a position channel's rms error (in fitted stds) is this many times
+# that of the detections alone in their image
+CROWD_FACTOR = 1.5
+CROWD_CHANNELS = CHANNELS[:3]  # the position channels (the yaw does not move the gate)
 
 
 class NoiseFileError(ValueError):
@@ -65,7 +79,8 @@ def default_path(checkpoint: str | Path) -> Path:
 
 
 def matched_errors(pred: np.ndarray, target: np.ndarray, threshold: float, image_size: tuple[int, int],
-                   camera: fisheye.Camera | None = None) -> dict[str, Any]:
+                   camera: fisheye.Camera | None = None, gate_centers_px: np.ndarray | None = None,
+                   gate_mask: np.ndarray | None = None) -> dict[str, Any]:
     """Errors of the detections in ground-truth gate cells.
 
     Args:
@@ -73,11 +88,15 @@ def matched_errors(pred: np.ndarray, target: np.ndarray, threshold: float, image
       threshold: decode threshold (a cell detects when its confidence is above it).
       image_size: ``(W, H)`` of the network input.
       camera: if given, also the back-projected 3-D position error (optical frame, m).
+      gate_centers_px, gate_mask: ``(N, G, 2)`` and ``(N, G)``, every labelled gate of each
+        image (the targets keep only the nearest of a cell); if given, also
+        ``second_gate_px`` (:func:`second_gate_px` of each detection).
 
     Returns:
       ``errors (M, 4)`` raw minus label ``[cx_px, cy_px, distance_m, yaw_rad]`` (yaw wrapped
       to ``[-pi/2, pi/2]``), ``measured_distance_m (M,)``, ``true_distance_m (M,)``,
-      ``position_error_m (M, 3)`` (with a camera), and the cell counts ``gate_cells``,
+      ``center_px (M, 2)`` of the detections, ``position_error_m (M, 3)`` (with a camera),
+      ``second_gate_px (M,)`` (with the gates), and the cell counts ``gate_cells``,
       ``matched`` (detected gate cells), ``false_positive_cells`` (detections in cells
       without a gate) and ``images``.
     """
@@ -90,19 +109,22 @@ def matched_errors(pred: np.ndarray, target: np.ndarray, threshold: float, image
     gate = target[..., CONF] > 0.5
     detected = pred[..., CONF] > threshold
     hit = gate & detected
-    _, r, c = np.nonzero(hit)
+    n_img, r, c = np.nonzero(hit)
     p, t = pred[hit], target[hit]
     d_yaw = p[:, YAW] - t[:, YAW]
     errors = np.stack([(p[:, X_OFF] - t[:, X_OFF]) * cell_w, (p[:, Y_OFF] - t[:, Y_OFF]) * cell_h,
                        p[:, DIST] - t[:, DIST],
                        d_yaw - YAW_PERIOD_RAD * np.round(d_yaw / YAW_PERIOD_RAD)], -1)
-    out = {"errors": errors, "measured_distance_m": p[:, DIST], "true_distance_m": t[:, DIST],
-           "gate_cells": int(gate.sum()), "matched": int(hit.sum()),
-           "false_positive_cells": int((detected & ~gate).sum()), "images": int(pred.shape[0])}
-    if camera is not None:
-        def centres(v):
-            return np.stack([(c + v[:, X_OFF]) * cell_w, (r + v[:, Y_OFF]) * cell_h], -1)
+    def centres(v):
+        return np.stack([(c + v[:, X_OFF]) * cell_w, (r + v[:, Y_OFF]) * cell_h], -1)
 
+    out = {"errors": errors, "measured_distance_m": p[:, DIST], "true_distance_m": t[:, DIST],
+           "center_px": centres(p), "gate_cells": int(gate.sum()), "matched": int(hit.sum()),
+           "false_positive_cells": int((detected & ~gate).sum()), "images": int(pred.shape[0])}
+    if gate_centers_px is not None:
+        out["second_gate_px"] = second_gate_px(centres(p), np.asarray(gate_centers_px)[n_img],
+                                               np.asarray(gate_mask, bool)[n_img])
+    if camera is not None:
         pts_p, _ = fisheye.backproject(camera, jnp.asarray(centres(p)), jnp.asarray(p[:, DIST]))
         pts_t, _ = fisheye.backproject(camera, jnp.asarray(centres(t)), jnp.asarray(t[:, DIST]))
         out["position_error_m"] = np.asarray(pts_p, np.float64) - np.asarray(pts_t, np.float64)
@@ -161,6 +183,90 @@ def fit(errors: np.ndarray, measured_distance_m: np.ndarray, edges_m: Iterable[f
                                        "p90": float(np.percentile(norm, 90))}
         bins.append(row)
     return bins
+
+
+# ------------------------------------------------------------------------ crowding
+
+
+def second_gate_px(center_px: np.ndarray, gate_centers_px: np.ndarray, gate_mask: np.ndarray) -> np.ndarray:
+    """``(M,)`` distance (px) from each detection's centre ``center_px (M, 2)`` to the
+    second-nearest of its image's gates ``gate_centers_px (M, G, 2)`` (``gate_mask (M, G)``):
+    the statistic ``gatejax.ekf.crowded_detections`` thresholds (there with the predicted
+    map). ``inf`` when the image has fewer than two gates."""
+    d = np.linalg.norm(np.asarray(gate_centers_px, np.float64) - np.asarray(center_px, np.float64)[:, None],
+                       axis=-1)
+    d = np.where(np.asarray(gate_mask, bool), d, np.inf)
+    if d.shape[1] < 2:
+        return np.full(len(d), np.inf)
+    return np.sort(d, axis=1)[:, 1]
+
+
+def fit_crowding(z: np.ndarray, second_px: np.ndarray, edges_px: Iterable[float] = DEFAULT_CROWD_EDGES_PX,
+                 factor: float = CROWD_FACTOR, min_per_bin: int = MIN_PER_BIN) -> dict[str, Any]:
+    """The crowding radius of a detector.
+
+    Args:
+      z: ``(M, 3)`` errors of the position channels :data:`CROWD_CHANNELS` in units of the
+        fitted std at each detection's measured distance.
+      second_px: ``(M,)`` :func:`second_gate_px` of each detection (``inf``: alone).
+      edges_px: bins of ``second_px``, increasing (the last may be ``inf``).
+      factor: a bin is crowded when, in some position channel, its rms ``z`` is more than
+        ``factor`` times that of the detections alone in their image.
+      min_per_bin: a bin with fewer detections is not judged (it neither extends nor ends
+        the run below).
+
+    Returns:
+      ``{"radius_px", "factor", "alone": {"n", "rms_z": {channel: v}}, "bins": [{"lo_px",
+      "hi_px", "n", "ratio": {channel: v}}]}``; ``radius_px`` is the upper edge of the run of
+      crowded bins that starts at the smallest judged distance (0: the nearest judged bin
+      is not crowded, the detector does not blend gates measurably). Raises ``ValueError``
+      when fewer than ``min_per_bin`` detections are alone, or the edges are not increasing.
+    """
+    z = np.asarray(z, np.float64)
+    second = np.asarray(second_px, np.float64)
+    edges = [float(e) for e in edges_px]
+    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"crowding bin edges must be increasing, at least two, got {edges}")
+    if z.ndim != 2 or z.shape[1] != len(CROWD_CHANNELS) or len(second) != len(z):
+        raise ValueError(f"z must be (M, {len(CROWD_CHANNELS)}) and second_px (M,), got {z.shape}, "
+                         f"{second.shape}")
+    alone = np.isinf(second)
+    if alone.sum() < min_per_bin:
+        raise ValueError(f"only {int(alone.sum())} detections alone in their image; need at least "
+                         f"{min_per_bin} to fit the crowding")
+    rms_alone = np.sqrt(np.mean(z[alone] ** 2, axis=0))
+    bins, radius, run_open = [], 0.0, True
+    for lo, hi in zip(edges, edges[1:]):
+        sel = (second >= lo) & (second < hi)
+        n = int(sel.sum())
+        ratio = np.sqrt(np.mean(z[sel] ** 2, axis=0)) / rms_alone if n else np.full(len(CROWD_CHANNELS), np.nan)
+        bins.append({"lo_px": lo, "hi_px": hi, "n": n,
+                     "ratio": {ch: float(v) for ch, v in zip(CROWD_CHANNELS, ratio)}})
+        if n < min_per_bin or math.isinf(hi) or not run_open:
+            continue
+        if np.max(ratio) > factor:
+            radius = hi
+        else:
+            run_open = False
+    return {"radius_px": radius, "factor": float(factor),
+            "alone": {"n": int(alone.sum()), "rms_z": {ch: float(v) for ch, v in zip(CROWD_CHANNELS, rms_alone)}},
+            "bins": bins}
+
+
+def crowd_radius_px(content: dict[str, Any]) -> float:
+    """The crowding radius (px) of a loaded ``detector_noise.json`` content; 0 (off) for a
+    file without one (fitted before crowding was measured). Raises :class:`NoiseFileError`
+    for a malformed one."""
+    crowding = content.get("crowding")
+    if crowding is None:
+        return 0.0
+    try:
+        radius = float(crowding["radius_px"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise NoiseFileError(f"malformed crowding in the detector noise file: {e!r}") from None
+    if not (math.isfinite(radius) and radius >= 0):
+        raise NoiseFileError(f"the crowding radius must be finite and >= 0, got {radius}")
+    return radius
 
 
 # ------------------------------------------------------------- temporal correlation
@@ -312,6 +418,26 @@ def load(path: str | Path, step: int | None = None, grid: Iterable[int] | None =
             raise NoiseFileError(f"{path}: the correlation times must be finite and >= 0")
         std = std * np.sqrt(np.maximum(1.0, tau_s * float(rate_hz)))[None, :]
     return ekf.FittedNoise(jnp.asarray(knots, jnp.float32), jnp.asarray(std, jnp.float32)), content
+
+
+def crowding_for_checkpoint(checkpoint: str | Path, choice: str | None = None) -> tuple[float, str]:
+    """``(radius_px, description)`` of the crowding rule for a checkpoint's detections, from
+    the same file as :func:`for_checkpoint` (``choice`` likewise): 0 for the oracle's R or a
+    file without a fitted radius. Call it after :func:`for_checkpoint` has checked the file."""
+    if choice == "oracle":
+        return 0.0, "off (the oracle's noise)"
+    path = default_path(checkpoint) if choice is None else Path(choice)
+    try:
+        content = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise NoiseFileError(f"{path}: not a readable JSON file: {e}") from None
+    radius = crowd_radius_px(content)
+    if content.get("crowding") is None:
+        return 0.0, f"off ({path} holds no crowding radius; refit it to measure one)"
+    if radius == 0:
+        return 0.0, f"off (fitted radius 0 in {path}: the network does not blend gates measurably)"
+    return radius, (f"detections with two or more predicted gates within {radius:g} px are not fused "
+                    f"(fitted on {content.get('data')} {content.get('split')}: {path})")
 
 
 def for_checkpoint(checkpoint: str | Path, net, choice: str | None = None, threshold: float | None = None,

@@ -168,3 +168,85 @@ def test_fit_script_help_and_errors(tmp_path, capsys):
     assert_clear_error(code, capsys.readouterr().err, "--split")
     code = fit.main(["--checkpoint", str(tmp_path), "--edges", "3,2"])
     assert_clear_error(code, capsys.readouterr().err, "--edges")
+
+
+def test_second_gate_px_and_matched_errors_with_all_labelled_gates():
+    centers = np.array([[[10.0, 10.0], [40.0, 10.0], [10.0, 50.0], [0.0, 0.0]],
+                        [[90.0, 60.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    mask = np.array([[True, True, True, False], [True, False, False, False]])
+    d = dn.second_gate_px(np.array([[12.0, 10.0], [90.0, 60.0]]), centers, mask)
+    np.testing.assert_allclose(d, [28.0, np.inf])
+    # matched_errors: the detection of the first gate has the second 28 px away
+    grid, size = (3, 4), (160, 120)
+    target = encoding.encode(jnp.asarray(centers[0, :3]), jnp.array([3.0, 7.0, 5.0]), jnp.zeros(3),
+                             jnp.ones(3, bool), grid, size)
+    pred = np.array(target)
+    pred[0, 0, 1] += 2.0 / 40.0  # gate 0 at (12, 10)
+    found = dn.matched_errors(pred[None], np.asarray(target)[None], 0.7, size, None, centers[:1], mask[:1])
+    assert found["matched"] == 3
+    first = int(np.argmin(found["measured_distance_m"]))
+    np.testing.assert_allclose(found["center_px"][first], [12.0, 10.0], atol=1e-4)
+    assert found["second_gate_px"][first] == pytest.approx(28.0, abs=1e-4)
+
+
+def test_fit_crowding_recovers_the_radius_of_a_blending_detector():
+    """A synthetic detector whose errors are 3x larger when a second gate is within 30 px of
+    the detection: the fit finds 30 px; one that does not blend, or blends less than the
+    factor, gets radius 0."""
+    rng = np.random.default_rng(3)
+    second = np.concatenate([rng.uniform(0.0, 150.0, 6000), np.full(3000, np.inf)])
+    z = rng.standard_normal((len(second), 3))
+    blended = z * np.where(second < 30.0, 3.0, 1.0)[:, None] * np.array([1.0, 0.5, 1.0])  # cy stays
+    fit = dn.fit_crowding(blended, second)
+    assert fit["radius_px"] == 30.0 and fit["factor"] == dn.CROWD_FACTOR
+    assert fit["alone"]["n"] == 3000 and fit["alone"]["rms_z"]["cx_px"] == pytest.approx(1.0, rel=0.05)
+    rows = {(b["lo_px"], b["hi_px"]): b for b in fit["bins"]}
+    assert rows[(20.0, 25.0)]["ratio"]["distance_m"] == pytest.approx(3.0, rel=0.15)
+    assert rows[(40.0, 50.0)]["ratio"]["cx_px"] == pytest.approx(1.0, rel=0.15)
+    assert dn.fit_crowding(z, second)["radius_px"] == 0.0
+    assert dn.fit_crowding(z * np.where(second < 30.0, 1.3, 1.0)[:, None], second)["radius_px"] == 0.0
+    assert dn.fit_crowding(z * np.where(second < 30.0, 1.3, 1.0)[:, None], second, factor=1.2)["radius_px"] == 30.0
+    # the run starts at the nearest judged bin: a blend only at 60-80 px is not a crowd
+    assert dn.fit_crowding(z * np.where((second >= 60) & (second < 80), 3.0, 1.0)[:, None], second)["radius_px"] == 0
+    with pytest.raises(ValueError, match="alone in their image"):
+        dn.fit_crowding(z[:6000], second[:6000])
+
+
+def test_old_files_load_without_crowding_and_new_ones_with_it(tmp_path):
+    old = _write(tmp_path / "old.json", tau=(1.0, 1.0, 1.0, 0.3))  # the format before crowding
+    noise, content = dn.load(old, step=7, grid=(2, 2), image_size=(160, 120), rate_hz=50.0)
+    assert noise.raw_std.shape == (2, 4) and dn.crowd_radius_px(content) == 0.0
+    radius, text = dn.crowding_for_checkpoint(tmp_path, str(old))
+    assert radius == 0.0 and "holds no crowding radius" in text
+    new = json.loads(old.read_text())
+    new["crowding"] = {"radius_px": 40.0, "factor": 1.5}
+    (tmp_path / "new.json").write_text(json.dumps(new))
+    radius, text = dn.crowding_for_checkpoint(tmp_path, str(tmp_path / "new.json"))
+    assert radius == 40.0 and "within 40 px are not fused" in text
+    assert dn.crowding_for_checkpoint(tmp_path, "oracle")[0] == 0.0
+    new["crowding"] = {"radius_px": -1}
+    (tmp_path / "bad.json").write_text(json.dumps(new))
+    with pytest.raises(dn.NoiseFileError, match="crowding radius"):
+        dn.crowding_for_checkpoint(tmp_path, str(tmp_path / "bad.json"))
+
+
+def test_track_leaves_out_crowded_detections_unless_told(tmp_path, capsys):
+    from experiments import track
+
+    run = tmp_path / "run"
+    write_checkpoint(run, grid=(2, 2), step=7)
+    path = _write(dn.default_path(run), step=7, tau=(1.0, 1.0, 1.0, 0.3))
+    content = json.loads(path.read_text())
+    content["crowding"] = {"radius_px": 40.0, "factor": 1.5}
+    path.write_text(json.dumps(content))
+    argv = ["--checkpoint", str(run), "--laps", "1", "--rate", "5", "--no-progress"]
+    assert track.main(argv + ["--out", str(tmp_path / "o1")]) == 0
+    out = capsys.readouterr().out
+    assert "crowded detections: detections with two or more predicted gates within 40 px are not fused" in out
+    s = json.loads((tmp_path / "o1" / "results.json").read_text())["summary"]
+    assert s["detections"] == s["fused"] + s["unmatched"] + s["rejected"] + s["crowded"]
+    assert track.main(argv + ["--out", str(tmp_path / "o2"), "--no-crowding"]) == 0
+    assert "crowded detections: fused like any other (--no-crowding)" in capsys.readouterr().out
+    assert json.loads((tmp_path / "o2" / "results.json").read_text())["summary"]["crowded"] == 0
+    code = track.main(["--oracle-noise", "1", "--no-crowding", "--out", str(tmp_path / "o3")])
+    assert_clear_error(code, capsys.readouterr().err, "--no-crowding")
