@@ -49,6 +49,15 @@ through another track in another room), the stds multiplied by ``sqrt(correlatio
 --rate)`` (``--no-noise-correlation``: per-frame stds as fitted); without that file the
 script stops and says how to make it; ``--detector-noise oracle`` uses the oracle's R.
 
+Crowded detections. A grid network reports one gate per cell, and where two gates meet in
+the image (on this track: the next gate seen through or beside the one ahead) its output
+blends them, with errors several times the usual and the same frame after frame. With
+``--checkpoint`` the filter fuses no detection that has two or more gates of the predicted
+map within the crowding radius of the noise file (fitted on the validation split by
+``experiments.fit_detector_noise``; ``gatejax.ekf.crowded_detections``); the summary counts
+them. ``--no-crowding`` fuses them as before; a noise file without a radius, the oracle's
+R and oracle detections have none.
+
 With ``--checkpoint``, the frames are rendered through, and the detections back-projected
 with, the camera saved in the checkpoint; a checkpoint without one falls back to the
 authors' calibration scaled to the network input, and the script says so. The simulation,
@@ -126,6 +135,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="with a fitted noise file: use its per-frame stds as they are, not "
                         "inflated by the errors' correlation time (the filter then treats the "
                         "frames' errors as independent)")
+    p.add_argument("--no-crowding", action="store_true",
+                   help="with a fitted noise file: also fuse detections with two or more predicted "
+                        "gates within its crowding radius (by default they are left out)")
     p.add_argument("--outlier-prob", type=float, default=0.0,
                    help="oracle only: probability that a detection is a gross error (centre "
                         "+-20 px, distance x U(0.5, 1.5), random yaw)")
@@ -157,6 +169,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--outlier-prob is for oracle detections (--oracle-noise), not a checkpoint")
     if args.checkpoint is not None and not args.checkpoint.exists():
         p.error(f"checkpoint {args.checkpoint} does not exist")
+    if args.no_crowding and args.checkpoint is None:
+        p.error("--no-crowding is for a checkpoint's detections (--checkpoint); oracle detections have no "
+                "crowding rule")
     if args.detector_noise is not None and args.checkpoint is None and args.detector_noise != "oracle":
         p.error("--detector-noise FILE is for a checkpoint's detections (--checkpoint); the oracle "
                 "uses the oracle's R")
@@ -202,8 +217,24 @@ def make_detector(args):
     noise, args.noise_name = network_noise(args.checkpoint, net, args.detector_noise, args.threshold,
                                            None if args.no_noise_correlation else args.rate)
     print(f"measurement noise: {args.noise_name}")
+    crowd_radius, crowd_name = network_crowding(args.checkpoint, args.detector_noise, args.no_crowding)
+    print(f"crowded detections: {crowd_name}")
     return tr.network_detector(net.variables, net.config, net.camera, args.threshold,
-                               progress=progress_bar(args, "render+GateNet"), noise=noise)
+                               progress=progress_bar(args, "render+GateNet"), noise=noise,
+                               crowd_radius_px=crowd_radius)
+
+
+def network_crowding(checkpoint: Path, choice: str | None, off: bool):
+    """``(radius_px, description)`` of the crowding rule (``gatejax.detector_noise
+    .crowding_for_checkpoint``); ``--no-crowding``: 0."""
+    from gatejax import detector_noise as dn
+
+    if off:
+        return 0.0, "fused like any other (--no-crowding)"
+    try:
+        return dn.crowding_for_checkpoint(checkpoint, choice)
+    except dn.NoiseFileError as e:
+        raise UsageError(str(e)) from None
 
 
 def network_noise(checkpoint: Path, net, choice: str | None, threshold: float | None,
@@ -407,8 +438,8 @@ def main(argv=None) -> int:
     plots(args, flight, gates, cmap, out)
     s = report["summary"]
     print(f"flight: {s['frames']} frames ({s['seconds_simulated']:.1f} s), {s['detections']} "
-          f"detections, {s['fused']} fused, {s['unmatched']} unmatched, {s['rejected']} rejected "
-          f"by the outlier gate ({gate_name(args)}; per gate: "
+          f"detections, {s['fused']} fused, {s['unmatched']} unmatched, {s['crowded']} crowded, "
+          f"{s['rejected']} rejected by the outlier gate ({gate_name(args)}; per gate: "
           + ", ".join(str(v) for v in s["rejected_by_gate"]) + ")")
     e = s["next_gate_error_at_pass_m"]
     print(f"next-gate error when the previous gate is passed: mean {e['mean']:.3f} m, max "
