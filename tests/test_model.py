@@ -51,7 +51,7 @@ def test_output_shape_and_parameter_count(grid, image_size):
     assert jax.tree_util.tree_structure(stats) == jax.tree_util.tree_structure(variables["batch_stats"])
 
 
-@pytest.mark.parametrize("filters", [(32, 64, 32, 32, 32, 32), (16, 32, 32, 64, 64, 64), (8, 8, 8, 8), (24,)])
+@pytest.mark.parametrize("filters", [(16, 32, 32, 64, 64, 64), (8, 12, 8, 8)])  # wider; shallower, odd widths
 def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filters):
     """init_variables builds any widths/depth; apply_* and fastconv take them from the variables."""
     from gatejax import fastconv

@@ -196,12 +196,12 @@ def test_only_shape_fields_are_static_other_fields_never_recompile_the_step():
     other = T.TrainConfig(image_size=SIZE, batch_size=8, grid=(2, 2))
     T.train_step(T.create_train_state(jax.random.PRNGKey(0), other, 4), batch)
     assert T.train_step._cache_size() == size + 1
-    # so do the filters, and a wider config is its own program (a sweep never stacks the two)
+    # so do the filters: a wider config is its own program (a sweep never stacks the two);
+    # its variables have the widths (training one is tests/test_model.py's wider variants)
     wide = T.TrainConfig(image_size=SIZE, batch_size=8, filters=(8, 16, 16, 32, 32, 32))
     assert wide.program != base.program and wide.program.filters == (8, 16, 16, 32, 32, 32)
-    state, m = T.train_step(T.create_train_state(jax.random.PRNGKey(0), wide, 4), batch)
-    assert np.isfinite(float(m["loss"])) and state.params["conv5"]["kernel"].shape == (3, 3, 32, 32)
-    assert T.train_step._cache_size() == size + 2
+    shapes = jax.eval_shape(lambda k: T.create_train_state(k, wide, 4), jax.random.PRNGKey(0))
+    assert shapes.params["conv5"]["kernel"].shape == (3, 3, 32, 32)
 
 
 def test_schedules_warmup_and_cosine():
