@@ -243,11 +243,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="pipeline with --checkpoint: do not run the oracle's detections beside the network's")
     ap.add_argument("--pipeline-seeds", type=int, default=Config.pipeline_seeds,
                     help="pipeline: detection-noise and coarse-map draws (default 4)")
+    ap.add_argument("--pipeline-laps", type=int, default=Config.pipeline_laps,
+                    help=f"pipeline: laps of the flight (default {Config.pipeline_laps})")
+    ap.add_argument("--pipeline-draws", type=int, default=Config.pipeline_draws,
+                    help=f"pipeline: calibrations drawn from each posterior (default {Config.pipeline_draws})")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     if args.study != "all" and args.study not in STUDIES:
         ap.error(f"unknown study {args.study!r}; choose one of {', '.join(STUDIES)} or 'all'")
-    for name in ("views", "trials", "frames", "repeats", "pipeline_seeds"):
+    for name in ("views", "trials", "frames", "repeats", "pipeline_seeds", "pipeline_laps", "pipeline_draws"):
         least = 2 if name == "trials" else 1
         if getattr(args, name) < least:
             ap.error(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
@@ -275,7 +279,8 @@ def main(argv=None) -> int:
     cfg = Config(seed=args.seed, noise_px=args.noise_px, views=args.views, trials=args.trials,
                  frames=args.frames, repeats=args.repeats,
                  checkpoint=str(args.checkpoint) if args.checkpoint else None,
-                 pipeline_seeds=args.pipeline_seeds)
+                 pipeline_seeds=args.pipeline_seeds, pipeline_laps=args.pipeline_laps,
+                 pipeline_draws=args.pipeline_draws)
     detector = pipeline_detector(args) if "pipeline" in studies else None
     progress = progress_bar(args.quiet)
     runners = {

@@ -308,7 +308,8 @@ def test_pipeline_with_a_checkpoint_sets_the_oracle_beside_it(capsys, tmp_path):
     write_checkpoint(tmp_path / "run", grid=(2, 2))
     out = tmp_path / "o"
     assert calibrate.main(["--study", "pipeline", "--checkpoint", str(tmp_path / "run"), "--detector-noise",
-                           "oracle", "--pipeline-seeds", "1", "--out", str(out), "--quiet"]) == 0
+                           "oracle", "--pipeline-seeds", "1", "--pipeline-laps", "1", "--pipeline-draws", "2",
+                           "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "beside the oracle's" in text and "oracle: final map err m" in text
     net = json.loads((out / "pipeline.json").read_text())
