@@ -467,7 +467,6 @@ def _train_group(configs, data: Data, outs, strategy, max_seconds, progress, on_
                 r.meta["train_seconds"] += seconds
                 r.meta["cpu_seconds"] += time.process_time() - cpu_epoch
                 r.meta["epoch"] = epoch + 1
-                r.meta["history"][-1]["train"] = train_mean
                 r.meta["history"][-1]["seconds"] = seconds
                 r.writer.add_scalar("epoch", epoch + 1, int(r.state.step))
                 log(f"{r.out.name} epoch {epoch + 1}: train loss {train_mean['loss']:.4f} | val loss {val['loss']:.4f} "
