@@ -268,10 +268,10 @@ def _update_linearised(state, z, R, hx, H, mask, yaw_period_rad):
 # ------------------------------------------------------------------- outlier gate
 
 
-def chi2_quantile(prob: Array, dof: int = MEAS_DIM) -> Array:
+def chi2_quantile(prob: Array, dof: int | Array = MEAS_DIM) -> Array:
     """The ``prob`` quantile of the chi-square distribution with ``dof`` degrees of freedom.
 
-    Pure ``jnp`` (jit/vmap over ``prob``): the Wilson-Hilferty approximation, then Newton
+    Pure ``jnp`` (jit/vmap over ``prob`` and ``dof``, which broadcast): the Wilson-Hilferty approximation, then Newton
     steps on the log of the upper tail ``Q(dof/2, x/2)`` (``jax.scipy.special.gammaincc``),
     which is nearly linear in ``x`` there. Agrees with ``scipy.stats.chi2.ppf`` to 3e-6
     relative in float32 for ``prob`` in [0.5, 0.999] (beyond, float32 holds ``1 - prob``
@@ -281,9 +281,10 @@ def chi2_quantile(prob: Array, dof: int = MEAS_DIM) -> Array:
     prob = jnp.asarray(prob)
     if not jnp.issubdtype(prob.dtype, jnp.floating):
         prob = prob.astype(jnp.result_type(float))
-    k = jnp.asarray(dof / 2, prob.dtype)
+    dof = jnp.asarray(dof, prob.dtype)
+    k = dof / 2
     c = 2.0 / (9.0 * dof)
-    wh = 1.0 - c + jax.scipy.special.ndtri(prob) * math.sqrt(c)
+    wh = 1.0 - c + jax.scipy.special.ndtri(prob) * jnp.sqrt(c)
     x = dof * jnp.maximum(wh, 0.1) ** 3
     log_tail = jnp.log1p(-prob)
     for _ in range(6):

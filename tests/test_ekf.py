@@ -448,14 +448,16 @@ def test_chi2_quantile_matches_scipy():
     from scipy.stats import chi2
 
     probs = np.array([0.5, 0.9, 0.95, 0.99, 0.997, 0.999])
-    quantile = jax.jit(ekf.chi2_quantile, static_argnums=1)
-    for dof in (1, 2, 3, 4, 6):
-        np.testing.assert_allclose(quantile(jnp.asarray(probs, jnp.float32), dof), chi2.ppf(probs, dof),
-                                   rtol=5e-6)
-        with jax.enable_x64(True):
-            q = ekf.chi2_quantile(jnp.asarray(probs), dof)
-            assert q.dtype == jnp.float64
-            np.testing.assert_allclose(q, chi2.ppf(probs, dof), rtol=1e-12)
+    dofs = np.array([1, 2, 3, 4, 6])
+    expected = chi2.ppf(probs[None, :], dofs[:, None])
+    quantile = jax.jit(ekf.chi2_quantile)  # one program for every dof (it broadcasts)
+    q32 = quantile(jnp.asarray(probs, jnp.float32)[None, :], jnp.asarray(dofs)[:, None])
+    assert q32.dtype == jnp.float32 and q32.shape == expected.shape
+    np.testing.assert_allclose(q32, expected, rtol=5e-6)
+    with jax.enable_x64(True):
+        q = quantile(jnp.asarray(probs)[None, :], jnp.asarray(dofs)[:, None])
+        assert q.dtype == jnp.float64
+        np.testing.assert_allclose(q, expected, rtol=1e-12)
     assert float(ekf.default_config(innovation_gate_prob=0.997).innovation_gate_chi2) == pytest.approx(
         16.0143, abs=1e-3)
     assert np.isinf(float(ekf.default_config().innovation_gate_chi2))
