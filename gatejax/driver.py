@@ -247,6 +247,9 @@ class _Run:
             self.state = T.create_train_state(jax.random.PRNGKey(config.seed), self.train_config, steps_per_epoch)
             if config.init_from:
                 self.state, self.meta["init_from"] = warm_start(self.state, config.init_from, log)
+        # committed to the device, as every train step's output is: otherwise the first step
+        # (fresh, restored or warm-started arrays) compiles the train step once more than needed
+        self.state = jax.device_put(self.state, jax.devices()[0])
         (self.out / "config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
         self.writer = None
 
