@@ -19,6 +19,7 @@ No printing and no files; progress bars are the caller's (``progress`` wraps a l
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, NamedTuple
@@ -91,7 +92,14 @@ def make_oracle(camera: fisheye.Camera, grid: tuple[int, int], sigma: float,
 
     Truth plus noise, encoded like the network's targets (nearest gate wins a shared cell,
     out-of-image centres go to the border cell), so it decodes like a network output.
+    Oracles of the same grid and noise share one compiled program (camera and sigma are
+    traced).
     """
+    return functools.partial(_oracle, camera=camera, sigma=jnp.float32(sigma), noise=noise, grid=tuple(grid))
+
+
+@functools.partial(jax.jit, static_argnames=("noise", "grid"))
+def _oracle(key, gates_true, poses, *, camera: fisheye.Camera, sigma, noise: OracleNoise, grid: tuple[int, int]):
     width, height = camera.size
 
     def one(k, gates, pose):
@@ -119,12 +127,8 @@ def make_oracle(camera: fisheye.Camera, grid: tuple[int, int], sigma: float,
                                                         maxval=math.pi / 2), yaw_rel)
         return encoding.encode(center, distance, yaw_rel, detected, grid, camera.size)
 
-    @jax.jit
-    def oracle(key, gates_true, poses):
-        keys = jax.random.split(key, gates_true.shape[0])
-        return jax.vmap(one)(keys, jnp.asarray(gates_true, jnp.float32), poses)
-
-    return oracle
+    keys = jax.random.split(key, gates_true.shape[0])
+    return jax.vmap(one)(keys, jnp.asarray(gates_true, jnp.float32), poses)
 
 
 def make_decoder(threshold: float, camera: fisheye.Camera):
@@ -223,6 +227,10 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
 # ------------------------------------------------------------------------ filtering
 
 
+# one program per shapes and model, shared by every call (a jit made per call compiled it each time)
+_run_maps = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
+
+
 def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detector: Detector, *,
                 rate_hz: float, model: str = ekf.WORLD, position_std_m: float = 0.4,
                 yaw_std_rad: float = 0.15, seed: int = 0, innovation_gate_prob: float | None = None,
@@ -249,9 +257,8 @@ def run_flights(flights: list[fl.Flight], coarse_maps: list[np.ndarray], detecto
         frames.append(fr._replace(mask=fr.mask & jnp.asarray(valid[i])[:, None]))
     frames = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *frames)
     init = ekf.initial_map(jnp.asarray(np.stack(coarse_maps), jnp.float32), position_std_m, yaw_std_rad)
-    run = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)), static_argnums=4)
     config = ekf.default_config(rate_hz, innovation_gate_prob, detector.noise, detector.crowd_radius_px)
-    out = run(init, frames, detector.camera, config, model)
+    out = _run_maps(init, frames, detector.camera, config, model)
     return jax.tree_util.tree_map(np.asarray, out), gates
 
 
