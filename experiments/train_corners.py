@@ -21,30 +21,14 @@ naming what differs (``--force`` starts over).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
-import typing
 from pathlib import Path
 
 from gatejax import cli
 
-# The TrainConfig fields the corner detector uses (gatejax.corners.train); the others
-# (GateNet's grid, loss, kernels, validation, stopping rule, warm start; epochs: --steps) are
-# hidden from --help and refused
-APPLICABLE = ("image_size", "batch_size", "learning_rate", "lr_schedule", "lr_boundaries", "lr_multipliers",
-              "lr_final_fraction", "warmup_steps", "adam_b1", "adam_b2", "adam_eps", "weight_decay",
-              "decoupled_weight_decay", "flip_prob", "brightness", "contrast", "saturation", "seed")
-
-
-def _corner_fields():
-    from gatejax.corners.train import CornerConfig
-
-    hints = typing.get_type_hints(CornerConfig)
-    return [(f, hints[f.name]) for f in dataclasses.fields(CornerConfig) if f.name not in ("train", "image_size")]
-
-
 def build_parser() -> cli.Parser:
+    from gatejax.corners.train import CornerConfig, TRAIN_FIELDS, corner_fields
     from gatejax.train import RECIPES
 
     ap = cli.Parser(prog="python -m experiments.train_corners", description=__doc__.split("\n\n")[0],
@@ -62,13 +46,14 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--no-progress", action="store_true", help="a log line every 10 steps instead of a progress bar")
     ap.add_argument("--quiet", action="store_true", help="no progress bar, no per-step log")
     group = ap.add_argument_group("corner detector (gatejax.corners.train.CornerConfig)")
-    for f, t in _corner_fields():
-        group.add_argument(f"--{f.name.replace('_', '-')}", dest=f"corner_{f.name}", type=t, default=None,
-                           metavar=f.name.upper(), help=f"(default {f.default})")
+    defaults = CornerConfig()
+    for name, t in corner_fields().items():
+        group.add_argument(f"--{name.replace('_', '-')}", dest=f"corner_{name}", type=t, default=None,
+                           metavar=name.upper(), help=f"(default {getattr(defaults, name)})")
     cli.add_config_arguments(ap)
     names = cli.flag_names()
     for action in ap._actions:  # the generated TrainConfig flags that do not apply: hidden, refused if given
-        if action.dest in names and action.dest not in APPLICABLE:
+        if action.dest in names and action.dest not in TRAIN_FIELDS:
             action.help = argparse.SUPPRESS
     return ap
 
@@ -76,21 +61,17 @@ def build_parser() -> cli.Parser:
 def config_from_args(args):
     """The CornerConfig of parsed arguments (recipe, then the flags set); UsageError for a
     TrainConfig flag that does not apply."""
-    from gatejax.corners.train import CornerConfig
+    from gatejax.corners.train import TRAIN_FIELDS, corner_fields
     from gatejax.train import RECIPES
 
     overrides = cli.config_overrides(args)
-    bad = sorted(o for o in overrides if o not in APPLICABLE)
+    bad = sorted(o for o in overrides if o not in TRAIN_FIELDS)
     if bad:
         raise cli.UsageError(f"--{bad[0].replace('_', '-')} does not apply to the corner detector"
                              + (" (use --steps)" if bad[0] == "epochs" else ""))
-    train = cli.make_config(**{**RECIPES[args.recipe], **overrides})
-    corner = {f.name: getattr(args, f"corner_{f.name}") for f, _ in _corner_fields()
-              if getattr(args, f"corner_{f.name}") is not None}
-    try:
-        return CornerConfig(image_size=train.image_size, train=train, **corner)
-    except ValueError as e:
-        raise cli.UsageError(str(e)) from None
+    corner = {name: getattr(args, f"corner_{name}") for name in corner_fields()
+              if getattr(args, f"corner_{name}") is not None}
+    return cli.make_corner_config(**{**RECIPES[args.recipe], **overrides, **corner})
 
 
 def _num(v, digits: int = 3) -> str:
@@ -136,13 +117,7 @@ def main(argv=None) -> int:
           f"{_num(v['corner_error_mean_px'], 2)} px, gate P {_num(v['gate_precision'])} R {_num(v['gate_recall'])}",
           flush=True)
     if args.test and len(data.test) and "test" not in result:
-        from gatejax.checkpoint import clean_json
-        from gatejax.corners import checkpoint as ck
-
-        variables, _, _, _ = ck.load(args.out)
-        t = driver.assess(variables, config, data.ds, data.test)
-        result["test"] = t
-        (args.out / "results.json").write_text(json.dumps(clean_json(result), indent=1))
+        t = driver.test(args.out, data, result)
         print(f"test ({t['images']} images): corner error {_num(t['corner_error_mean_px'], 2)} px (median "
               f"{_num(t['corner_error_median_px'], 2)}), gate P {_num(t['gate_precision'])} R {_num(t['gate_recall'])}",
               flush=True)

@@ -205,6 +205,15 @@ def parse_value(option: str, text: str):
     return _scalar_parser(option, kind)(text)
 
 
+def list_parser(parse: Callable[[str], object], sep: str = ","):
+    """An argparse type: ``sep``-separated values, each read by ``parse`` (a sweep's flag)."""
+
+    def parse_list(text):
+        return [parse(v) for v in str(text).split(sep) if v.strip()]
+
+    return parse_list
+
+
 def add_config_arguments(ap: argparse.ArgumentParser, multi: bool = False) -> None:
     """One flag per TrainConfig field (lambdas as ``--lambda-<name>``), default None = unset.
 
@@ -231,12 +240,8 @@ def add_config_arguments(ap: argparse.ArgumentParser, multi: bool = False) -> No
         parse = _scalar_parser(option, kind)
         if multi:
             sep = ";" if kind in ("ints", "floats") else ","
-
-            def parse_list(text, parse=parse, sep=sep):
-                return [parse(v) for v in str(text).split(sep) if v.strip()]
-
-            group.add_argument(*flags, dest=option, type=parse_list, default=None, metavar="V1" + sep + "V2",
-                               help=f"{text} (default {shown})")
+            group.add_argument(*flags, dest=option, type=list_parser(parse, sep), default=None,
+                               metavar="V1" + sep + "V2", help=f"{text} (default {shown})")
         else:
             group.add_argument(*flags, dest=option, type=parse, default=None, help=f"{text} (default {shown})")
 
@@ -273,3 +278,18 @@ def make_config(base: dict[str, object] | None = None, **options):
         for name in sorted(names, key=len, reverse=True):
             message = re.sub(rf"\b{name}\b", "--" + name.replace("_", "-"), message)
         raise UsageError(message) from None
+
+
+def make_corner_config(**options):
+    """A :class:`gatejax.corners.train.CornerConfig` from flat options: its own fields
+    (:func:`gatejax.corners.train.corner_fields`), the rest :func:`make_config`'s for its
+    ``train`` (whose ``image_size`` it takes). Invalid values raise :class:`UsageError`
+    naming the field."""
+    from gatejax.corners.train import CornerConfig, corner_fields
+
+    own = corner_fields()
+    train = make_config(**{k: v for k, v in options.items() if k not in own})
+    try:
+        return CornerConfig(image_size=train.image_size, train=train, **{k: v for k, v in options.items() if k in own})
+    except (ValueError, TypeError) as e:
+        raise UsageError(str(e)) from None

@@ -79,12 +79,13 @@ def detect(outputs: np.ndarray, config: CT.CornerConfig, **decode_options) -> li
 
 
 @functools.lru_cache(maxsize=8)
-def _loss_fn(config: CT.CornerConfig):
+def _loss_fn(image_size: tuple[int, int], stride: int):
+    """The jitted eval loss of one output shape; the target widths and loss weights are data,
+    so the configurations of a sweep share it."""
     @jax.jit
-    def fn(outputs, corners_px, visible, mask):
-        target = batch_targets(corners_px, visible, mask, config.image_size, config.stride, config.sigma_px,
-                               config.paf_width_px)
-        total, parts = loss(outputs, target, config.loss_weights)
+    def fn(outputs, corners_px, visible, mask, sigma_px, paf_width_px, weights):
+        target = batch_targets(corners_px, visible, mask, image_size, stride, sigma_px, paf_width_px)
+        total, parts = loss(outputs, target, weights)
         return {"loss": total, **parts}
     return fn
 
@@ -95,9 +96,10 @@ def assess(variables, config: CT.CornerConfig, ds, indices: np.ndarray, radius_p
     on dataset samples ``indices``."""
     indices = np.asarray(indices, np.int64)
     out = predict(variables, config.arch, ds.images[indices], batch_size)
-    fn = _loss_fn(config)
+    fn = _loss_fn(config.image_size, config.stride)
+    data = (config.sigma_px, config.paf_width_px, config.loss_weights)  # traced: no compile per value
     parts = [fn(out[i:i + batch_size], ds.corners_px[indices[i:i + batch_size]],
-                ds.corner_visible[indices[i:i + batch_size]], ds.mask[indices[i:i + batch_size]])
+                ds.corner_visible[indices[i:i + batch_size]], ds.mask[indices[i:i + batch_size]], *data)
              for i in range(0, len(indices), batch_size)]
     sizes = [min(batch_size, len(indices) - i) for i in range(0, len(indices), batch_size)]
     result = {k: float(sum(float(p[k]) * s for p, s in zip(parts, sizes)) / max(1, sum(sizes))) for k in parts[0]}
@@ -287,6 +289,17 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
     result = _result(meta, out)
     (out / "results.json").write_text(json.dumps(clean_json(result), indent=1))
     return result
+
+
+def test(out: str | Path, data, result: dict[str, Any]) -> dict[str, Any]:
+    """Metrics (:func:`assess`) of the run in ``out`` on the whole test split, from its last
+    inference checkpoint; added to ``result`` (the run's ``results.json`` dict, as
+    :func:`train` returns it) as ``"test"`` and written to ``OUT/results.json``."""
+    out = Path(out)
+    variables, config, _, _ = ck.load(out)
+    result["test"] = assess(variables, config, data.ds, data.test)
+    (out / "results.json").write_text(json.dumps(clean_json(result), indent=1))
+    return result["test"]
 
 
 def _result(meta: dict[str, Any], out: Path) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import typing
 from typing import Any, Mapping, NamedTuple
 
 import jax
@@ -39,6 +40,12 @@ from gatejax.corners.loss import LossWeights, loss
 from gatejax.corners.targets import batch_targets
 
 BATCH_KEYS = ("images", "corners_px", "corner_visible", "mask")
+# The TrainConfig fields the corner detector uses (module docstring); the others (GateNet's
+# grid, loss, kernels, validation, stopping rule, warm start; epochs: a run is step-limited)
+# do not apply
+TRAIN_FIELDS = ("image_size", "batch_size", "learning_rate", "lr_schedule", "lr_boundaries", "lr_multipliers",
+                "lr_final_fraction", "warmup_steps", "adam_b1", "adam_b2", "adam_eps", "weight_decay",
+                "decoupled_weight_decay", "flip_prob", "brightness", "contrast", "saturation", "seed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +104,12 @@ class CornerConfig:
         if unknown:
             raise ValueError(f"unknown CornerConfig keys: {sorted(unknown)}")
         return cls(**d)
+
+
+def corner_fields() -> dict[str, type]:
+    """CornerConfig's own fields (not ``train``; ``image_size`` is the recipe's) -> their type."""
+    hints = typing.get_type_hints(CornerConfig)
+    return {f.name: hints[f.name] for f in dataclasses.fields(CornerConfig) if f.name not in ("train", "image_size")}
 
 
 class Program(NamedTuple):
