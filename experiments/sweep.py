@@ -1,10 +1,11 @@
-"""Loss-weight ablations, grid-size and hyper-parameter sweeps of GateNet.
+"""Loss-weight ablations, grid-size and hyper-parameter sweeps of GateNet or the corner detector.
 
     python -m experiments.sweep                                   # the default sweep
     python -m experiments.sweep --lambda-coord 1,5,10 --grid 2x3,3x4 --seeds 0,1 --epochs 5
     python -m experiments.sweep --learning-rate 1e-3,1e-2 --mode grid --flip-prob 0,0.5
     python -m experiments.sweep --config sweep.yaml               # the same from a file
     python -m experiments.sweep --preset paper --data /path/to/AU-DR
+    python -m experiments.sweep --model corners --data DIR --steps 200 --sigma-px 1.5,2,3 --depth 2,3
 
 A sweep is a base configuration (``gatejax.train.TrainConfig``: recipe, then single-valued
 options) plus lists of values for any of its fields (``--help`` lists them; a flag with
@@ -14,30 +15,48 @@ with every seed of ``--seeds``, each by the one training driver (``gatejax.drive
 the same as ``experiments.train``), and its best checkpoint is scored on the test split
 with the same function as ``experiments.evaluate``.
 
+``--model corners`` sweeps the corner detector instead (``gatejax.corners``, what
+``experiments.train_corners`` trains): any field of ``gatejax.corners.train.CornerConfig``
+(``--depth``, ``--width``, ``--stride``, ``--sigma-px``, ``--loss-peak`` ...), the
+TrainConfig fields that apply to it (``--learning-rate``, ``--batch-size`` ... ; the
+corner group of ``--help`` lists them) and the run's ``--steps`` and ``--eval-images``,
+on the ``paper`` recipe unless ``--recipe``. Runs are step-limited and trained one at a
+time by ``gatejax.corners.driver`` (resumed after an interruption), validated at the end and
+scored on the whole test split from their final checkpoint: corner error (px, mean and
+median of the corners matched within 3 px), corner and gate precision / recall. Its default
+sweep: ``sigma_px`` 1.5 / 2 / 3 and ``loss_peak`` 1 / 10, 200 steps of batch 16, 2 seeds;
+``--preset tiny`` is a smoke test. A field of the other model (``--grid`` or the lambdas
+with corners, ``--depth`` without) is an error naming it.
+
 A YAML/JSON ``--config`` file holds sweep keys (``samples``, ``seeds``, ``mode``,
-``recipe``, ``data``, ``data_seed``, ``strategy``, ``out``), a ``base`` mapping of
-configuration fields and a ``vary`` mapping of fields to value lists, e.g.::
+``recipe``, ``data``, ``data_seed``, ``strategy``, ``out``, ``model``: ``gatenet`` by
+default, or ``corners``), a ``base`` mapping of configuration fields and a ``vary``
+mapping of fields to value lists, e.g.::
 
     samples: 3000
     seeds: [0, 1]
     base: {epochs: 5, learning_rate: 0.01}
     vary: {lambda_coord: [1, 5, 20], grid: [2x3, 3x4]}
 
+or ``model: corners``, ``base: {steps: 200, depth: 2}``, ``vary: {sigma_px: [1.5, 3]}``.
 A preset or a file that has ``vary`` replaces the default sweep's varied fields (flags then
 add to or override them one by one). Unknown keys, empty lists and a field both in
 ``base`` and ``vary`` are errors.
 
 Output under ``--out`` (default ``runs/sweep-<time>``): ``results.csv`` (one row per run),
-``results.md`` (mean +- std over seeds per configuration, Table I metrics per scene label),
+``results.md`` (mean +- std over seeds per configuration, Table I metrics per scene label;
+the differences from the base configuration, marked where beyond the seed spread),
 ``plots/*.png`` (each metric against each varied field), ``runs/<run>/`` (the run folders
 of ``gatejax.driver``: best/latest checkpoints, TensorBoard with the HParams plugin under
-``runs/<run>/tb`` -- ``tensorboard --logdir OUT/runs`` -- and ``result.json``). A rerun
+``runs/<run>/tb`` -- ``tensorboard --logdir OUT/runs`` -- and ``result.json``; corner
+runs: the folder of ``gatejax.corners.driver``, its ``results.json`` with the test
+metrics, and ``result.json``, no TensorBoard). A rerun
 with the same ``--out`` skips finished runs; a run folder trained under other settings or
 data stops the sweep with a message naming what differs.
 
 Configurations that share the compiled program (grid, input size, batch size) can be
 trained as one stack (``--strategy vmap|map``); ``auto`` picks the fastest measured for
-the backend (sequential on CPU, ``benchmarks/README.md``).
+the backend (sequential on CPU, ``benchmarks/README.md``). Corner runs are sequential.
 """
 
 from __future__ import annotations
@@ -49,21 +68,27 @@ from pathlib import Path
 from typing import Any
 
 from gatejax import cli
-from gatejax.sweep import DEFAULTS, PRESETS, build_runs, choose_strategy, load_spec_file, log_hparams, merge, score
+from gatejax.sweep import DEFAULTS, GATENET, build_runs, choose_strategy, load_spec_file, merge, model_of, models
 from gatejax.sweep_report import write_csv, write_markdown, write_plots
 
 
 def build_parser() -> cli.Parser:
+    from gatejax.corners import sweep as corner_sweep
+    from gatejax.corners.train import TRAIN_FIELDS, CornerConfig, corner_fields
     from gatejax.train import RECIPES
 
     ap = cli.Parser(prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
                     formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
                     epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--model", choices=sorted(models()),
+                    help="what to train: gatenet (default) or corners (the corner detector, gatejax.corners)")
     ap.add_argument("--seeds", type=lambda t: [int(v) for v in t.split(",") if v.strip()],
                     help="training seeds, comma-separated (default 0)")
-    ap.add_argument("--samples", type=int, help=f"synthetic samples when --data is omitted (default {DEFAULTS['samples']})")
+    ap.add_argument("--samples", type=int,
+                    help=f"synthetic samples when --data is omitted (default {DEFAULTS['samples']})")
     ap.add_argument("--mode", choices=("ablation", "grid"), help="one field at a time (default) or the full product")
-    ap.add_argument("--preset", choices=sorted(PRESETS), help="a named sweep ('paper': paper-sized, 'tiny': seconds)")
+    ap.add_argument("--preset", choices=sorted({p for m in models().values() for p in m.presets}),
+                    help="a named sweep ('paper': paper-sized, 'tiny': seconds; corners: 'tiny')")
     ap.add_argument("--recipe", choices=sorted(RECIPES), help="training recipe of the base configuration")
     ap.add_argument("--config", type=Path, help="YAML or JSON sweep file (see above)")
     ap.add_argument("--data", type=Path, help="AU-DR dataset folder (default: the synthetic set, generated once)")
@@ -73,22 +98,40 @@ def build_parser() -> cli.Parser:
                     help="how configurations of one program are trained (default auto)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     cli.add_config_arguments(ap, multi=True)
+    group = ap.add_argument_group(
+        "corner detector (--model corners: gatejax.corners.train.CornerConfig and the run's plan; of the training "
+        "configuration flags above only these apply: " + ", ".join(f"--{f.replace('_', '-')}" for f in TRAIN_FIELDS)
+        + ")")
+    kinds = corner_sweep.options()
+    shown = {**{k: getattr(CornerConfig(), k) for k in corner_fields()}, "eval_images": 200,
+             "steps": f"{corner_sweep.DEFAULTS['base']['steps']} in the default corner sweep"}
+    for name, default in shown.items():
+        group.add_argument(f"--{name.replace('_', '-')}", dest=name, metavar="V1,V2", help=f"(default {default})",
+                           type=cli.list_parser({"int": int, "float": float}[kinds[name]]))
     return ap
 
 
 def parse_args(argv=None) -> tuple[Any, dict[str, Any]]:
-    """``(args, spec)``: defaults, then the preset, the file, then the flags."""
+    """``(args, spec)``: the model's defaults, then the preset, the file, then the flags."""
     ap = build_parser()
     args = ap.parse_args(argv)
-    spec = merge({k: v for k, v in DEFAULTS.items()}, {})
+    name = args.model or (load_spec_file(args.config).get("model") if args.config else None)
+    model = model_of({"model": name} if name else {})
+    spec = merge({k: v for k, v in model.defaults.items()}, {})
     if args.preset:
-        spec = merge(spec, PRESETS[args.preset], replace_vary=True)
+        if args.preset not in model.presets:
+            raise cli.UsageError(f"--preset {args.preset} is not a preset of model {model.name} (its presets: "
+                                 f"{', '.join(sorted(model.presets))})")
+        spec = merge(spec, model.presets[args.preset], replace_vary=True)
     if args.config:
-        spec = merge(spec, load_spec_file(args.config), replace_vary=True)
-    flags = {k: getattr(args, k) for k in ("seeds", "samples", "mode", "recipe", "data", "data_seed", "out", "strategy")
+        spec = merge(spec, load_spec_file(args.config, model.name), replace_vary=True)
+    flags = {k: getattr(args, k) for k in ("seeds", "samples", "mode", "recipe", "data", "data_seed", "out", "strategy",
+                                           "model")
              if getattr(args, k) is not None}
     update: dict[str, Any] = {"base": {}, "vary": {}, **flags}
-    for option, values in cli.config_overrides(args).items():
+    options = {o: getattr(args, o) for m in models().values() for o in m.kinds()
+               if getattr(args, o, None) is not None}
+    for option, values in options.items():
         if option == "seed":  # --seed is --seeds: every configuration is trained with every seed
             if args.seeds is not None:
                 raise cli.UsageError("give the training seeds with --seeds or --seed, not both")
@@ -107,6 +150,11 @@ def parse_args(argv=None) -> tuple[Any, dict[str, Any]]:
         raise cli.UsageError("--seeds needs at least one value")
     if spec["mode"] not in ("ablation", "grid"):
         raise cli.UsageError(f"mode must be 'ablation' or 'grid', got {spec['mode']!r}")
+    if model is not GATENET:  # one run at a time
+        if spec.get("strategy", "auto") not in ("auto", "sequential"):
+            raise cli.UsageError(f"strategy {spec['strategy']} does not apply to the {model.title} (its runs are "
+                                 "trained one at a time)")
+        spec["strategy"] = "sequential"
     build_runs(spec)  # every configuration is valid before anything is trained
     return args, spec
 
@@ -120,12 +168,12 @@ def main(argv=None) -> int:
     import jax
     from tqdm import tqdm
 
-    from gatejax import driver
     from gatejax.data import splits
     from gatejax.data.cache import default_dataset
     from gatejax.machine import describe
 
     t0 = time.perf_counter()
+    model = model_of(spec)
     out = Path(spec["out"] or f"runs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
     runs = build_runs(spec)
     keys = list(spec["vary"])
@@ -151,40 +199,22 @@ def main(argv=None) -> int:
     info = {"data": str(data_root), "n_train": len(first.train), "n_val": len(first.val), "n_test": len(first.test),
             "strategy": strategy, "machine": f"{machine['cpu']} ({machine['cores']} cores, {machine['backend']})"}
 
-    groups: dict[Any, list[dict]] = {}
-    for r in runs:
-        c = r["config"]
-        groups.setdefault((c.program, len(c.lr_boundaries)), []).append(r)
-    total = sum(r["config"].epochs for r in runs)
-    bar = tqdm(total=total, desc="sweep (run-epochs)", unit="ep", disable=args.quiet, dynamic_ncols=True)
+    desc, unit = model.unit
+    bar = tqdm(total=sum(model.length(r["config"]) for r in runs), desc=desc, unit=unit, disable=args.quiet,
+               dynamic_ncols=True)
     log = tqdm.write if not args.quiet else (lambda s: print(s, flush=True))
-    results = []
     try:
-        for key, group in groups.items():
-            data = datasets[key[0].image_size]
-            chunks = [[r] for r in group] if strategy == "sequential" else [group]
-            for chunk in chunks:
-                dirs = [out / "runs" / r["name"] for r in chunk]
-                metas = driver.train([r["config"] for r in chunk], data, dirs, strategy=strategy,
-                                     progress=False, log=log)
-                for r, d, meta in zip(chunk, dirs, metas):
-                    result = score(r, d, data, strategy, meta)
-                    (d / "result.json").write_text(json.dumps(result, indent=1) + "\n")
-                    if not (d / "tb" / ".hparams").exists():
-                        log_hparams(d, r, result)
-                        (d / "tb" / ".hparams").write_text("written\n")
-                    results.append(result)
-                    log(f"  {r['name']}: test {driver.summary_line(result)} ({meta['epoch']} epochs)")
-                    bar.update(r["config"].epochs)
+        results = model.train(runs, datasets, out, strategy, log, lambda r: bar.update(model.length(r["config"])))
     finally:
         bar.close()
 
-    write_csv(out / "results.csv", results, keys)
+    write_csv(out / "results.csv", results, keys, model)
     text = write_markdown(out / "results.md", results, spec, info, keys)
-    plots = write_plots(out / "plots", results, keys)
+    plots = write_plots(out / "plots", results, keys, model)
     print(text)
-    print(f"wrote {out}/results.csv, results.md, {len(plots)} plots, runs/<run>/ (checkpoints, TensorBoard "
-          f"with HParams: tensorboard --logdir {out}/runs) in {time.perf_counter() - t0:.0f} s")
+    files = f"TensorBoard with HParams: tensorboard --logdir {out}/runs" if model is GATENET else "results.json"
+    print(f"wrote {out}/results.csv, results.md, {len(plots)} plots, runs/<run>/ (checkpoints, {files}) in "
+          f"{time.perf_counter() - t0:.0f} s")
     return 0
 
 

@@ -1,27 +1,30 @@
-"""Sweeps: a base configuration plus lists of values of any TrainConfig field (an edge module).
+"""Sweeps: a base configuration plus lists of values of any field of a model (an edge module).
 
 A *spec* is ``{"samples", "seeds", "mode", "recipe", "data", "data_seed", "strategy", "out",
-"base": {option: value}, "vary": {option: [values]}}`` with flat options as in
-``gatejax.cli.make_config`` (field names, ``lambda_<name>`` for the lambdas). :func:`build_runs`
-turns it into runs (``ablation``: one field at a time around the base; ``grid``: the
-product), :func:`load_spec_file` reads it from YAML/JSON (errors name file and key), and
-:func:`score` scores a run's best checkpoint on the test split with
+"base": {option: value}, "vary": {option: [values]}}`` (and ``"model"``, default ``gatenet``)
+with flat options as in ``gatejax.cli.make_config`` (field names, ``lambda_<name>`` for the
+lambdas). What a sweep trains is a :class:`Model`: :data:`GATENET` (``gatejax.driver``) or
+``corners`` (the corner detector, ``gatejax.corners.sweep``). :func:`build_runs` turns a
+spec into runs (``ablation``: one field at a time around the base; ``grid``: the product),
+:func:`load_spec_file` reads it from YAML/JSON (errors name file and key), and
+:func:`score` scores a GateNet run's best checkpoint on the test split with
 ``gatejax.driver.assess`` (what ``experiments.evaluate`` prints). Reports are in
 ``gatejax.sweep_report``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from gatejax import cli
 
 METRIC_KEYS = ("e_c", "e_d", "e_theta", "precision", "recall", "false_negative_pct")
-SWEEP_KEYS = ("samples", "seeds", "mode", "recipe", "data", "data_seed", "strategy", "out")
+SWEEP_KEYS = ("samples", "seeds", "mode", "recipe", "data", "data_seed", "strategy", "out", "model")
 
 # The default sweep: about 10 minutes on 2 CPU cores. Six configurations (lambda_coord and
 # lambda_ori at 1 / 5 / 20, the 6x8 grid beside 3x4) with two seeds each, so that the report
@@ -60,12 +63,12 @@ def fmt(value: Any) -> str:
     return str(value)
 
 
-def _coerce(option: str, value: Any, where: str) -> Any:
-    """A value of a flat config option from YAML/JSON (strings parsed as on the command line)."""
+def _coerce(option: str, value: Any, where: str, kind: str) -> Any:
+    """A value of a flat config option of ``kind`` (``gatejax.cli.field_kinds``) from YAML/JSON
+    (strings parsed as on the command line)."""
     try:
-        if option in ("grid", "image_size"):
+        if kind in ("grid", "size"):
             return cli.parse_value(option, value) if isinstance(value, str) else tuple(int(v) for v in value)
-        kind = "float" if option.startswith("lambda_") else cli.field_kinds()[option]
         if kind in ("ints", "floats"):
             if isinstance(value, str):
                 return cli.parse_value(option, value)
@@ -79,8 +82,12 @@ def _coerce(option: str, value: Any, where: str) -> Any:
         raise cli.UsageError(f"{where}: bad value {value!r} for {option}: {e}") from None
 
 
-def load_spec_file(path: Path) -> dict[str, Any]:
-    """A sweep spec from a YAML or JSON file (see the module docstring); errors name file and key."""
+def load_spec_file(path: Path, model: str | None = None) -> dict[str, Any]:
+    """A sweep spec from a YAML or JSON file (see the module docstring); errors name file and key.
+
+    Its fields are those of ``model`` (a name of :func:`models`), else of the file's own
+    ``model`` key, else GateNet's.
+    """
     import yaml
 
     if not path.exists():
@@ -93,7 +100,8 @@ def load_spec_file(path: Path) -> dict[str, Any]:
                              f"{' '.join(str(e).split())}") from None
     if not isinstance(doc, dict):
         raise cli.UsageError(f"{path}: expected a mapping of sweep keys, base and vary")
-    options = cli.flag_names()
+    swept = model_of({"model": model or doc.get("model", GATENET.name)}, f"{path}: ")
+    kinds = swept.kinds()
     spec: dict[str, Any] = {"base": {}, "vary": {}}
     for key, value in doc.items():
         key = str(key).replace("-", "_")
@@ -104,25 +112,25 @@ def load_spec_file(path: Path) -> dict[str, Any]:
                 raise cli.UsageError(f"{path}: {key} must be a mapping of configuration fields")
             for k, v in value.items():
                 k = str(k).replace("-", "_")
-                if k not in options:
-                    raise cli.UsageError(f"{path}: unknown configuration field {k!r} in {key}")
+                if k not in kinds:
+                    raise field_error(k, swept, f"{path}: ", f"unknown configuration field {k!r} in {key}")
                 if key == "vary":
                     if not isinstance(v, list) or not v:
                         raise cli.UsageError(f"{path}: vary.{k} must be a non-empty list of values")
-                    spec["vary"][k] = [_coerce(k, x, f"{path}: vary.{k}") for x in v]
+                    spec["vary"][k] = [_coerce(k, x, f"{path}: vary.{k}", kinds[k]) for x in v]
                 else:
-                    spec["base"][k] = _coerce(k, v, f"{path}: base.{k}")
-        elif key in options:  # a field at the top level: a list varies it, a value sets the base
+                    spec["base"][k] = _coerce(k, v, f"{path}: base.{k}", kinds[k])
+        elif key in kinds:  # a field at the top level: a list varies it, a value sets the base
             if isinstance(value, list) and not (key in ("grid", "image_size", "lr_boundaries", "lr_multipliers")
                                                 and value and not isinstance(value[0], (list, str))):
                 if not value:
                     raise cli.UsageError(f"{path}: {key} must be a non-empty list of values")
-                spec["vary"][key] = [_coerce(key, x, f"{path}: {key}") for x in value]
+                spec["vary"][key] = [_coerce(key, x, f"{path}: {key}", kinds[key]) for x in value]
             else:
-                spec["base"][key] = _coerce(key, value, f"{path}: {key}")
+                spec["base"][key] = _coerce(key, value, f"{path}: {key}", kinds[key])
         else:
-            raise cli.UsageError(f"{path}: unknown key {key!r} (sweep keys: {', '.join(SWEEP_KEYS)}, base, vary, "
-                                 "or a configuration field)")
+            raise field_error(key, swept, f"{path}: ", f"unknown key {key!r} (sweep keys: {', '.join(SWEEP_KEYS)}, "
+                              "base, vary, or a configuration field)")
     for part in ("base", "vary"):
         if "seed" in spec[part]:
             if "seeds" in doc:
@@ -159,7 +167,8 @@ def merge(spec: dict[str, Any], update: dict[str, Any], replace_vary: bool = Fal
 
 
 def build_runs(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    """The runs of a spec: ``{"name", "config_name", "varied", "values", "seed", "config"}``.
+    """The runs of a spec: ``{"name", "config_name", "varied", "values", "seed", "config"}``
+    (``config``: what the spec's model's ``make_config`` builds).
 
     ``ablation``: the base, then each varied field at each of its values (others at the
     base); ``grid``: every combination. Duplicates are dropped; the order is stable.
@@ -168,13 +177,17 @@ def build_runs(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
     from gatejax.train import DEFAULT_RECIPE
 
-    recipe = spec.get("recipe", DEFAULT_RECIPE)
+    model = model_of(spec)
+    for option in (*spec["base"], *spec["vary"]):
+        if option not in model.kinds():
+            raise field_error(option, model, "", f"unknown configuration option {option!r}")
+    recipe = spec.get("recipe", model.recipe or DEFAULT_RECIPE)
     if recipe not in RECIPES:
         raise cli.UsageError(f"unknown recipe {recipe!r}; expected one of {sorted(RECIPES)}")
     base_options = {**RECIPES[recipe], **spec["base"]}
     vary = spec["vary"]
-    base_cfg = cli.make_config(**base_options)
-    base_flat = _flat(base_cfg)
+    base_cfg = model.make_config(**base_options)
+    base_flat = model.flat(base_cfg)
     combos: list[tuple[str, dict[str, Any]]] = []
     if spec["mode"] == "grid":
         keys = list(vary)
@@ -194,7 +207,7 @@ def build_runs(spec: dict[str, Any]) -> list[dict[str, Any]]:
         seen.add(key)
         config_name = "-".join(f"{_short(k)}{fmt(v)}" for k, v in values.items()) or "base"
         for seed in spec["seeds"]:
-            config = cli.make_config(**{**base_options, **values, "seed": int(seed)})
+            config = model.make_config(**{**base_options, **values, "seed": int(seed)})
             runs.append({"name": f"{config_name}-s{seed}", "config_name": config_name, "varied": varied,
                          "values": {k: fmt(v) for k, v in values.items()}, "seed": int(seed), "config": config})
     return runs
@@ -204,6 +217,11 @@ def _flat(config) -> dict[str, Any]:
     d = {k: getattr(config, k) for k in cli.flag_names() if not k.startswith("lambda_")}
     d.update({f"lambda_{k}": v for k, v in config.lambdas._asdict().items()})
     return d
+
+
+def gatenet_options() -> dict[str, str]:
+    """GateNet's flat options (``gatejax.cli.flag_names``) -> value kind."""
+    return {o: "float" if o.startswith("lambda_") else cli.field_kinds()[o] for o in cli.flag_names()}
 
 
 def choose_strategy(requested: str, backend: str) -> str:
@@ -237,3 +255,112 @@ def score(run: dict[str, Any], run_dir: Path, data, strategy: str, meta: dict[st
         "test_loss": found["loss"]["loss"], "overall": found["overall"], "labels": found["labels"],
         "checkpoint": str(run_dir / checkpoint.BEST), "train_config": config.to_dict(),
     })
+
+
+def train_runs(runs: list[dict[str, Any]], datasets: dict, out: Path, strategy: str, log: Callable[[str], None],
+               done: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
+    """Train GateNet runs by ``gatejax.driver.train`` (configurations of one program together
+    unless ``strategy`` is sequential; finished runs are not retrained) and :func:`score`
+    each: ``OUT/runs/<run>/result.json`` and the HParams plugin; ``done(run)`` after each."""
+    from gatejax import driver
+
+    groups: dict[Any, list[dict]] = {}
+    for r in runs:
+        c = r["config"]
+        groups.setdefault((c.program, len(c.lr_boundaries)), []).append(r)
+    results = []
+    for key, group in groups.items():
+        data = datasets[key[0].image_size]
+        chunks = [[r] for r in group] if strategy == "sequential" else [group]
+        for chunk in chunks:
+            dirs = [out / "runs" / r["name"] for r in chunk]
+            metas = driver.train([r["config"] for r in chunk], data, dirs, strategy=strategy,
+                                 progress=False, log=log)
+            for r, d, meta in zip(chunk, dirs, metas):
+                result = score(r, d, data, strategy, meta)
+                (d / "result.json").write_text(json.dumps(result, indent=1) + "\n")
+                if not (d / "tb" / ".hparams").exists():
+                    log_hparams(d, r, result)
+                    (d / "tb" / ".hparams").write_text("written\n")
+                results.append(result)
+                log(f"  {r['name']}: test {driver.summary_line(result)} ({meta['epoch']} epochs)")
+                done(r)
+    return results
+
+
+# ----------------------------------------------------------------------------- models
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """What a sweep trains (the spec's ``model``), and how its runs are scored and reported.
+
+    ``kinds()``: its flat options -> value kind (``gatejax.cli.field_kinds``' kinds);
+    ``make_config(**options)``: a run's configuration (:class:`gatejax.cli.UsageError`
+    naming the flag), with ``image_size`` and ``batch_size``; ``flat(config)``: its options'
+    values (the ablation's centre); ``train(runs, datasets, out, strategy, log, done)`` ->
+    one result per run (:func:`train_runs`'s contract); ``length(config)``: a run's share of
+    the progress bar, counted in ``unit`` (description, unit). The results' ``overall``
+    holds ``metric_keys`` (CSV, plots), ``conclusions`` (key, name) are judged against the
+    seed spread, ``label_metrics`` are reported per scene label; ``identity`` are the CSV
+    columns after the varied values and the seed; ``columns`` (key, header, format) the
+    Markdown table's after config, varied and params, whose metrics ``note`` describes.
+    """
+
+    name: str
+    title: str
+    defaults: dict[str, Any]
+    presets: dict[str, dict[str, Any]]
+    recipe: str | None
+    kinds: Callable[[], dict[str, str]]
+    make_config: Callable[..., Any]
+    flat: Callable[[Any], dict[str, Any]]
+    train: Callable[..., list[dict[str, Any]]]
+    length: Callable[[Any], int]
+    unit: tuple[str, str]
+    metric_keys: tuple[str, ...]
+    conclusions: tuple[tuple[str, str], ...]
+    label_metrics: tuple[str, ...]
+    identity: tuple[str, ...]
+    columns: tuple[tuple[str, str, str], ...]
+    note: str
+
+
+GATENET = Model(
+    name="gatenet", title="GateNet", defaults=DEFAULTS, presets=PRESETS, recipe=None, kinds=gatenet_options,
+    make_config=cli.make_config, flat=_flat, train=train_runs, length=lambda c: c.epochs,
+    unit=("sweep (run-epochs)", "ep"), metric_keys=METRIC_KEYS,
+    conclusions=(("e_c", "E_c"), ("e_d", "E_d"), ("e_theta", "E_θ"), ("precision", "P"), ("recall", "R")),
+    label_metrics=("e_c", "e_d", "e_theta"), identity=("params", "epochs", "best_epoch", "train_seconds", "strategy"),
+    columns=(("epochs", "epochs", "{:.1f}"), ("train_seconds", "train s", "{:.0f}"), ("e_c", "E_c", "{:.3f}"),
+             ("e_d", "E_d (m)", "{:.3f}"), ("e_theta", "E_θ (rad)", "{:.3f}"), ("precision", "precision", "{:.2f}"),
+             ("recall", "recall", "{:.2f}"), ("false_negative_pct", "FN %", "{:.1f}")),
+    note="Metrics on the test split of each run's best-validation checkpoint (Eq. 2 on gate cells; "
+         "precision/recall of cells at the run's confidence threshold).")
+
+
+def models() -> dict[str, Model]:
+    """The models a sweep trains, by name."""
+    from gatejax.corners.sweep import CORNERS
+
+    return {m.name: m for m in (GATENET, CORNERS)}
+
+
+def model_of(spec: dict[str, Any], where: str = "") -> Model:
+    """The :class:`Model` of a spec (its ``model``, default GateNet); ``where`` prefixes the error."""
+    name = spec.get("model", GATENET.name)
+    known = models()
+    if name not in known:
+        raise cli.UsageError(f"{where}unknown model {name!r}; expected one of {', '.join(known)}")
+    return known[name]
+
+
+def field_error(option: str, model: Model, where: str, unknown: str) -> cli.UsageError:
+    """The error for an option ``model`` does not have: another model's field is named as
+    such, any other is ``unknown``."""
+    for other in models().values():
+        if other is not model and option in other.kinds():
+            hint = " (use steps)" if option == "epochs" and "steps" in model.kinds() else ""
+            return cli.UsageError(f"{where}{option} is a {other.title} field; it does not apply to model "
+                                  f"{model.name}{hint}")
+    return cli.UsageError(f"{where}{unknown}")

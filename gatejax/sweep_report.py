@@ -1,4 +1,6 @@
-"""Sweep reports: CSV rows, the Markdown table (mean +- std over seeds, Table I per label), plots."""
+"""Sweep reports: CSV rows, the Markdown table (mean +- std over seeds; GateNet: Table I per label), plots.
+
+The columns and metrics are the sweep's model's (``gatejax.sweep.Model``; GateNet's by default)."""
 
 from __future__ import annotations
 
@@ -10,17 +12,16 @@ from typing import Any
 
 import numpy as np
 
-from gatejax.sweep import METRIC_KEYS, fmt
+from gatejax.sweep import GATENET, Model, fmt, model_of
 
 
-def flatten(result: dict[str, Any], keys: list[str]) -> dict[str, Any]:
-    """One CSV row: identity, varied values, overall metrics, then E_c/E_d/E_theta per scene label."""
-    row = {k: result.get(k) for k in ("name", "config", "varied", *keys, "seed", "params", "epochs", "best_epoch",
-                                      "train_seconds", "strategy")}
-    for k in METRIC_KEYS:
+def flatten(result: dict[str, Any], keys: list[str], model: Model = GATENET) -> dict[str, Any]:
+    """One CSV row: identity, varied values, overall metrics, then (GateNet) E_c/E_d/E_theta per scene label."""
+    row = {k: result.get(k) for k in ("name", "config", "varied", *keys, "seed", *model.identity)}
+    for k in model.metric_keys:
         row[k] = result["overall"].get(k)
     for label, m in result["labels"].items():
-        for k in ("e_c", "e_d", "e_theta"):
+        for k in model.label_metrics:
             row[f"{label}_{k}"] = m.get(k)
     return row
 
@@ -33,11 +34,11 @@ def _num(v) -> float:
     return v
 
 
-def aggregate(results: list[dict[str, Any]], keys: list[str]) -> list[dict[str, Any]]:
+def aggregate(results: list[dict[str, Any]], keys: list[str], model: Model = GATENET) -> list[dict[str, Any]]:
     """Mean and standard deviation over seeds per configuration (std = 0 with one seed)."""
     groups: dict[str, list[dict]] = {}
     for r in results:
-        groups.setdefault(r["config"], []).append(flatten(r, keys))
+        groups.setdefault(r["config"], []).append(flatten(r, keys, model))
     out = []
     for name, rows in groups.items():
         agg = {k: rows[0][k] for k in ("config", "varied", *keys, "params")}
@@ -52,8 +53,8 @@ def aggregate(results: list[dict[str, Any]], keys: list[str]) -> list[dict[str, 
     return out
 
 
-def write_csv(path: Path, results: list[dict[str, Any]], keys: list[str]) -> None:
-    rows = [flatten(r, keys) for r in results]
+def write_csv(path: Path, results: list[dict[str, Any]], keys: list[str], model: Model = GATENET) -> None:
+    rows = [flatten(r, keys, model) for r in results]
     names = list(dict.fromkeys(k for r in rows for k in r))
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=names)
@@ -70,34 +71,34 @@ def _pm(agg, key, fmt="{:.3f}"):
 
 def write_markdown(path: Path, results: list[dict[str, Any]], spec: dict[str, Any], info: dict[str, Any],
                    keys: list[str]) -> str:
+    """``results.md`` of the spec's model: the mean ± std table, (GateNet) Table I per scene
+    label and the conclusions; returns its text."""
     from gatejax import metrics as gm
 
-    aggs = aggregate(results, keys)
-    labels = gm.label_order(label for r in results for label in r["labels"])
+    model = model_of(spec)
+    aggs = aggregate(results, keys, model)
     base = {k: v for k, v in spec["base"].items()}
     lines = [
-        "# GateNet sweep", "",
+        f"# {model.title[:1].upper()}{model.title[1:]} sweep", "",
         f"Data: {info['data']} ({info['n_train']} train / {info['n_val']} val / {info['n_test']} test). "
         f"Recipe {spec['recipe']}, base {json.dumps({k: fmt(v) for k, v in base.items()})}, mode {spec['mode']}, "
         f"seeds {list(spec['seeds'])}. Strategy: {info['strategy']} on {info['machine']}. "
-        "Metrics on the test split of each run's best-validation checkpoint (Eq. 2 on gate cells; "
-        "precision/recall of cells at the run's confidence threshold). Values are mean ± std over seeds.", "",
-        "| config | varied | params | epochs | train s | E_c | E_d (m) | E_θ (rad) | precision | recall | FN % |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"{model.note} Values are mean ± std over seeds.", "",
+        "| config | varied | params | " + " | ".join(header for _, header, _ in model.columns) + " |",
+        "|---|---|---|" + "---|" * len(model.columns),
     ]
     for a in aggs:
-        lines.append(
-            f"| {a['config']} | {a['varied']} | {a['params']:,} | {_pm(a, 'epochs', '{:.1f}')} | "
-            f"{_pm(a, 'train_seconds', '{:.0f}')} | {_pm(a, 'e_c')} | {_pm(a, 'e_d')} | {_pm(a, 'e_theta')} | "
-            f"{_pm(a, 'precision', '{:.2f}')} | {_pm(a, 'recall', '{:.2f}')} | {_pm(a, 'false_negative_pct', '{:.1f}')} |")
-    lines += ["", "Per scene label, E_c / E_d / E_θ (Table I layout):", "",
-              "| config | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    for a in aggs:
-        cells = [f"{_pm(a, l + '_e_c', '{:.2f}')} / {_pm(a, l + '_e_d', '{:.2f}')} / {_pm(a, l + '_e_theta', '{:.2f}')}"
-                 for l in labels]
-        lines.append(f"| {a['config']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {a['config']} | {a['varied']} | {a['params']:,} | "
+                     + " | ".join(_pm(a, key, form) for key, _, form in model.columns) + " |")
+    if model.label_metrics:
+        labels = gm.label_order(label for r in results for label in r["labels"])
+        lines += ["", "Per scene label, E_c / E_d / E_θ (Table I layout):", "",
+                  "| config | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+        for a in aggs:
+            cells = [" / ".join(_pm(a, f"{l}_{k}", "{:.2f}") for k in model.label_metrics) for l in labels]
+            lines.append(f"| {a['config']} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
-    found = format_conclusions(conclusions(results))
+    found = format_conclusions(conclusions(results, model.conclusions), model.conclusions)
     if found:
         text += "\n" + found
     path.write_text(text)
@@ -112,7 +113,7 @@ def _order_key(value: str):
         return (1, value)
 
 
-def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str]) -> list[Path]:
+def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str], model: Model = GATENET) -> list[Path]:
     """PNG plots: each metric against each varied field (the others at the base)."""
     import matplotlib
 
@@ -120,7 +121,7 @@ def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str]) 
     import matplotlib.pyplot as plt
 
     plot_dir.mkdir(parents=True, exist_ok=True)
-    aggs = aggregate(results, keys)
+    aggs = aggregate(results, keys, model)
     written = []
     for key in keys:
         pts = [a for a in aggs if a["varied"] in (key, "base", "grid")]
@@ -131,8 +132,8 @@ def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str]) 
             pts = [a for a in pts if all(a[k] == v for k, v in others.items())]
         xs = sorted({a[key] for a in pts}, key=_order_key)
         numeric = all(_order_key(x)[0] == 0 and "x" not in x and "," not in x for x in xs)
-        fig, axs = plt.subplots(1, len(METRIC_KEYS), figsize=(3.2 * len(METRIC_KEYS), 3.0))
-        for ax, metric in zip(axs, METRIC_KEYS):
+        fig, axs = plt.subplots(1, len(model.metric_keys), figsize=(3.2 * len(model.metric_keys), 3.0))
+        for ax, metric in zip(axs, model.metric_keys):
             by = {a[key]: a for a in pts}
             ys = [by[x].get(metric, math.nan) for x in xs]
             es = [by[x].get(metric + "_std", 0.0) for x in xs]
@@ -153,14 +154,13 @@ def write_plots(plot_dir: Path, results: list[dict[str, Any]], keys: list[str]) 
     return written
 
 
-CONCLUSION_METRICS = (("e_c", "E_c"), ("e_d", "E_d"), ("e_theta", "E_θ"), ("precision", "P"), ("recall", "R"))
-
-
-def conclusions(results: list[dict[str, Any]]) -> dict[str, Any]:
+def conclusions(results: list[dict[str, Any]], metrics: tuple[tuple[str, str], ...] = GATENET.conclusions
+                ) -> dict[str, Any]:
     """Which differences from the reference configuration exceed the seed spread.
 
     The reference is the ablation's ``base`` configuration (in grid mode: the first one).
-    For every other configuration and overall metric: the difference of the means over
+    For every other configuration and overall metric of ``metrics`` ((key, name) pairs; the
+    model's ``conclusions``): the difference of the means over
     seeds, and whether it is larger than the spread (max - min over seeds) of either
     configuration. With one seed per configuration there is no spread to compare with and
     every difference is reported as unjudged (``beyond`` None).
@@ -187,7 +187,7 @@ def conclusions(results: list[dict[str, Any]]) -> dict[str, Any]:
         if config == ref:
             continue
         row = {"config": config, "varied": varied[config]}
-        for key, _ in CONCLUSION_METRICS:
+        for key, _ in metrics:
             a, b = values(config, key), values(ref, key)
             if len(a) == 0 or len(b) == 0:
                 row[key] = {"diff": math.nan, "spread": math.nan, "beyond": None}
@@ -200,7 +200,7 @@ def conclusions(results: list[dict[str, Any]]) -> dict[str, Any]:
     return {"reference": ref, "seeds": seeds, "rows": rows}
 
 
-def format_conclusions(found: dict[str, Any]) -> str:
+def format_conclusions(found: dict[str, Any], metrics: tuple[tuple[str, str], ...] = GATENET.conclusions) -> str:
     """Markdown: the differences from the reference, bold where larger than the seed spread."""
     if not found["rows"]:
         return ""
@@ -210,11 +210,11 @@ def format_conclusions(found: dict[str, Any]) -> str:
     if found["seeds"] < 2:
         lines = [f"Differences from `{found['reference']}`: one seed per configuration, so the seed spread is "
                  "not measured and no difference can be told from noise (use `--seeds 0,1`).", ""]
-    lines += ["| config | " + " | ".join(name for _, name in CONCLUSION_METRICS) + " |",
-              "|---|" + "---|" * len(CONCLUSION_METRICS)]
+    lines += ["| config | " + " | ".join(name for _, name in metrics) + " |",
+              "|---|" + "---|" * len(metrics)]
     for row in found["rows"]:
         cells = []
-        for key, _ in CONCLUSION_METRICS:
+        for key, _ in metrics:
             c = row[key]
             if not math.isfinite(c["diff"]):
                 cells.append("-")
@@ -222,7 +222,7 @@ def format_conclusions(found: dict[str, Any]) -> str:
             text = f"{c['diff']:+.3f}"
             cells.append(f"**{text}**" if c["beyond"] else text)
         lines.append(f"| {row['config']} | " + " | ".join(cells) + " |")
-    beyond = [f"{row['config']} {name}" for row in found["rows"] for key, name in CONCLUSION_METRICS
+    beyond = [f"{row['config']} {name}" for row in found["rows"] for key, name in metrics
               if row[key]["beyond"]]
     if found["seeds"] >= 2:
         lines += ["", "Beyond the seed spread: " + (", ".join(beyond) if beyond else
