@@ -132,14 +132,22 @@ def _oracle(key, gates_true, poses, *, camera: fisheye.Camera, sigma, noise: Ora
 
 
 def make_decoder(threshold: float, camera: fisheye.Camera):
-    """A jitted ``decode(pred (T, R, C, 5), poses) -> ekf.FrameDetections`` (T leading)."""
+    """A jitted ``decode(pred (T, R, C, 5), poses) -> ekf.FrameDetections`` (T leading);
+    decoders of one image size share a compiled program (the threshold is traced)."""
+    return functools.partial(_decode, threshold=jnp.float32(threshold), size=tuple(camera.size))
 
-    @jax.jit
-    def decode(pred, poses):
-        dets = jax.vmap(lambda p: encoding.decode(p, threshold, camera.size))(pred)
-        return jax.vmap(ekf.from_decoded)(dets, poses)
 
-    return decode
+@functools.partial(jax.jit, static_argnames=("size",))
+def _decode(pred, poses, *, threshold, size: tuple[int, int]):
+    dets = jax.vmap(lambda p: encoding.decode(p, threshold, size))(pred)
+    return jax.vmap(ekf.from_decoded)(dets, poses)
+
+
+@functools.partial(jax.jit, static_argnames=("grid",))
+def _apply_eval_uint8(variables, images, *, grid: tuple[int, int]):
+    from gatejax import model  # flax only where a network runs
+
+    return model.apply_eval(variables, images.astype(jnp.float32) / 255.0, grid)
 
 
 @dataclass(frozen=True)
@@ -196,7 +204,6 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
     The render seed of a flight is the last word of its key: the room is the same along a
     flight, the sensor noise changes per frame. ~25 ms per 160x120 frame on one CPU core.
     """
-    from gatejax import model
     from gatejax.data.synthetic import ViewRenderer
 
     grid = tuple(config.grid)
@@ -204,7 +211,7 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
         raise ValueError(f"camera size {camera.size} is not the network input {tuple(config.image_size)}")
     threshold = float(config.threshold if threshold is None else threshold)
     renderer = ViewRenderer(camera)
-    apply = jax.jit(lambda v, x: model.apply_eval(v, x.astype(jnp.float32) / 255.0, grid))
+    apply = functools.partial(_apply_eval_uint8, grid=grid)
 
     def predict(key, gates_true, poses):
         seed = int(key[-1])
