@@ -224,6 +224,8 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
                 "wall_s": 0.0, "cpu_s": 0.0, "finished": False}
     else:
         log(f"resuming {out} at step {int(state.step)} of {steps}")
+    # committed like every step's output, or the first step compiles the train step twice
+    state = jax.device_put(state, jax.devices()[0])
     val = np.asarray(data.val[:eval_images] if len(data.val) else data.train[:eval_images])
     meta["val_samples_assessed"] = len(val)
     t0, cpu0 = time.perf_counter(), time.process_time()
