@@ -86,10 +86,10 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
     return InferenceModel(variables, config, int(step), camera, note)
 
 
-def throughput(variables, config, frames: list[np.ndarray], threshold: float, repeats: int = 200) -> dict:
-    """Frames per second of the single-frame pipeline resize -> /255 -> network -> decode."""
-    import time
-
+def frame_pipeline(variables, config, threshold: float):
+    """``once(frame) -> (centres, distances, yaws)`` of the detected gates: the single-frame
+    pipeline cv2 nearest resize to the network input -> /255 -> network -> decode (jitted;
+    the first call compiles)."""
     import cv2
     import jax
     import jax.numpy as jnp
@@ -108,6 +108,14 @@ def throughput(variables, config, frames: list[np.ndarray], threshold: float, re
         det = jax.device_get(infer(small))
         return det.center_px[det.mask], det.distance_m[det.mask], det.yaw_rad[det.mask]
 
+    return once
+
+
+def throughput(variables, config, frames: list[np.ndarray], threshold: float, repeats: int = 200) -> dict:
+    """Frames per second of :func:`frame_pipeline`, one frame at a time."""
+    import time
+
+    once = frame_pipeline(variables, config, threshold)
     for frame in frames[:5]:
         once(frame)  # compile and warm up
     t0 = time.perf_counter()
@@ -115,7 +123,7 @@ def throughput(variables, config, frames: list[np.ndarray], threshold: float, re
         once(frames[i % len(frames)])
     dt = time.perf_counter() - t0
     return {"fps": repeats / dt, "frames": repeats, "batch": 1,
-            "source_size": [int(frames[0].shape[1]), int(frames[0].shape[0])], "input_size": list(size)}
+            "source_size": [int(frames[0].shape[1]), int(frames[0].shape[0])], "input_size": list(config.image_size)}
 
 
 def source_frames(data, indices: np.ndarray, limit: int = 50) -> list[np.ndarray]:

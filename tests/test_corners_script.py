@@ -133,6 +133,29 @@ def test_localise_refuses_a_detector_of_another_size(tmp_path, capsys):
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
+def test_inference_benchmark_times_both_pipelines_on_the_same_frames(tmp_path, capsys):
+    """benchmarks.inference: a table of the four pipelines and its JSON (tiny settings; speed
+    itself is the benchmark's, not a test's); a detector of another input size is refused."""
+    from benchmarks import inference as bench
+
+    config = CornerConfig(depth=1, width=3)  # 160x120, the shipped GateNet's input
+    ck.save(tmp_path / "c", M.init_variables(jax.random.PRNGKey(1), config.arch, config.image_size), config, 1)
+    assert bench.main(["--corners", str(tmp_path / "c"), "--frames", "2", "--rounds", "1",
+                       "--json", str(tmp_path / "b.json")]) == 0
+    out = capsys.readouterr().out
+    assert "load average" in out and all(f"| {name:<16} |" in out for name in
+                                         ("gatenet", "corners", "gatenet network", "corners network"))
+    res = json.loads((tmp_path / "b.json").read_text())
+    assert set(res["rows"]) == {"gatenet", "corners", "gatenet network", "corners network"}
+    assert all(r["wall_ms"] > 0 and r["cpu_ms"] >= 0 for r in res["rows"].values())
+    assert res["models"]["gatenet"]["params"] == 31356 and res["models"]["corners"]["step"] == 1
+    other = CornerConfig(depth=1, width=3, image_size=(40, 32))
+    ck.save(tmp_path / "o", M.init_variables(jax.random.PRNGKey(1), other.arch, other.image_size), other, 1)
+    assert bench.main(["--corners", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "input (40, 32) is not GateNet's (160, 120)" in err and len(err.splitlines()) == 1
+
+
 RESUME_ARGS = ["--steps", "7", "--batch-size", "4", "--image-size", "64x48", "--depth", "2", "--width", "4",
                "--eval-every", "3", "--eval-images", "4", "--checkpoint-every", "2", "--quiet"]
 

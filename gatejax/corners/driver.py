@@ -22,7 +22,7 @@ import itertools
 import json
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -313,8 +313,9 @@ def _result(meta: dict[str, Any], out: Path) -> dict[str, Any]:
             "cpu_s": meta["cpu_s"], "devices": [str(d) for d in jax.devices()]}
 
 
-def throughput(variables, config: CT.CornerConfig, frames: Sequence[np.ndarray], repeats: int = 100) -> dict[str, float]:
-    """Frames per second of one frame at a time: network (jitted) then decoding and grouping."""
+def frame_pipeline(variables, config: CT.CornerConfig):
+    """``once(frame (H, W, 3) uint8 at the network input) -> Gates``: the network and peak
+    decoding jitted, then grouping by PAF (numpy); the first call compiles."""
     fn = jax.jit(lambda x: D.decode_maps(M.apply_eval(variables, x[None].astype(jnp.float32) / 255.0,
                                                       config.arch)[0], config.stride, config.peak_threshold,
                                          config.max_peaks))
@@ -322,10 +323,4 @@ def throughput(variables, config: CT.CornerConfig, frames: Sequence[np.ndarray],
     def once(frame):
         return D.group(jax.device_get(fn(frame)))
 
-    for f in frames[:3]:
-        once(f)
-    t = time.perf_counter()
-    for i in range(repeats):
-        once(frames[i % len(frames)])
-    dt = time.perf_counter() - t
-    return {"fps": repeats / dt, "ms_per_frame": 1e3 * dt / repeats, "frames": repeats}
+    return once
