@@ -19,7 +19,9 @@ pipeline: a perturbed calibration fed through detections and the EKF gate map (o
   --checkpoint the filter uses the network's fitted noise (CKPT/detector_noise.json, from
   experiments.fit_detector_noise; --detector-noise oracle for the oracle's R), and the study
   runs again on oracle detections, printed beside the network's in one table and written to
-  pipeline_oracle.json (--no-oracle: not).
+  pipeline_oracle.json (--no-oracle: not). As in experiments.track, detections with two or
+  more gates of the predicted map within the noise file's crowding radius are not fused
+  (--no-crowding: they are).
 
 The computations are gatejax.calibration_studies.<study>.run; this script parses the
 options, prints, plots and writes the JSON.
@@ -102,9 +104,13 @@ def pipeline_detector(args):
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"pipeline measurement noise: {name}")
+    from experiments.track import network_crowding
+
+    radius, crowding = network_crowding(args.checkpoint, args.detector_noise, args.no_crowding)
+    print(f"pipeline crowded detections: {crowding}")
     return tr.network_detector(net.variables, net.config, net.camera,
                                progress=lambda it: progress_bar(args.quiet)(it, desc="render+GateNet"),
-                               noise=noise)
+                               noise=noise, crowd_radius_px=radius)
 
 
 # ------------------------------------------------------------------------------ plots
@@ -239,6 +245,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--detector-noise", default=None, metavar="FILE|oracle",
                     help="pipeline with --checkpoint: the filter's measurement noise, a file of "
                          "experiments.fit_detector_noise (default CKPT/detector_noise.json) or 'oracle'")
+    ap.add_argument("--no-crowding", action="store_true",
+                    help="pipeline with --checkpoint: fuse detections with other predicted gates within the "
+                         "noise file's crowding radius too (by default they are left out, as in experiments.track)")
     ap.add_argument("--no-oracle", action="store_true",
                     help="pipeline with --checkpoint: do not run the oracle's detections beside the network's")
     ap.add_argument("--pipeline-seeds", type=int, default=Config.pipeline_seeds,
@@ -259,6 +268,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         ap.error(f"--noise-px must be >= 0, got {args.noise_px}")
     if args.detector_noise is not None and args.checkpoint is None:
         ap.error("--detector-noise is for the pipeline study with --checkpoint")
+    if args.no_crowding and args.checkpoint is None:
+        ap.error("--no-crowding is for the pipeline study with --checkpoint; oracle detections have no crowding rule")
     if args.checkpoint is not None and args.study not in ("pipeline", "all"):
         ap.error(f"--checkpoint is used by the pipeline study only, not by --study {args.study}")
     return args

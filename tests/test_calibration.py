@@ -225,6 +225,7 @@ def test_cli_help_and_unknown_study(capsys, tmp_path):
     (["--study", "mount", "--noise-px", "nan"], "--noise-px must be >= 0, got nan"),
     (["--study", "intrinsics", "--trials", "1"], "--trials must be >= 2"),
     (["--study", "mount", "--checkpoint", "x"], "--checkpoint is used by the pipeline study only"),
+    (["--study", "pipeline", "--no-crowding"], "--no-crowding is for the pipeline study with --checkpoint"),
 ])
 def test_cli_bad_arguments(capsys, tmp_path, argv, fragment):
     from experiments import calibrate
@@ -256,8 +257,9 @@ def test_pipeline_says_when_the_checkpoint_has_no_camera(capsys, tmp_path):
     assert capsys.readouterr().out == (f"note: checkpoint {tmp_path / 'run'} has no camera: using the "
                                        "authors' calibration scaled to 160x120\n"
                                        "pipeline measurement noise: the oracle's (ekf.default_noise), "
-                                       "not fitted to this network\n")
-    assert detector.noise is None
+                                       "not fitted to this network\n"
+                                       "pipeline crowded detections: off (the oracle's noise)\n")
+    assert detector.noise is None and detector.crowd_radius_px == 0
     assert fe.camera_to_dict(detector.camera) == fe.camera_to_dict(fe.authors_camera((160, 120)))
     assert detector.grid == (2, 2)
     camera = fe.camera_to_dict(fe.authors_camera((320, 240)))
@@ -270,6 +272,23 @@ def test_pipeline_says_when_the_checkpoint_has_no_camera(capsys, tmp_path):
                            str(tmp_path / "o"), "--quiet"])
     assert_clear_error(code, capsys.readouterr().err, "no fitted detector noise",
                        "experiments.fit_detector_noise")
+
+
+def test_pipeline_takes_the_shipped_models_crowding_rule_as_track_does(capsys, tmp_path):
+    from experiments import calibrate
+
+    from gatejax import detector_noise as dn
+
+    shipped = "checkpoints/gatenet-3x4-synth40k"
+    radius, _ = dn.crowding_for_checkpoint(shipped)
+    assert radius > 0
+    for extra, expected in (([], radius), (["--no-crowding"], 0.0)):
+        args = calibrate.parse_args(["--study", "pipeline", "--checkpoint", shipped, "--out", str(tmp_path / "o"),
+                                     "--quiet", *extra])
+        detector = calibrate.pipeline_detector(args)
+        assert detector.crowd_radius_px == expected and detector.noise is not None
+        line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("pipeline crowded detections:")]
+        assert len(line) == 1 and (f"within {radius:g} px" in line[0] if expected else "--no-crowding" in line[0])
 
 
 def test_mount_study_end_to_end(tmp_path, capsys):

@@ -99,7 +99,8 @@ def run(cfg: Config, detector: tr.Detector, progress: Progress = no_progress) ->
         coarse = np.stack([fl.coarse_map(map_rng, gates, MAP_POSITION_STD_M, MAP_YAW_STD_RAD)
                            for _ in range(seeds)])
         init = ekf.initial_map(jnp.asarray(coarse, jnp.float32), MAP_POSITION_STD_M, MAP_YAW_STD_RAD)
-        config = ekf.default_config(RATE_HZ, noise=detector.noise)  # a network's fitted noise
+        # a network's fitted noise and crowding radius (the oracle's: default noise, no rule)
+        config = ekf.default_config(RATE_HZ, noise=detector.noise, crowd_radius_px=detector.crowd_radius_px)
 
         def one(c, init_s, frames_s):
             camera = cal.vector_to_camera(c[:8], size)
