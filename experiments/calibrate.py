@@ -104,9 +104,7 @@ def pipeline_detector(args):
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"pipeline measurement noise: {name}")
-    from experiments.track import network_crowding
-
-    radius, crowding = network_crowding(args.checkpoint, args.detector_noise, args.no_crowding)
+    radius, crowding = dn.crowding_for_checkpoint(args.checkpoint, args.detector_noise, args.no_crowding)
     print(f"pipeline crowded detections: {crowding}")
     return tr.network_detector(net.variables, net.config, net.camera,
                                progress=lambda it: progress_bar(args.quiet)(it, desc="render+GateNet"),

@@ -107,7 +107,7 @@ def build_parser() -> cli.Parser:
              "steps": f"{corner_sweep.DEFAULTS['base']['steps']} in the default corner sweep"}
     for name, default in shown.items():
         group.add_argument(f"--{name.replace('_', '-')}", dest=name, metavar="V1,V2", help=f"(default {default})",
-                           type=cli.list_parser({"int": int, "float": float}[kinds[name]]))
+                           type=cli.list_parser(cli.scalar_parser(name, kinds[name])))
     return ap
 
 

@@ -211,30 +211,19 @@ def make_detector(args):
         return tr.oracle_detector(fisheye.authors_camera((160, 120)), args.oracle_noise,
                                   threshold=0.5 if args.threshold is None else args.threshold,
                                   noise=tr.OracleNoise(outlier_prob=args.outlier_prob))
+    from gatejax import detector_noise as dn
+
     net = inference.load(args.checkpoint)
     w, h = net.config.image_size
     print(f"note: {net.camera_note}" if net.camera_note else f"camera: the checkpoint's, {w}x{h}")
     noise, args.noise_name = network_noise(args.checkpoint, net, args.detector_noise, args.threshold,
                                            None if args.no_noise_correlation else args.rate)
     print(f"measurement noise: {args.noise_name}")
-    crowd_radius, crowd_name = network_crowding(args.checkpoint, args.detector_noise, args.no_crowding)
+    crowd_radius, crowd_name = dn.crowding_for_checkpoint(args.checkpoint, args.detector_noise, args.no_crowding)
     print(f"crowded detections: {crowd_name}")
     return tr.network_detector(net.variables, net.config, net.camera, args.threshold,
                                progress=progress_bar(args, "render+GateNet"), noise=noise,
                                crowd_radius_px=crowd_radius)
-
-
-def network_crowding(checkpoint: Path, choice: str | None, off: bool):
-    """``(radius_px, description)`` of the crowding rule (``gatejax.detector_noise
-    .crowding_for_checkpoint``); ``--no-crowding``: 0."""
-    from gatejax import detector_noise as dn
-
-    if off:
-        return 0.0, "fused like any other (--no-crowding)"
-    try:
-        return dn.crowding_for_checkpoint(checkpoint, choice)
-    except dn.NoiseFileError as e:
-        raise UsageError(str(e)) from None
 
 
 def network_noise(checkpoint: Path, net, choice: str | None, threshold: float | None,

@@ -55,8 +55,9 @@ def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad input rather than a bug (imported lazily: jax is heavy)."""
     from gatejax.checkpoint import CheckpointError
     from gatejax.data.audr import DatasetError
+    from gatejax.detector_noise import NoiseFileError
 
-    types: list[type[BaseException]] = [UsageError, CheckpointError, DatasetError, FileNotFoundError,
+    types: list[type[BaseException]] = [UsageError, CheckpointError, DatasetError, NoiseFileError, FileNotFoundError,
                                          NotADirectoryError, IsADirectoryError, PermissionError]
     try:
         from gatejax.export import ExportError
@@ -128,7 +129,7 @@ def _field_help() -> dict[str, str]:
     return out
 
 
-def _scalar_parser(name: str, kind: str):
+def scalar_parser(name: str, kind: str):
     def parse(text: str):
         text = str(text).strip()
         try:
@@ -141,9 +142,9 @@ def _scalar_parser(name: str, kind: str):
             if kind == "floats":
                 return tuple(float(v) for v in text.split(",") if v.strip())
         except ValueError:
-            what = {"int": "integer", "float": "number", "ints": "comma-separated list of integers",
-                    "floats": "comma-separated list of numbers"}[kind]
-            raise argparse.ArgumentTypeError(f"expected a {what}, got {text!r}") from None
+            what = {"int": "an integer", "float": "a number", "ints": "a comma-separated list of integers",
+                    "floats": "a comma-separated list of numbers"}[kind]
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if kind == "grid":
             return parse_grid(text)
         if kind == "size":
@@ -202,7 +203,7 @@ def parse_value(option: str, text: str):
     """Parse one value of a flat option (``lambda_coord``, ``grid`` ...) from text."""
     kinds = field_kinds()
     kind = "float" if option.startswith("lambda_") else kinds[option]
-    return _scalar_parser(option, kind)(text)
+    return scalar_parser(option, kind)(text)
 
 
 def list_parser(parse: Callable[[str], object], sep: str = ","):
@@ -237,7 +238,7 @@ def add_config_arguments(ap: argparse.ArgumentParser, multi: bool = False) -> No
         if option.startswith("lambda_"):
             text = f"lambda_{option[7:]} of Eq. 1"
         flags = [f"--{option.replace('_', '-')}", *ALIASES.get(option, ())]
-        parse = _scalar_parser(option, kind)
+        parse = scalar_parser(option, kind)
         if multi:
             sep = ";" if kind in ("ints", "floats") else ","
             group.add_argument(*flags, dest=option, type=list_parser(parse, sep), default=None,

@@ -420,10 +420,13 @@ def load(path: str | Path, step: int | None = None, grid: Iterable[int] | None =
     return ekf.FittedNoise(jnp.asarray(knots, jnp.float32), jnp.asarray(std, jnp.float32)), content
 
 
-def crowding_for_checkpoint(checkpoint: str | Path, choice: str | None = None) -> tuple[float, str]:
+def crowding_for_checkpoint(checkpoint: str | Path, choice: str | None = None, off: bool = False) -> tuple[float, str]:
     """``(radius_px, description)`` of the crowding rule for a checkpoint's detections, from
-    the same file as :func:`for_checkpoint` (``choice`` likewise): 0 for the oracle's R or a
-    file without a fitted radius. Call it after :func:`for_checkpoint` has checked the file."""
+    the same file as :func:`for_checkpoint` (``choice`` likewise): 0 for the oracle's R, a
+    file without a fitted radius, or ``off`` (the scripts' ``--no-crowding``). Call it after
+    :func:`for_checkpoint` has checked the file."""
+    if off:
+        return 0.0, "fused like any other (--no-crowding)"
     if choice == "oracle":
         return 0.0, "off (the oracle's noise)"
     path = default_path(checkpoint) if choice is None else Path(choice)

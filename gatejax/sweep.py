@@ -186,7 +186,8 @@ def build_runs(spec: dict[str, Any]) -> list[dict[str, Any]]:
         raise cli.UsageError(f"unknown recipe {recipe!r}; expected one of {sorted(RECIPES)}")
     base_options = {**RECIPES[recipe], **spec["base"]}
     vary = spec["vary"]
-    base_cfg = model.make_config(**base_options)
+    base_cfg = model.make_config(**{k: vary[k][0] for k in model.required if k in vary and k not in base_options},
+                                 **base_options)
     base_flat = model.flat(base_cfg)
     combos: list[tuple[str, dict[str, Any]]] = []
     if spec["mode"] == "grid":
@@ -304,7 +305,9 @@ class Model:
     holds ``metric_keys`` (CSV, plots), ``conclusions`` (key, name) are judged against the
     seed spread, ``label_metrics`` are reported per scene label; ``identity`` are the CSV
     columns after the varied values and the seed; ``columns`` (key, header, format) the
-    Markdown table's after config, varied and params, whose metrics ``note`` describes.
+    Markdown table's after config, varied and params, whose metrics ``note`` describes;
+    ``required``: options without a default, taken from their first varied value for the
+    base configuration when the base lacks them (the corner detector's ``steps``).
     """
 
     name: str
@@ -324,6 +327,7 @@ class Model:
     identity: tuple[str, ...]
     columns: tuple[tuple[str, str, str], ...]
     note: str
+    required: tuple[str, ...] = ()
 
 
 GATENET = Model(

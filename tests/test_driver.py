@@ -119,10 +119,13 @@ def test_warm_start_keeps_the_backbone_and_a_matching_head(data_root, tmp_path):
     source, _ = ck.restore_checkpoint(tmp_path / "a" / "best")
     logs = []
     quiet = dict(progress=False, log=logs.append)
+    compiled = T.train_step._cache_size()
     # same grid: the run starts from the source's variables exactly (checked at step 0 via a 0-rate run)
     meta, = driver.train([_config(epochs=1, init_from=str(tmp_path / "a"), learning_rate=1e-12,
                                   bn_recalibration_batches=0)], data, [tmp_path / "b"], **quiet)
     assert meta["init_from"]["path"] == str(tmp_path / "a") and meta["init_from"]["fresh"] == []
+    # the warm-started run reuses the first run's compiled step (restored leaves are committed first)
+    assert T.train_step._cache_size() == compiled
     assert any(line.startswith("initialised from") for line in logs)
     b, _ = ck.restore_checkpoint(tmp_path / "b" / "latest")
     for x, y in zip(jax.tree_util.tree_leaves(source.params), jax.tree_util.tree_leaves(b.params)):

@@ -106,6 +106,10 @@ def test_modes_and_fields_of_the_other_model(tmp_path, capsys):
     runs = sweep.build_runs(spec)  # ablation: base, loss_peak 1, width 4; 2 seeds and 200 steps (the default)
     assert [r["name"] for r in runs[::2]] == ["loss_peak10-width8-s0", "loss_peak1-width8-s0", "loss_peak10-width4-s0"]
     assert len(runs) == 3 * 2 and {r["config"].steps for r in runs} == {200}
+    # steps has no default: varied, the base takes its first value
+    _, spec = sweep.parse_args(["--model", "corners", "--steps", "5,6", "--loss-peak", "10", "--sigma-px", "2"])
+    runs = sweep.build_runs(spec)
+    assert [(r["name"], r["config"].steps) for r in runs[::2]] == [("steps5-s0", 5), ("steps6-s0", 6)]
     assert "grid is a GateNet field" in _error(capsys, ["--model", "corners", "--grid", "3x4"])
     assert "lambda_coord is a GateNet field" in _error(capsys, ["--model", "corners", "--lambda-coord", "1,5"])
     assert "use steps" in _error(capsys, ["--model", "corners", "--epochs", "3"])

@@ -97,7 +97,9 @@ def assess(variables, config: CT.CornerConfig, ds, indices: np.ndarray, radius_p
     indices = np.asarray(indices, np.int64)
     out = predict(variables, config.arch, ds.images[indices], batch_size)
     fn = _loss_fn(config.image_size, config.stride)
-    data = (config.sigma_px, config.paf_width_px, config.loss_weights)  # traced: no compile per value
+    # traced float32 (an int weight would otherwise compile another program): none per value
+    data = jax.tree.map(lambda v: jnp.asarray(v, jnp.float32), (config.sigma_px, config.paf_width_px,
+                                                                 config.loss_weights))
     parts = [fn(out[i:i + batch_size], ds.corners_px[indices[i:i + batch_size]],
                 ds.corner_visible[indices[i:i + batch_size]], ds.mask[indices[i:i + batch_size]], *data)
              for i in range(0, len(indices), batch_size)]
@@ -224,8 +226,8 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
                 "wall_s": 0.0, "cpu_s": 0.0, "finished": False}
     else:
         log(f"resuming {out} at step {int(state.step)} of {steps}")
-    # committed like every step's output, or the first step compiles the train step twice
-    state = jax.device_put(state, jax.devices()[0])
+    # committed like every step's output (gatejax.driver: a mixed state compiles the step twice)
+    state = jax.device_put(state, jax.config.jax_default_device or jax.devices()[0])
     val = np.asarray(data.val[:eval_images] if len(data.val) else data.train[:eval_images])
     meta["val_samples_assessed"] = len(val)
     t0, cpu0 = time.perf_counter(), time.process_time()

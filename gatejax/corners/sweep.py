@@ -149,4 +149,5 @@ CORNERS = Model(
              ("gate_precision", "gate P", "{:.2f}"), ("gate_recall", "gate R", "{:.2f}")),
     note="Metrics on the whole test split of each run's final checkpoint (corners matched within 3 px: their error, "
          "and corner precision / recall; a labelled gate with >= 3 visible corners is detected by a predicted gate "
-         "with >= 3 corners that agree with it).")
+         "with >= 3 corners that agree with it).",
+    required=("steps",))
