@@ -83,12 +83,12 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--model", choices=sorted(models()),
                     help="what to train: gatenet (default) or corners (the corner detector, gatejax.corners)")
     ap.add_argument("--seeds", type=lambda t: [int(v) for v in t.split(",") if v.strip()],
-                    help="training seeds, comma-separated (default 0)")
+                    help="training seeds, comma-separated (default 0,1)")
     ap.add_argument("--samples", type=int,
                     help=f"synthetic samples when --data is omitted (default {DEFAULTS['samples']})")
     ap.add_argument("--mode", choices=("ablation", "grid"), help="one field at a time (default) or the full product")
     ap.add_argument("--preset", choices=sorted({p for m in models().values() for p in m.presets}),
-                    help="a named sweep ('paper': paper-sized, 'tiny': seconds; corners: 'tiny')")
+                    help="a named sweep ('paper': paper-sized, 'tiny': seconds; corners: 'tiny', about a minute)")
     ap.add_argument("--recipe", choices=sorted(RECIPES), help="training recipe of the base configuration")
     ap.add_argument("--config", type=Path, help="YAML or JSON sweep file (see above)")
     ap.add_argument("--data", type=Path, help="AU-DR dataset folder (default: the synthetic set, generated once)")
