@@ -25,7 +25,9 @@ Medians over steps and rounds; ratios are to ``keras`` (TensorFlow's graph execu
 oneDNN, ``jit_compile=False``), measured in the same run. Variants of gatejax differ by
 ``XLA_FLAGS``, formulation (``gatejax.fastconv``) or the train step's convolutions
 (``*-onednn``: ``TrainConfig(conv_backend="onednn")``, skipped when it cannot be built;
-``-onednn-convs``: ``GATEJAX_ONEDNN_FUSED=0``, only the convolutions in oneDNN); see
+``-onednn-convs``: ``GATEJAX_ONEDNN_FUSED=0``, only the convolutions in oneDNN); every
+variant also has a ``-heap`` twin whose worker starts with glibc's malloc told to keep freed
+memory (``gatejax.machine.HEAP_ENV``, as the training scripts run: ``keep_heap``); see
 the "Training speed" section of ``benchmarks/README.md``. Peers are skipped with a message when their package is missing
 (``pip install -e .[bench]``).
 """
@@ -40,6 +42,8 @@ import sys
 import time
 
 import numpy as np
+
+from gatejax.machine import HEAP_ENV
 
 GRID = (3, 4)
 IMAGE_SIZE = (160, 120)  # (W, H)
@@ -64,6 +68,9 @@ WORKERS = {
     "keras": ("keras", {}),
     "keras-xla": ("keras-xla", {}),
 }
+# -heap: glibc's malloc keeps freed memory (gatejax.machine.HEAP_ENV, what the training scripts
+# set with gatejax.machine.keep_heap), offered to every framework alike
+WORKERS.update({f"{name}-heap": (kind, {**env, **HEAP_ENV}) for name, (kind, env) in list(WORKERS.items())})
 DEFAULT = ("gatejax", "gatejax-fastconv", "pytorch-1thread", "keras")
 
 

@@ -78,4 +78,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from gatejax.machine import keep_heap
+
+    keep_heap()  # before JAX starts: XLA's per-step buffers come back from the heap (gatejax.machine)
     sys.exit(main())

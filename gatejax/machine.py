@@ -1,4 +1,5 @@
-"""Describe the machine a benchmark ran on (CPU model, cores, JAX backend and devices)."""
+"""Describe the machine a benchmark ran on (CPU model, cores, JAX backend and devices), and
+:func:`keep_heap`, the malloc setting the training scripts start with."""
 
 from __future__ import annotations
 
@@ -17,6 +18,47 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+# glibc's malloc told to keep freed memory for reuse (environment form, for subprocesses):
+# one arena, no mmap for large blocks, no trimming of the heap's top
+HEAP_ENV = {"MALLOC_ARENA_MAX": "1", "MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**31 - 1)}
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # glibc's mallopt parameters
+HEAP = "system malloc (gatejax.machine.keep_heap not called)"
+
+
+def keep_heap() -> str:
+    """Make glibc's malloc keep this process's freed memory for reuse; returns what was done.
+
+    XLA:CPU allocates every execution's buffers afresh: GateNet's train step at batch 32 asks
+    for one 111 MB block per step, which glibc maps from the kernel and unmaps again (XLA's
+    worker threads use their own malloc arenas, which serve blocks over 64 MB by ``mmap`` even
+    with ``MALLOC_MMAP_MAX_=0``), so every step zero-fills 27-55k fresh pages: 60-120 ms of
+    system CPU on a 2-core EPYC (``benchmarks/README.md``, "Heap"). One arena, no ``mmap``
+    for large blocks and no trimming (``mallopt``: the same as :data:`HEAP_ENV`) let the
+    heap serve the same block again from the next step on. Memory is then returned to the
+    system only at exit (the process keeps its peak). Call it before the first JAX
+    computation: a thread picks its arena at its first allocation. No effect, and says why,
+    on a C library other than glibc or with ``GATEJAX_HEAP=system``.
+    """
+    global HEAP
+    if os.environ.get("GATEJAX_HEAP", "") == "system":
+        HEAP = "system malloc (GATEJAX_HEAP=system)"
+        return HEAP
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        libc.gnu_get_libc_version.restype = ctypes.c_char_p  # glibc only: AttributeError elsewhere
+        version = libc.gnu_get_libc_version().decode()
+        ok = all(libc.mallopt(k, v) == 1 for k, v in ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0),
+                                                      (_M_TRIM_THRESHOLD, 2**31 - 1)))
+    except (OSError, AttributeError):
+        HEAP = "system malloc (not glibc: keep_heap does nothing here)"
+        return HEAP
+    HEAP = (f"glibc {version} malloc keeps freed memory (one arena, no mmap, no trim)" if ok
+            else f"system malloc (glibc {version} refused mallopt)")
+    return HEAP
+
+
 def describe() -> dict:
     import jax
 
@@ -27,4 +69,6 @@ def describe() -> dict:
         "devices": [str(d) for d in jax.devices()],
         "jax": jax.__version__,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "heap": HEAP if not any(k in os.environ for k in HEAP_ENV) else
+        "glibc malloc from the environment: " + " ".join(f"{k}={os.environ[k]}" for k in HEAP_ENV if k in os.environ),
     }
