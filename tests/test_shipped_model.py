@@ -39,3 +39,25 @@ def test_shipped_model_detects_gates_on_a_fresh_seed(fresh):
     # far from chance (an untrained net has recall ~0.1 and E_c > 1): a trained detector
     assert result["overall"]["recall"] > 0.7 and result["overall"]["precision"] > 0.5
     assert single["e_c"] < 0.3 and single["e_d"] < 0.8
+
+
+CORNERS = SHIPPED.parent / "corners-unet-synth10k"
+
+
+def test_shipped_corner_detector_finds_corners_on_a_fresh_seed(fresh, tmp_path, monkeypatch):
+    """The corner UNet (10,000 steps on data/corners10k-s3), loaded by its name from anywhere:
+    small, and on 60 freshly rendered images (another seed) near its test-split figures
+    (0.51 px, gates P 0.85 / R 0.89)."""
+    from gatejax.corners import checkpoint as cck
+    from gatejax.corners import driver as cdriver
+
+    size = sum(p.stat().st_size for p in CORNERS.rglob("*") if p.is_file())
+    assert size < 1_000_000
+    monkeypatch.chdir(tmp_path)
+    variables, config, step, _ = cck.load("corners-unet-synth10k")
+    assert step == 10_000 and config.image_size == (160, 120) and config.depth == 3
+    data = splits.load_data(fresh, config.image_size)
+    assert cdriver.has_corner_labels(data.ds)
+    r = cdriver.assess(variables, config, data.ds, np.arange(len(data.ds)))
+    assert r["corner_error_mean_px"] < 1.0 and r["corner_recall"] > 0.8 and r["corner_precision"] > 0.8
+    assert r["gate_recall"] > 0.7 and r["gate_precision"] > 0.7

@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from gatejax.checkpoint import CheckpointError, restore_tree, save_tree, save_variables
+from gatejax.checkpoint import CheckpointError, resolve, restore_tree, save_tree, save_variables
 from gatejax.corners import model as M
 from gatejax.corners import train as CT
 from gatejax.corners.train import CornerConfig
@@ -105,9 +105,9 @@ def restore_training(path: str | Path) -> tuple[CT.CornerState, CornerConfig, di
 
 
 def load(path: str | Path) -> tuple[dict[str, Any], CornerConfig, int, dict[str, Any]]:
-    """``(variables, config, step, meta)`` of a corner checkpoint of either kind;
-    :class:`CheckpointError` if bad."""
-    step_dir = _step_dir(Path(path))
+    """``(variables, config, step, meta)`` of a corner checkpoint of either kind (a path, or
+    the name of a shipped model under ``checkpoints/``); :class:`CheckpointError` if bad."""
+    step_dir = _step_dir(resolve(path))
     meta = read_meta(step_dir)
     if meta["format"] == TRAIN_FORMAT:
         state, config, meta = restore_training(step_dir)
