@@ -97,10 +97,8 @@ def pipeline_detector(args):
     from gatejax import detector_noise as dn
     from gatejax.calibration_studies.pipeline import RATE_HZ
 
-    try:
-        noise, name, warning = dn.for_checkpoint(args.checkpoint, net, args.detector_noise, None, RATE_HZ)
-    except dn.NoiseFileError as e:
-        raise UsageError(str(e)) from None
+    # a bad noise file raises NoiseFileError, a user error (cli.user_errors): one line, exit 2
+    noise, name, warning = dn.for_checkpoint(args.checkpoint, net, args.detector_noise, None, RATE_HZ)
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"pipeline measurement noise: {name}")

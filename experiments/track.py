@@ -88,7 +88,7 @@ import numpy as np
 from gatejax import ekf, fisheye, inference
 from gatejax import flight as fl
 from gatejax import track as tr
-from gatejax.cli import Parser, UsageError, guard
+from gatejax.cli import Parser, guard
 from gatejax.track import ORIENTATION_CHANGES_DEG, POSITION_CHANGES_M
 
 
@@ -229,13 +229,10 @@ def make_detector(args):
 def network_noise(checkpoint: Path, net, choice: str | None, threshold: float | None,
                   rate_hz: float | None):
     """``(noise, description)`` of the filter's R for a checkpoint's detections
-    (``gatejax.detector_noise.for_checkpoint``); a file problem is a one-line error."""
+    (``gatejax.detector_noise.for_checkpoint``); a file problem is a NoiseFileError (a user error)."""
     from gatejax import detector_noise as dn
 
-    try:
-        noise, description, warning = dn.for_checkpoint(checkpoint, net, choice, threshold, rate_hz)
-    except dn.NoiseFileError as e:
-        raise UsageError(str(e)) from None
+    noise, description, warning = dn.for_checkpoint(checkpoint, net, choice, threshold, rate_hz)
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     return noise, description
