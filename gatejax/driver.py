@@ -186,10 +186,6 @@ def _diff(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
     return ", ".join(f"{k}: {saved.get(k)!r} -> {wanted.get(k)!r}" for k in keys if saved.get(k) != wanted.get(k))
 
 
-def _default_device():
-    return jax.config.jax_default_device or jax.devices()[0]
-
-
 def warm_start(state: T.TrainState, source: str | Path, log: Log) -> tuple[T.TrainState, dict[str, Any]]:
     """``state`` started from the variables of the checkpoint ``source`` (any path
     :func:`load_for_eval` takes, or a shipped model's name: ``gatejax.checkpoint.resolve``); the head stays fresh when its shape differs (another grid
@@ -251,10 +247,7 @@ class _Run:
             self.state = T.create_train_state(jax.random.PRNGKey(config.seed), self.train_config, steps_per_epoch)
             if config.init_from:
                 self.state, self.meta["init_from"] = warm_start(self.state, config.init_from, log)
-        # committed to the device, as every train step's output is: a state that mixes committed
-        # leaves (jitted init, restore) with uncommitted ones (fresh hyper-parameters, numpy)
-        # compiles the train step again at the second step
-        self.state = jax.device_put(self.state, _default_device())
+        self.state = T.committed(self.state)  # one compile of the train step per run
         (self.out / "config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
         self.writer = None
 

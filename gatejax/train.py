@@ -484,6 +484,13 @@ def _train_step(state: TrainState, batch: Batch, weights: LossWeights | None = N
     return new_state, metrics
 
 
+def committed(tree):
+    """``tree`` committed to the default device, as every train step's output is: a state that
+    mixes committed leaves (jitted init, restore) with uncommitted ones (fresh
+    hyper-parameters, numpy) compiles the train step again at the second step."""
+    return jax.device_put(tree, jax.config.jax_default_device or jax.devices()[0])
+
+
 @functools.partial(jax.jit, donate_argnums=(0,))
 def train_step(state: TrainState, batch: Batch, weights: LossWeights | None = None):
     """One Adam step on a batch (BatchNorm in train mode, flip and photometric augmentation).

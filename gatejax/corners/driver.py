@@ -38,6 +38,7 @@ from gatejax.corners import train as CT
 from gatejax.corners.loss import loss
 from gatejax.corners.targets import batch_targets
 from gatejax.data import batching
+from gatejax.train import committed
 
 Log = Callable[[str], None]
 LOG_EVERY = 10
@@ -226,8 +227,7 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
                 "wall_s": 0.0, "cpu_s": 0.0, "finished": False}
     else:
         log(f"resuming {out} at step {int(state.step)} of {steps}")
-    # committed like every step's output (gatejax.driver: a mixed state compiles the step twice)
-    state = jax.device_put(state, jax.config.jax_default_device or jax.devices()[0])
+    state = committed(state)  # one compile of the train step per run (gatejax.train.committed)
     val = np.asarray(data.val[:eval_images] if len(data.val) else data.train[:eval_images])
     meta["val_samples_assessed"] = len(val)
     t0, cpu0 = time.perf_counter(), time.process_time()
