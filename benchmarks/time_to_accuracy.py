@@ -210,6 +210,7 @@ def main(argv=None) -> int:
 
     root = args.data or default_dataset(samples=args.samples, seed=0, size=(160, 120))
     data = splits.load_data(root, (160, 120))
+    datas = {(160, 120): data}
     machine = describe()
     print(f"time to accuracy on {root} ({len(data.train)}/{len(data.val)}/{len(data.test)}), {machine['cpu']}, "
           f"{machine['cores']} cores, jax {machine['jax']}; load {os.getloadavg()[0]:.2f}", flush=True)
@@ -226,7 +227,10 @@ def main(argv=None) -> int:
         work = args.workdir or Path(tmp)
         for name in names:
             print(f"recipe {name}: {json.dumps({**recipes[name], **overrides})}", flush=True)
-            results.append(run_recipe(name, recipes[name], overrides, data, args.minutes, args.eval_every,
+            size = cli.make_config(**{**recipes[name], **overrides}).image_size
+            if size not in datas:  # a recipe at another input size reads the same set resized to it
+                datas[size] = splits.load_data(root, size)
+            results.append(run_recipe(name, recipes[name], overrides, datas[size], args.minutes, args.eval_every,
                                       args.max_steps, work, log=lambda s: print(s, flush=True)))
             if args.json:
                 write_json()  # after every recipe: an interrupted comparison keeps the recipes it finished

@@ -51,22 +51,25 @@ def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
 
 
 def check_variables(variables: Mapping[str, Any], grid: tuple[int, int], image_size: tuple[int, int],
-                    filters: Sequence[int] = model.FILTERS) -> None:
+                    filters: Sequence[int] = model.FILTERS, skip_pools: int = 0) -> None:
     """Raise ``ValueError`` naming the first mismatch if ``variables`` do not fit
-    ``grid``/``image_size``/``filters`` (the conv blocks' widths, from the saved config).
+    ``grid``/``image_size``/``filters``/``skip_pools`` (the conv blocks' widths and the
+    poolings left out, from the saved config).
 
     Only R*C (the head's width) and the input size (the head's fan-in) show in the weights,
     so a 3x4 and a 2x6 checkpoint are told apart only by their saved config.
     """
     grid, image_size, filters = tuple(grid), tuple(image_size), model.check_filters(filters)
     expected = _shapes(
-        jax.eval_shape(lambda k: model.init_variables(k, grid, image_size, filters), jax.random.PRNGKey(0))
+        jax.eval_shape(lambda k: model.init_variables(k, grid, image_size, filters, skip_pools), jax.random.PRNGKey(0))
     )
     got = _shapes({k: variables[k] for k in ("params", "batch_stats") if k in variables})
     rows, cols = grid
     where = f"grid {rows}x{cols} at input {image_size[0]}x{image_size[1]}"
     if filters != tuple(model.FILTERS):
         where += f" and filters {','.join(map(str, filters))}"
+    if skip_pools:
+        where += f" with {skip_pools} pooling(s) skipped"
     missing = sorted(set(expected) - set(got))
     if missing:
         raise ValueError(f"variables lack {missing[:4]} needed by GateNet with {where}")
@@ -118,13 +121,15 @@ class FoldedGateNet(nn.Module):
 
     grid: tuple[int, int] = (3, 4)
     filters: Sequence[int] = model.FILTERS
+    skip_pools: int = 0
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
         x = images
+        pools = model.n_pools(self.filters, self.skip_pools)
         for i, features in enumerate(self.filters):
             x = nn.relu(nn.Conv(features, (3, 3), padding="SAME", name=f"conv{i}")(x))
-            if i < len(self.filters) - 1:
+            if i < pools:
                 x = model.max_pool_2x2(x)
         x = x.reshape(x.shape[0], -1)
         rows, cols = self.grid
@@ -136,7 +141,8 @@ def apply_folded(folded: Folded, images_float01: jax.Array, grid: tuple[int, int
     """Inference on :func:`fold_batchnorm` parameters: (B, H, W, 3) float [0, 1] -> (B, R, C, 5)."""
     n_conv = sum(1 for k in folded if k.startswith("conv"))
     filters = tuple(int(folded[f"conv{i}"]["kernel"].shape[-1]) for i in range(n_conv))
-    return FoldedGateNet(grid=tuple(grid), filters=filters).apply({"params": folded}, images_float01)
+    skip = model.skip_pools_of({"params": folded}, (images_float01.shape[2], images_float01.shape[1]))
+    return FoldedGateNet(grid=tuple(grid), filters=filters, skip_pools=skip).apply({"params": folded}, images_float01)
 
 
 def inference_fn(

@@ -103,6 +103,11 @@ def _n_blocks(params) -> int:
     return sum(1 for k in params if k.startswith("conv"))
 
 
+def _pools(variables: Variables, images: jax.Array) -> int:
+    """Number of 2x2 poolings (``gatejax.model.n_pools``), read from the head at this input size."""
+    return model.n_pools(model.filters_of(variables), model.skip_pools_of(variables, (images.shape[2], images.shape[1])))
+
+
 def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], conv=None,
                 block=None) -> tuple[jax.Array, Any]:
     """As :func:`gatejax.model.apply_train`: ((B, R, C, 5), new batch_stats).
@@ -119,10 +124,11 @@ def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], 
     x = images
     new_stats = {}
     blocks = _n_blocks(params)
+    pools = _pools(variables, images)
     for i in range(blocks):
         conv, bn = params[f"conv{i}"], params[f"bn{i}"]
         if block is not None:
-            x, mean, var = block(x, conv["kernel"], conv["bias"], bn["scale"], bn["bias"], i < blocks - 1)
+            x, mean, var = block(x, conv["kernel"], conv["bias"], bn["scale"], bn["bias"], i < pools)
         else:
             x = conv_fn(x, conv["kernel"]) + conv["bias"]
             mean, var = _moments(x)
@@ -132,7 +138,7 @@ def apply_train(variables: Variables, images: jax.Array, grid: tuple[int, int], 
             "mean": m * old["mean"] + (1 - m) * jax.lax.stop_gradient(mean),
             "var": m * old["var"] + (1 - m) * jax.lax.stop_gradient(var),
         }
-        if i < blocks - 1 and block is None:
+        if i < pools and block is None:
             x = max_pool_2x2(x)
     return _head(params, x, grid), new_stats
 
@@ -157,9 +163,10 @@ def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int,
     """
     x = images_float01
     folded = fold_batchnorm(variables)
+    pools = _pools(variables, images_float01)
     for i, (kernel, bias) in enumerate(folded):
         x = jax.nn.relu(_conv(x, kernel) + bias) if conv_bias_relu is None else conv_bias_relu(x, kernel, bias)
-        if i < len(folded) - 1:
+        if i < pools:
             x = max_pool_2x2(x)
     return _head(variables["params"], x, grid)
 

@@ -76,7 +76,7 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
     variables, _, step = restore_for_inference(path)  # a training or an inference checkpoint
     meta = read_meta(path)
     try:
-        check_variables(variables, config.grid, config.image_size, config.filters)
+        check_variables(variables, config.grid, config.image_size, config.filters, config.skip_pools)
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from None
     try:

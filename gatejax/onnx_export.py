@@ -250,7 +250,7 @@ def convert(
     onnx = require("onnx")
 
     try:
-        gx.check_variables(variables, config.grid, config.image_size, config.filters)
+        gx.check_variables(variables, config.grid, config.image_size, config.filters, config.skip_pools)
     except ValueError as e:
         raise ExportError(str(e)) from None
     w, h = config.image_size

@@ -58,7 +58,7 @@ KERNELS = ("flax", "fastconv")  # gatejax.model or gatejax.fastconv (same math)
 CONV_BACKENDS = ("xla", "onednn")  # XLA's convolutions or gatejax.onednn's custom calls (same math)
 # Fields that fix the compiled program (shapes, or which functions are traced). Everything
 # else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
-STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters")
+STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters", "skip_pools")
 
 
 def _finite(name: str, value: float, low: float | None = None, high: float | None = None,
@@ -87,6 +87,7 @@ class TrainConfig:
     grid: tuple[int, int] = (3, 4)  # (R, C)
     image_size: tuple[int, int] = (160, 120)  # (W, H) of the network input
     filters: tuple[int, ...] = model.FILTERS  # output channels of the conv blocks (the paper's 16-32-16-16-16-16)
+    skip_pools: int = 0  # the last N 2x2 poolings left out: the head sees a 2^N times finer map (0: the paper's)
     batch_size: int = 32
     epochs: int = 300
     learning_rate: float = 1e-3
@@ -160,7 +161,9 @@ class TrainConfig:
         for name in ("brightness", "contrast", "saturation"):
             _finite(name, getattr(self, name), 0.0, 1.0)
         _finite("threshold", self.threshold, 0.0, 1.0, low_open=True, high_open=True)
-        model.feature_shape(self.image_size, len(self.filters) - 1)
+        if not isinstance(self.skip_pools, int) or isinstance(self.skip_pools, bool):
+            raise ValueError(f"skip_pools must be an integer, got {self.skip_pools!r}")
+        model.feature_shape(self.image_size, model.n_pools(self.filters, self.skip_pools))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists, lambdas by name)."""
@@ -179,7 +182,8 @@ class TrainConfig:
 
     @property
     def program(self) -> "Program":
-        return Program(self.grid, self.image_size, self.batch_size, self.kernels, self.conv_backend, self.filters)
+        return Program(self.grid, self.image_size, self.batch_size, self.kernels, self.conv_backend, self.filters,
+                       self.skip_pools)
 
 
 # Named recipes: flat TrainConfig options over the defaults (``gatejax.cli.make_config``).
@@ -204,6 +208,7 @@ class Program(NamedTuple):
     kernels: str = "flax"
     conv_backend: str = "xla"
     filters: tuple[int, ...] = model.FILTERS
+    skip_pools: int = 0
 
 
 def make_hparams(config: TrainConfig, steps_per_epoch: int) -> dict[str, jax.Array]:
@@ -312,7 +317,7 @@ def create_train_state(rng: jax.Array, config: TrainConfig, steps_per_epoch: int
     into steps.
     """
     init_rng, aug_rng = jax.random.split(rng)
-    variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters)
+    variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters, config.skip_pools)
     hparams = make_hparams(config, steps_per_epoch)
     return TrainState(
         step=jnp.zeros((), jnp.int32),

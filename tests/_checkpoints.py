@@ -14,12 +14,12 @@ from gatejax import checkpoint, model, train
 from gatejax.train import TrainConfig
 
 
-def perturbed_variables(grid, seed, image_size=(160, 120), filters=model.FILTERS):
+def perturbed_variables(grid, seed, image_size=(160, 120), filters=model.FILTERS, skip_pools=0):
     """He-normal weights with BatchNorm statistics / scale / offset far from their initial
     values, drawn with numpy from the model's variable shapes (no init pass to compile)."""
     rng = np.random.default_rng(seed)
     shapes = jax.eval_shape(functools.partial(model.init_variables, grid=tuple(grid), image_size=tuple(image_size),
-                                              filters=tuple(filters)), jax.random.PRNGKey(0))
+                                              filters=tuple(filters), skip_pools=skip_pools), jax.random.PRNGKey(0))
 
     def draw(path, leaf):
         name = jax.tree_util.keystr(path, simple=True, separator="/")
@@ -39,10 +39,10 @@ def perturbed_variables(grid, seed, image_size=(160, 120), filters=model.FILTERS
 
 
 def write_checkpoint(run_dir: Path, grid=(2, 2), camera: dict | None = None, seed: int = 5, step: int = 0,
-                     filters=model.FILTERS) -> TrainConfig:
+                     filters=model.FILTERS, skip_pools: int = 0) -> TrainConfig:
     """A run folder with a ``best`` checkpoint of random (perturbed) weights; returns its config."""
-    config = TrainConfig(grid=tuple(grid), filters=tuple(filters))
-    v = perturbed_variables(config.grid, seed, config.image_size, config.filters)
+    config = TrainConfig(grid=tuple(grid), filters=tuple(filters), skip_pools=skip_pools)
+    v = perturbed_variables(config.grid, seed, config.image_size, config.filters, config.skip_pools)
     fresh = train.create_train_state(jax.random.PRNGKey(seed), config, 1)
     state = fresh.replace(step=jax.numpy.asarray(step, jax.numpy.int32), params=v["params"],
                           batch_stats=v["batch_stats"])

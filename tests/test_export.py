@@ -186,6 +186,27 @@ def test_a_wider_network_exports_from_its_checkpoint_and_matches_onnxruntime(tmp
                                    atol=ex.ATOL, rtol=0)
 
 
+def test_a_network_with_a_pooling_skipped_exports_and_matches_onnxruntime(tmp_path, images):
+    """skip_pools travels in the config; the export's own graph pools as the checkpoint does."""
+    from gatejax import checkpoint
+
+    write_checkpoint(tmp_path / "run", grid=(3, 4), seed=9, skip_pools=1)
+    variables, config, _ = checkpoint.restore_for_inference(tmp_path / "run")
+    assert config.skip_pools == 1 and model.skip_pools_of(variables, SIZE) == 1
+    assert variables["params"]["head"]["kernel"].shape == (7 * 10 * 16, 60)
+    with pytest.raises(ValueError, match=r"head/kernel has shape \(1120, 60\) but .* needs \(240, 60\)"):
+        gx.check_variables(variables, (3, 4), SIZE)  # the paper's pooling
+    gx.check_variables(variables, config.grid, SIZE, config.filters, config.skip_pools)
+    x = images[:8].astype(np.float32) / 255.0
+    ref = ex.run_jax(variables, config.grid, x)
+    np.testing.assert_allclose(gx.inference_fn(variables, config.grid, fold_bn=True)(x), ref, atol=2e-5, rtol=0)
+    for fold in (False, True):
+        m = ex.convert(variables, config, fold_bn=fold)
+        assert ex.graph_problems(m, config.grid, SIZE) == []
+        assert ex.read_metadata(m)["gatejax.train_config"]["skip_pools"] == 1
+        np.testing.assert_allclose(ex.run_onnx(ex.session(m), x), ref, atol=ex.ATOL, rtol=0)
+
+
 # ------------------------------------------------------------------ checkpoints and the CLI
 
 

@@ -16,14 +16,14 @@ def shapes(rng, grid, image_size):
     return jax.eval_shape(partial(model.init_variables, grid=grid, image_size=image_size), rng)
 
 
-def expected_params(grid, image_size, filters=(16, 32, 16, 16, 16, 16)):
+def expected_params(grid, image_size, filters=(16, 32, 16, 16, 16, 16), skip_pools=0):
     """Closed-form count from the REFERENCE.md architecture (conv + BN scale/offset + head)."""
     c_in, total = 3, 0
     for f in filters:
         total += 3 * 3 * c_in * f + f + 2 * f
         c_in = f
     w, h = image_size
-    for _ in range(len(filters) - 1):
+    for _ in range(len(filters) - 1 - skip_pools):
         w, h = w // 2, h // 2
     rows, cols = grid
     return total + (h * w * filters[-1] + 1) * rows * cols * 5
@@ -72,6 +72,36 @@ def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filt
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     moments = model.batch_moments(variables, images, (2, 3))
     assert jax.tree_util.tree_structure(moments) == jax.tree_util.tree_structure(variables["batch_stats"])
+
+
+@pytest.mark.parametrize("skip,map_hw", [(1, (7, 10)), (2, (15, 20))])
+def test_skipped_poolings_give_a_finer_last_map_read_back_from_the_head(skip, map_hw):
+    """skip_pools leaves out the last poolings; every apply reads it from the head's fan-in."""
+    from gatejax import fastconv
+
+    size = (160, 120)
+    variables = model.init_variables(jax.random.PRNGKey(4), (3, 4), size, skip_pools=skip)
+    assert variables["params"]["head"]["kernel"].shape == (map_hw[0] * map_hw[1] * 16, 60)
+    assert model.count_params(variables["params"]) == expected_params((3, 4), size, skip_pools=skip)
+    assert model.skip_pools_of(variables, size) == skip
+    images = jax.random.uniform(jax.random.PRNGKey(5), (2, 120, 160, 3))
+    ref = model.apply_eval(variables, images, (3, 4))
+    np.testing.assert_allclose(fastconv.apply_eval(variables, images, (3, 4)), ref, rtol=2e-4, atol=2e-4)
+    pred, stats = model.apply_train(variables, images, (3, 4))
+    pred_f, stats_f = fastconv.apply_train(variables, images, (3, 4))
+    np.testing.assert_allclose(pred_f, pred, rtol=2e-4, atol=2e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(stats_f), jax.tree_util.tree_leaves(stats)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="fits no pooling"):  # a head of another input size
+        model.skip_pools_of(variables, (96, 64))
+
+
+@pytest.mark.parametrize("skip", [-1, 6, 1.0, True])
+def test_bad_skip_pools_are_rejected(skip):
+    from gatejax.train import TrainConfig
+
+    with pytest.raises(ValueError, match="skip_pools"):
+        TrainConfig(skip_pools=skip)
 
 
 @pytest.mark.parametrize("filters", [(), (16, 0), (16, -2), (16, 1.5), ("a",)])
