@@ -61,3 +61,26 @@ def test_shipped_corner_detector_finds_corners_on_a_fresh_seed(fresh, tmp_path, 
     r = cdriver.assess(variables, config, data.ds, np.arange(len(data.ds)))
     assert r["corner_error_mean_px"] < 1.0 and r["corner_recall"] > 0.8 and r["corner_precision"] > 0.8
     assert r["gate_recall"] > 0.7 and r["gate_precision"] > 0.7
+
+
+def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp_path, capsys):
+    """experiments.corner_table on the 60 fresh images: the corner gates' centres, distances and
+    yaws (one-gate PnP) are scored on the cells GateNet is scored on; on single-gate images the
+    corners' centre error is several times GateNet's (0.009 vs 0.126 cells on the 3,000-image
+    test split of synth10k-s0)."""
+    import json
+
+    from experiments import corner_table
+
+    out = tmp_path / "t.json"
+    assert corner_table.main(["--data", str(fresh), "--split", "all", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Table I" in printed and "| combined |" in printed
+    result = json.loads(out.read_text())
+    single = result["same_cells"]["single"]
+    assert single["with_corner_gate"] >= 0.8 * single["gate_cells"] > 0
+    assert single["corners"][0] < 0.5 * single["gatenet_same"][0]  # E_c
+    assert single["corners"][1] < single["gatenet_same"][1] + 0.1  # E_d (m), no worse
+    tables = result["tables"]
+    assert tables["corners"]["overall"]["precision"] > 0.8
+    assert tables["combined"]["overall"]["recall"] >= tables["gatenet"]["overall"]["recall"]

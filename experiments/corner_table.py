@@ -1,0 +1,140 @@
+"""Table I of the corner detector beside GateNet: centre, distance and yaw from a gate's corners.
+
+    python -m experiments.corner_table [--corners corners-unet-synth10k] [--checkpoint gatenet-3x4-synth40k]
+                                       [--data DIR] [--split test] [--json OUT]
+
+The corner UNet (``gatejax.corners``) finds each gate's four inner corners; one-gate PnP on
+the 1.5 m opening turns a gate with all four into GateNet's three quantities (centre pixel,
+distance, relative yaw: ``gatejax.corners.gates``), put in GateNet's grid by the encoder's
+cell rule. On the same images the script scores, with the same Eq. 2 and detection code
+(``gatejax.metrics``; confidence 1 for a corner gate):
+
+* **on the same cells**: per scene label, the gate cells where the corner detector has a
+  gate, its errors there beside GateNet's errors on those cells (and GateNet's on all);
+* **as detectors** (Table I, Eq. 2: every gate cell counts, a missed gate's cell with its
+  zero prediction): GateNet, the corner detector alone, and the two combined (the corner
+  gate where it has one, GateNet's cell elsewhere).
+
+The dataset needs only images and GateNet's labels (no corner labels).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from gatejax import cli
+
+LABELS = ("single", "multiple", "occlusion", "partial", "close", "far")
+
+
+@cli.guard
+def main(argv=None) -> int:
+    ap = cli.Parser(prog="python -m experiments.corner_table", description=__doc__.split("\n\n")[0],
+                    formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+                    epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--corners", default="corners-unet-synth10k", help="corner checkpoint (path or shipped name)")
+    ap.add_argument("--checkpoint", default="gatenet-3x4-synth40k", help="GateNet checkpoint (path or shipped name)")
+    ap.add_argument("--data", type=Path, default=None, help="dataset (default: the GateNet run's own)")
+    ap.add_argument("--split", default="test", choices=("train", "val", "test", "all"))
+    ap.add_argument("--threshold", type=float, default=0.7, help="detection confidence (default 0.7)")
+    ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
+    args = ap.parse_args(argv)
+
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from gatejax import checkpoint, driver, fisheye, metrics
+    from gatejax.corners import checkpoint as cck
+    from gatejax.corners import driver as cdrv
+    from gatejax.corners import gates as cg
+    from gatejax.data import splits
+
+    state, config, meta = driver.load_for_eval(checkpoint.resolve(args.checkpoint))
+    root = args.data or (Path(meta["data"]) if meta.get("data") else None)
+    if root is None or not Path(root).exists():
+        raise cli.UsageError(f"the dataset {root} does not exist; pass --data DIR")
+    variables, cconf, _, _ = cck.load(args.corners)
+    if tuple(cconf.image_size) != tuple(config.image_size):
+        raise cli.UsageError(f"the corner detector's input {cconf.image_size} differs from GateNet's {config.image_size}")
+    data = splits.load_data(root, config.image_size)
+    idx = data.split(args.split)
+    if len(idx) == 0:
+        raise cli.UsageError(f"the {args.split} split of {root} is empty")
+    ds = data.ds
+    camera = ds.camera or fisheye.authors_camera(tuple(config.image_size))
+    if ds.camera is None:
+        print(f"note: {root} has no camera.json; the authors' calibration scaled to the input is used")
+
+    print(f"GateNet {args.checkpoint} and corners {args.corners} on {root} ({args.split}, {len(idx)} images)")
+    outs = np.concatenate([cdrv.predict(variables, cconf.arch, ds.images[idx[s:s + 256]])
+                           for s in tqdm(range(0, len(idx), 256), desc="corner UNet", leave=False)])
+    found = cdrv.detect(outs, cconf)
+    whole = [(j, c) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.all()]
+    with jax.enable_x64(True):  # PnP in float64 (gatejax.corners.gates)
+        q = cg.quantities(camera, np.stack([c for _, c in whole]) if whole else np.zeros((0, 4, 2)))
+    per_image = [[] for _ in idx]
+    for k, (j, _) in enumerate(whole):
+        if q["ok"][k]:
+            per_image[j].append(k)
+    corner_pred = np.stack([cg.grid(q["center_px"][ks], q["distance_m"][ks], q["yaw_rad"][ks], np.ones(len(ks)),
+                                    config.grid, config.image_size) for ks in per_image])
+    net_pred, target, _ = driver.predict(state, data, idx)
+    has = corner_pred[..., 0] > 0.5
+    hybrid = np.where(has[..., None], corner_pred, net_pred)
+    scene = ds.scene[idx]
+
+    # the same cells
+    gate = target[..., 0] > 0.5
+
+    def cell_errors(pred):
+        d = np.abs(pred - target)
+        yaw = pred[..., 4] - target[..., 4]
+        yaw = np.abs(yaw - np.pi * np.round(yaw / np.pi))  # modulo pi, as gatejax.metrics
+        return np.stack([d[..., 1] + d[..., 2], d[..., 3], yaw], -1)
+
+    e_cor, e_net = cell_errors(corner_pred), cell_errors(net_pred)
+    same = {}
+    lines = ["| scene | gate cells | with a corner gate | corners E_c / E_d / E_θ there | GateNet there | GateNet, all cells |",
+             "|---|---:|---:|---|---|---|"]
+    for lab in (*LABELS, "all"):
+        sel = gate & ((scene == lab)[:, None, None] if lab != "all" else True)
+        both = sel & has
+        n, nb = int(sel.sum()), int(both.sum())
+        if n == 0:
+            continue
+        c = e_cor[both].mean(0) if nb else np.full(3, np.nan)
+        m = e_net[both].mean(0) if nb else np.full(3, np.nan)
+        a = e_net[sel].mean(0)
+        same[lab] = {"gate_cells": n, "with_corner_gate": nb, "corners": c.tolist(), "gatenet_same": m.tolist(),
+                     "gatenet_all": a.tolist()}
+        lines.append(f"| {lab} | {n} | {nb} ({100 * nb / n:.0f} %) | {c[0]:.3f} / {c[1]:.3f} / {c[2]:.3f} | "
+                     f"{m[0]:.3f} / {m[1]:.3f} / {m[2]:.3f} | {a[0]:.3f} / {a[1]:.3f} / {a[2]:.3f} |")
+    print("\nPer gate cell, where the corner detector has a gate in the cell (E_c in cells, E_d m, E_θ rad):\n")
+    print("\n".join(lines))
+
+    tables = {name: metrics.evaluate(p, target, scene, args.threshold)
+              for name, p in (("gatenet", net_pred), ("corners", corner_pred), ("combined", hybrid))}
+    rows = ["| detector | single E_c | E_d (m) | E_θ | all E_c | E_d | E_θ | all P | all R |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, t in tables.items():
+        s, o = t["labels"].get("single", {}), t["overall"]
+        rows.append(f"| {name} | {s.get('e_c', float('nan')):.3f} | {s.get('e_d', float('nan')):.3f} | "
+                    f"{s.get('e_theta', float('nan')):.3f} | {o['e_c']:.3f} | {o['e_d']:.3f} | {o['e_theta']:.3f} | "
+                    f"{o['precision']:.3f} | {o['recall']:.3f} |")
+    print(f"\nTable I (Eq. 2 per sample, every gate cell; detection at confidence {args.threshold:g}):\n")
+    print("\n".join(rows))
+    print(f"\n(corner gates with 4 corners: {len(whole)}, PnP OK: {int(q['ok'].sum())})")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(checkpoint.clean_json(
+            {"gatenet": str(args.checkpoint), "corners": str(args.corners), "data": str(root), "split": args.split,
+             "threshold": args.threshold, "same_cells": same, "tables": tables,
+             "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum())}), indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
