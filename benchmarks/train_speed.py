@@ -14,7 +14,9 @@ load from other processes on a shared machine hits them alike. Per worker:
   flips and encodes the raw labels inside the step; the peers get ready grid targets.
 * **infer b1**: one 720x540 uint8 camera frame -> cv2 nearest resize to 160x120 ->
   framework (uint8 -> /255 -> eval-mode network) -> numpy -> decode (cells with
-  confidence > 0.7 to pixel centres, the same numpy code for all frameworks).
+  confidence > 0.7 to pixel centres, the same numpy code for all frameworks). The
+  ``gatejax-fastconv*`` workers fold BatchNorm into the convolutions once for the trained
+  weights (``gatejax.fastconv.apply_folded``), as the ONNX export does, not at every frame.
 * **infer b32**: eval-mode forward of 32 uint8 images (normalisation included).
 * **data wait** (gatejax only): an epoch of the host loop of ``gatejax/driver.py``
   (index batches from in-memory arrays, ``train_step``) against the same number of steps on
@@ -163,12 +165,7 @@ class _JaxRunner:
 
             self.state = F.create_train_state(jax.random.PRNGKey(0), config, 100)
             self.step = F.train_step
-            apply_eval = F.apply_eval
-            if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU
-                from gatejax import onednn
-
-                def apply_eval(variables, x, grid):
-                    return F.apply_eval(variables, x, grid, conv_bias_relu=onednn.conv3x3_bias_relu)
+            apply_eval = F.apply_eval  # unused: infer() runs the folded weights (below)
         else:
             self.state = T.create_train_state(jax.random.PRNGKey(0), config, 100)
             self.step = T.train_step
@@ -180,12 +177,30 @@ class _JaxRunner:
             return apply_eval(variables, images_u8.astype(jnp.float32) / 255.0, GRID)
 
         self._infer = infer
+        self._folded = None  # fastconv: BatchNorm folded once per trained state, not per frame
+        if fastconv:
+            conv_bias_relu = None
+            if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU
+                from gatejax import onednn
+
+                conv_bias_relu = onednn.conv3x3_bias_relu
+
+            @jax.jit
+            def infer_folded(folded, head, images_u8):
+                return F.apply_folded(folded, head, images_u8.astype(jnp.float32) / 255.0, GRID, conv_bias_relu)
+
+            self._fold = jax.jit(F.fold_batchnorm)
+            self._infer_folded = infer_folded
 
     def train_step(self, batch, target=None):
         self.state, m = self.step(self.state, batch, self.weights)
         return float(m["loss"])  # blocks until the step is done
 
     def infer(self, images):
+        if hasattr(self, "_fold"):  # a fixed model is folded once (what export and deployment do)
+            if self._folded is None or self._folded[0] is not self.state.params:
+                self._folded = (self.state.params, self._fold(self.state.variables), self.state.params["head"])
+            return np.asarray(self._infer_folded(self._folded[1], self._folded[2], images))
         return np.asarray(self._infer(self.state.variables, images))
 
     def data_wait(self, batch: dict[str, np.ndarray], steps: int) -> dict[str, float]:

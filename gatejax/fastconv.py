@@ -161,14 +161,23 @@ def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int,
     ``conv_bias_relu(x, kernel, bias)``: ``relu(conv + bias)`` of each block (default XLA's;
     :func:`gatejax.onednn.conv3x3_bias_relu` fuses it in one oneDNN primitive).
     """
+    return apply_folded(fold_batchnorm(variables), variables["params"]["head"], images_float01, grid, conv_bias_relu)
+
+
+def apply_folded(folded: list[tuple[jax.Array, jax.Array]], head: Any, images_float01: jax.Array,
+                 grid: tuple[int, int], conv_bias_relu=None) -> jax.Array:
+    """:func:`apply_eval` on weights folded once (:func:`fold_batchnorm`) and the head's
+    ``{"kernel", "bias"}``: the inference of a fixed model, where folding at every call
+    repeats the same work per frame (``benchmarks.train_speed``'s batch-1 path)."""
     x = images_float01
-    folded = fold_batchnorm(variables)
-    pools = _pools(variables, images_float01)
+    filters = [int(k.shape[-1]) for k, _ in folded]
+    skip = model.skip_pools_for(filters, int(head["kernel"].shape[0]), (x.shape[2], x.shape[1]))
+    pools = model.n_pools(filters, skip)
     for i, (kernel, bias) in enumerate(folded):
         x = jax.nn.relu(_conv(x, kernel) + bias) if conv_bias_relu is None else conv_bias_relu(x, kernel, bias)
         if i < pools:
             x = max_pool_2x2(x)
-    return _head(variables["params"], x, grid)
+    return _head({"head": head}, x, grid)
 
 
 @functools.partial(jax.jit, donate_argnums=(0,))
@@ -187,6 +196,7 @@ create_train_state = T.create_train_state
 
 __all__ = [
     "apply_eval",
+    "apply_folded",
     "apply_train",
     "bn_relu_train",
     "create_train_state",

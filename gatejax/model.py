@@ -110,8 +110,12 @@ def n_pools(filters: Sequence[int], skip_pools: int = 0) -> int:
 
 def skip_pools_of(variables: Variables, image_size: tuple[int, int]) -> int:
     """The ``skip_pools`` of ``variables`` at input ``image_size=(W, H)``, read from the head's fan-in."""
-    filters = filters_of(variables)
-    fan_in = int(variables["params"]["head"]["kernel"].shape[0])
+    return skip_pools_for(filters_of(variables), int(variables["params"]["head"]["kernel"].shape[0]), image_size)
+
+
+def skip_pools_for(filters: Sequence[int], fan_in: int, image_size: tuple[int, int]) -> int:
+    """The ``skip_pools`` whose last map, flattened, is a head's ``fan_in`` (ValueError if none)."""
+    filters = tuple(filters)
     for skip in range(len(filters)):
         try:
             h, w = feature_shape(image_size, n_pools(filters, skip))

@@ -58,6 +58,10 @@ def test_eval_matches_with_folded_batchnorm(setup):
     ref = jax.jit(lambda v, x: model.apply_eval(v, x, GRID))(variables, x)
     new = jax.jit(lambda v, x: F.apply_eval(v, x, GRID))(variables, x)
     np.testing.assert_allclose(new, ref, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(ref))))
+    # folded once, then applied (the benchmarks' batch-1 path): the same function
+    folded = F.fold_batchnorm(variables)
+    once = jax.jit(lambda f, h, x: F.apply_folded(f, h, x, GRID))(folded, variables["params"]["head"], x)
+    np.testing.assert_allclose(once, new, rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(ref))))
 
 
 def test_train_step_matches_reference_step():
