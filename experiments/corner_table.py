@@ -13,7 +13,8 @@ cell rule. On the same images the script scores, with the same Eq. 2 and detecti
   gate, its errors there beside GateNet's errors on those cells (and GateNet's on all);
 * **as detectors** (Table I, Eq. 2: every gate cell counts, a missed gate's cell with its
   zero prediction): GateNet, the corner detector alone, and the two combined (the corner
-  gate where it has one, GateNet's cell elsewhere).
+  gate where it has one, GateNet's cell elsewhere, counted when its confidence is above
+  ``--gatenet-threshold``).
 
 The dataset needs only images and GateNet's labels (no corner labels).
 """
@@ -39,8 +40,14 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=None, help="dataset (default: the GateNet run's own)")
     ap.add_argument("--split", default="test", choices=("train", "val", "test", "all"))
     ap.add_argument("--threshold", type=float, default=0.7, help="detection confidence (default 0.7)")
+    ap.add_argument("--gatenet-threshold", type=float, default=None,
+                    help="combined detector: a GateNet cell without a corner gate counts only above this "
+                         "confidence (default: --threshold); choose it on the val split")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
     args = ap.parse_args(argv)
+    net_t = args.threshold if args.gatenet_threshold is None else args.gatenet_threshold
+    if not 0.0 < args.threshold < 1.0 or not 0.0 < net_t < 1.0:
+        raise cli.UsageError("--threshold and --gatenet-threshold must be in (0, 1)")
 
     import jax
     import numpy as np
@@ -83,7 +90,9 @@ def main(argv=None) -> int:
                                     config.grid, config.image_size) for ks in per_image])
     net_pred, target, _ = driver.predict(state, data, idx)
     has = corner_pred[..., 0] > 0.5
-    hybrid = np.where(has[..., None], corner_pred, net_pred)
+    net_kept = net_pred.copy()
+    net_kept[..., 0] = np.where(net_pred[..., 0] > net_t, net_pred[..., 0], 0.0)
+    hybrid = np.where(has[..., None], corner_pred, net_kept)
     scene = ds.scene[idx]
 
     # the same cells
@@ -123,14 +132,15 @@ def main(argv=None) -> int:
         rows.append(f"| {name} | {s.get('e_c', float('nan')):.3f} | {s.get('e_d', float('nan')):.3f} | "
                     f"{s.get('e_theta', float('nan')):.3f} | {o['e_c']:.3f} | {o['e_d']:.3f} | {o['e_theta']:.3f} | "
                     f"{o['precision']:.3f} | {o['recall']:.3f} |")
-    print(f"\nTable I (Eq. 2 per sample, every gate cell; detection at confidence {args.threshold:g}):\n")
+    print(f"\nTable I (Eq. 2 per sample, every gate cell; detection at confidence {args.threshold:g}; "
+          f"combined: GateNet's cells above {net_t:g}):\n")
     print("\n".join(rows))
     print(f"\n(corner gates with 4 corners: {len(whole)}, PnP OK: {int(q['ok'].sum())})")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(checkpoint.clean_json(
             {"gatenet": str(args.checkpoint), "corners": str(args.corners), "data": str(root), "split": args.split,
-             "threshold": args.threshold, "same_cells": same, "tables": tables,
+             "threshold": args.threshold, "gatenet_threshold": net_t, "same_cells": same, "tables": tables,
              "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum())}), indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0

@@ -84,3 +84,5 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     tables = result["tables"]
     assert tables["corners"]["overall"]["precision"] > 0.8
     assert tables["combined"]["overall"]["recall"] >= tables["gatenet"]["overall"]["recall"]
+    assert corner_table.main(["--data", str(fresh), "--gatenet-threshold", "1.5"]) == 2
+    assert "--gatenet-threshold must be in (0, 1)" in capsys.readouterr().err
