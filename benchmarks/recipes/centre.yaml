@@ -28,3 +28,7 @@ c-dist1:   {learning_rate: 0.01, lr_boundaries: [6, 8], epochs: 10, kernels: fas
 # the centre's weight x20
 c-coord100: {learning_rate: 0.01, lr_boundaries: [6, 8], epochs: 10, kernels: fastconv, conv_backend: onednn, patience: 1000,
              lambda_coord: 100}
+# the two loss-weight levers together at the default recipe's full length (20 epochs, drops at
+# 12 / 16), against fast.yaml's gatejax-onednn (0.160 / 0.447 / 0.348 at 3,740 steps)
+g-coord25-dist1: {learning_rate: 0.01, lr_boundaries: [12, 16], epochs: 20, kernels: fastconv, conv_backend: onednn,
+                  patience: 1000, lambda_coord: 25, lambda_dist: 1.0}
