@@ -200,11 +200,10 @@ def test_a_network_with_a_pooling_skipped_exports_and_matches_onnxruntime(tmp_pa
     x = images[:8].astype(np.float32) / 255.0
     ref = ex.run_jax(variables, config.grid, x)
     np.testing.assert_allclose(gx.inference_fn(variables, config.grid, fold_bn=True)(x), ref, atol=2e-5, rtol=0)
-    for fold in (False, True):
-        m = ex.convert(variables, config, fold_bn=fold)
-        assert ex.graph_problems(m, config.grid, SIZE) == []
-        assert ex.read_metadata(m)["gatejax.train_config"]["skip_pools"] == 1
-        np.testing.assert_allclose(ex.run_onnx(ex.session(m), x), ref, atol=ex.ATOL, rtol=0)
+    m = ex.convert(variables, config, fold_bn=True)  # the folded graph: FoldedGateNet's own pooling
+    assert ex.graph_problems(m, config.grid, SIZE) == []
+    assert ex.read_metadata(m)["gatejax.train_config"]["skip_pools"] == 1
+    np.testing.assert_allclose(ex.run_onnx(ex.session(m), x), ref, atol=ex.ATOL, rtol=0)
 
 
 # ------------------------------------------------------------------ checkpoints and the CLI

@@ -15,9 +15,10 @@ def tiny(tmp_path_factory):
 
 
 def test_memorise_reports_errors_on_the_images_it_trained_on(tiny, capsys):
-    assert memorise.main(["--data", str(tiny), "--images", "16", "--epochs", "2", "--batch-size", "8"]) == 0
+    assert memorise.main(["--data", str(tiny), "--images", "8", "--epochs", "2", "--batch-size", "4",
+                          "--bn-recalibration-batches", "1"]) == 0
     out = capsys.readouterr().out
-    assert "16 training images" in out and "4 steps" in out and "per gate cell: E_c" in out
+    assert "8 training images" in out and "4 steps" in out and "per gate cell: E_c" in out
 
 
 @pytest.mark.parametrize("argv,fragment", [
