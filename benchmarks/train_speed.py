@@ -165,20 +165,20 @@ class _JaxRunner:
 
             self.state = F.create_train_state(jax.random.PRNGKey(0), config, 100)
             self.step = F.train_step
-            apply_eval = F.apply_eval  # unused: infer() runs the folded weights (below)
         else:
             self.state = T.create_train_state(jax.random.PRNGKey(0), config, 100)
             self.step = T.train_step
             apply_eval = model.apply_eval
         self.weights = T.LossWeights()
 
-        @jax.jit
-        def infer(variables, images_u8):
-            return apply_eval(variables, images_u8.astype(jnp.float32) / 255.0, GRID)
-
-        self._infer = infer
         self._folded = None  # fastconv: BatchNorm folded once per trained state, not per frame
-        if fastconv:
+        if not fastconv:
+            @jax.jit
+            def infer(variables, images_u8):
+                return apply_eval(variables, images_u8.astype(jnp.float32) / 255.0, GRID)
+
+            self._infer = infer
+        else:
             conv_bias_relu = None
             if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU
                 from gatejax import onednn
@@ -197,7 +197,7 @@ class _JaxRunner:
         return float(m["loss"])  # blocks until the step is done
 
     def infer(self, images):
-        if hasattr(self, "_fold"):  # a fixed model is folded once (what export and deployment do)
+        if not hasattr(self, "_infer"):  # fastconv: a fixed model is folded once (as the export does)
             if self._folded is None or self._folded[0] is not self.state.params:
                 self._folded = (self.state.params, self._fold(self.state.variables), self.state.params["head"])
             return np.asarray(self._infer_folded(self._folded[1], self._folded[2], images))

@@ -98,13 +98,7 @@ def main(argv=None) -> int:
     # the same cells
     gate = target[..., 0] > 0.5
 
-    def cell_errors(pred):
-        d = np.abs(pred - target)
-        yaw = pred[..., 4] - target[..., 4]
-        yaw = np.abs(yaw - np.pi * np.round(yaw / np.pi))  # modulo pi, as gatejax.metrics
-        return np.stack([d[..., 1] + d[..., 2], d[..., 3], yaw], -1)
-
-    e_cor, e_net = cell_errors(corner_pred), cell_errors(net_pred)
+    e_cor, e_net = metrics.cell_errors(corner_pred, target), metrics.cell_errors(net_pred, target)
     same = {}
     lines = ["| scene | gate cells | with a corner gate | corners E_c / E_d / E_θ there | GateNet there | GateNet, all cells |",
              "|---|---:|---:|---|---|---|"]

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from gatejax import driver
+    from gatejax import driver, metrics
     from gatejax.data import splits
 
     if not args.data.exists():
@@ -65,10 +65,7 @@ def main(argv=None) -> int:
         state, _, _ = driver.best_state(out)
         pred, target, parts = driver.predict(state, data, data.train)
     gate = target[..., 0] > 0.5
-    e_c = (np.abs(pred[..., 1] - target[..., 1]) + np.abs(pred[..., 2] - target[..., 2]))[gate]
-    e_d = np.abs(pred[..., 3] - target[..., 3])[gate]
-    d_yaw = pred[..., 4] - target[..., 4]
-    e_t = np.abs(d_yaw - np.pi * np.round(d_yaw / np.pi))[gate]
+    e_c, e_d, e_t = metrics.cell_errors(pred, target)[gate].T
     print(f"{args.images} training images of {args.data}, {epochs} epochs ({int(state.step)} steps), "
           f"scored on the same images ({int(gate.sum())} gate cells):")
     print(f"  per gate cell: E_c {e_c.mean():.3f} (median {np.median(e_c):.3f}), E_d {e_d.mean():.3f} m, "

@@ -66,6 +66,17 @@ def per_sample(pred: Any, target: Any, threshold: float = DEFAULT_THRESHOLD) -> 
     }
 
 
+def cell_errors(pred: Any, target: Any) -> np.ndarray:
+    """Per cell, ``(..., R, C, 3)``: ``|dx| + |dy|`` (cells), ``|d^ - d|`` (m) and the yaw error
+    wrapped modulo pi (rad), as :func:`per_sample` sums them (meaningful in gate cells)."""
+    pred = np.asarray(pred, np.float64)
+    target = np.asarray(target, np.float64)
+    err = np.abs(pred - target)
+    d_yaw = pred[..., YAW] - target[..., YAW]
+    wrapped = np.abs(d_yaw - YAW_PERIOD_RAD * np.round(d_yaw / YAW_PERIOD_RAD))
+    return np.stack([err[..., X_OFF] + err[..., Y_OFF], err[..., DIST], wrapped], -1)
+
+
 def _ratio(num: float, den: float) -> float:
     return float(num) / float(den) if den > 0 else float("nan")
 

@@ -160,3 +160,20 @@ def test_by_distance_rejects_bad_bins_and_shapes():
         by_distance(pred, target, bins_m=(5, 1))
     with pytest.raises(ValueError, match="must both be"):
         by_distance(pred[..., :4], target)
+
+
+def test_cell_errors_summed_over_gate_cells_are_eq2s_per_sample_sums():
+    rng = np.random.default_rng(3)
+    target = np.zeros((5, 3, 4, 5))
+    target[..., 0] = rng.random((5, 3, 4)) < 0.4
+    target[..., 1:3] = rng.random((5, 3, 4, 2))
+    target[..., 3] = rng.uniform(1, 10, (5, 3, 4))
+    target[..., 4] = rng.uniform(-1.5, 1.5, (5, 3, 4))
+    pred = target + rng.normal(0, 0.3, target.shape)
+    pred[..., 4] += np.pi * rng.integers(-1, 2, (5, 3, 4))  # yaw modulo pi: no error added
+    cells = metrics.cell_errors(pred, target)
+    gate = target[..., 0] > 0.5
+    sums = metrics.per_sample(pred, target)
+    for k, name in enumerate(("e_c", "e_d", "e_theta")):
+        np.testing.assert_allclose(np.where(gate, cells[..., k], 0).sum((1, 2)), sums[name], rtol=1e-12)
+    assert cells[..., 2].max() <= np.pi / 2

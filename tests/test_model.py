@@ -29,6 +29,21 @@ def expected_params(grid, image_size, filters=(16, 32, 16, 16, 16, 16), skip_poo
     return total + (h * w * filters[-1] + 1) * rows * cols * 5
 
 
+def assert_fastconv_matches_flax(variables, images, grid):
+    """fastconv's eval and train passes equal the Flax model's (outputs, BatchNorm statistics);
+    returns the Flax eval output."""
+    from gatejax import fastconv
+
+    ref = model.apply_eval(variables, images, grid)
+    np.testing.assert_allclose(fastconv.apply_eval(variables, images, grid), ref, rtol=2e-4, atol=2e-4)
+    pred, stats = model.apply_train(variables, images, grid)
+    pred_f, stats_f = fastconv.apply_train(variables, images, grid)
+    np.testing.assert_allclose(pred_f, pred, rtol=2e-4, atol=2e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(stats_f), jax.tree_util.tree_leaves(stats)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    return ref
+
+
 def test_gatenet_3x4_160x120_has_31356_trainable_parameters():
     variables = shapes(jax.random.PRNGKey(0), (3, 4), (160, 120))
     assert model.count_params(variables["params"]) == 31_356
@@ -54,7 +69,6 @@ def test_output_shape_and_parameter_count(grid, image_size):
 @pytest.mark.parametrize("filters", [(16, 32, 32, 64, 64, 64), (8, 12, 8, 8)])  # wider; shallower, odd widths
 def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filters):
     """init_variables builds any widths/depth; apply_* and fastconv take them from the variables."""
-    from gatejax import fastconv
 
     size = (96, 64)
     variables = model.init_variables(jax.random.PRNGKey(2), (2, 3), size, filters)
@@ -62,14 +76,7 @@ def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filt
     assert model.count_params(variables["params"]) == expected_params((2, 3), size, filters)
     assert model.count_params(variables["batch_stats"]) == 2 * sum(filters)
     images = jax.random.uniform(jax.random.PRNGKey(3), (3, 64, 96, 3))
-    ref = model.apply_eval(variables, images, (2, 3))
-    assert ref.shape == (3, 2, 3, 5)
-    np.testing.assert_allclose(fastconv.apply_eval(variables, images, (2, 3)), ref, rtol=2e-4, atol=2e-4)
-    pred, stats = model.apply_train(variables, images, (2, 3))
-    pred_f, stats_f = fastconv.apply_train(variables, images, (2, 3))
-    np.testing.assert_allclose(pred_f, pred, rtol=2e-4, atol=2e-4)
-    for a, b in zip(jax.tree_util.tree_leaves(stats_f), jax.tree_util.tree_leaves(stats)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert assert_fastconv_matches_flax(variables, images, (2, 3)).shape == (3, 2, 3, 5)
     moments = model.batch_moments(variables, images, (2, 3))
     assert jax.tree_util.tree_structure(moments) == jax.tree_util.tree_structure(variables["batch_stats"])
 
@@ -77,7 +84,6 @@ def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filt
 @pytest.mark.parametrize("skip,map_hw", [(1, (7, 10))])  # 2 and more: the same code path, a bigger head
 def test_skipped_poolings_give_a_finer_last_map_read_back_from_the_head(skip, map_hw):
     """skip_pools leaves out the last poolings; every apply reads it from the head's fan-in."""
-    from gatejax import fastconv
 
     size = (160, 120)
     variables = model.init_variables(jax.random.PRNGKey(4), (3, 4), size, skip_pools=skip)
@@ -85,13 +91,7 @@ def test_skipped_poolings_give_a_finer_last_map_read_back_from_the_head(skip, ma
     assert model.count_params(variables["params"]) == expected_params((3, 4), size, skip_pools=skip)
     assert model.skip_pools_of(variables, size) == skip
     images = jax.random.uniform(jax.random.PRNGKey(5), (2, 120, 160, 3))
-    ref = model.apply_eval(variables, images, (3, 4))
-    np.testing.assert_allclose(fastconv.apply_eval(variables, images, (3, 4)), ref, rtol=2e-4, atol=2e-4)
-    pred, stats = model.apply_train(variables, images, (3, 4))
-    pred_f, stats_f = fastconv.apply_train(variables, images, (3, 4))
-    np.testing.assert_allclose(pred_f, pred, rtol=2e-4, atol=2e-4)
-    for a, b in zip(jax.tree_util.tree_leaves(stats_f), jax.tree_util.tree_leaves(stats)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert_fastconv_matches_flax(variables, images, (3, 4))
     with pytest.raises(ValueError, match="fits no pooling"):  # a head of another input size
         model.skip_pools_of(variables, (96, 64))
 
