@@ -183,7 +183,7 @@ class _JaxRunner:
             if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU
                 from gatejax import onednn
 
-                conv_bias_relu = onednn.conv3x3_bias_relu
+                conv_bias_relu = onednn.conv3x3_bias_relu_by_size  # XLA's for the small late layers
 
             @jax.jit
             def infer_folded(folded, head, images_u8):

@@ -113,6 +113,23 @@ def test_fastconv_eval_with_fused_onednn_blocks_matches(backend):
     assert jax.jit(fused).lower(v, x).as_text().count("custom_call @gatejax_onednn_conv_bias_relu") == 6
 
 
+def test_by_size_sends_small_layers_to_xla_with_the_same_values(backend):
+    """At batch 1 and 160x120 the first three layers (>= MIN_ONEDNN_PIXELS outputs) run in
+    oneDNN, the three small ones in XLA; the pass equals the all-oneDNN one."""
+    from gatejax import fastconv
+    from gatejax.onednn import conv as oc
+
+    v = model.init_variables(jax.random.PRNGKey(3), (3, 4), (160, 120))
+    x = jax.random.uniform(jax.random.PRNGKey(2), (1, 120, 160, 3))
+    by_size = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu_by_size)
+    every = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu)
+    assert rel_err(jax.jit(by_size)(v, x), jax.jit(every)(v, x)) <= 1e-5
+    assert rel_err(jax.jit(by_size)(v, x), model.apply_eval(v, x, (3, 4))) <= 1e-5
+    pixels = [120 * 160 // 4 ** i for i in range(6)]  # each layer's output at batch 1
+    assert jax.jit(by_size).lower(v, x).as_text().count("custom_call @gatejax_onednn_conv_bias_relu") == \
+        sum(p >= oc.MIN_ONEDNN_PIXELS for p in pixels) == 3
+
+
 def test_not_a_copy_of_the_input(backend):
     # a wrong handler (say, one that returned its input or zeros) must fail the comparison
     x, k, dy = random_inputs(2, 7, 9, 5, 5)

@@ -143,6 +143,22 @@ def conv3x3_bias_relu(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
     return _call("gatejax_onednn_conv_bias_relu", x.shape[:3] + (w.shape[3],), x, w, b)
 
 
+# below this many output pixels (N * H * W) a oneDNN call costs more than XLA's convolution: its
+# fixed cost per call (weight reorder, dispatch) is ~30-40 us, XLA's whole conv of GateNet's
+# 15x20 / 7x10 / 3x5 layers at batch 1 is 10-60 us (benchmarks/README.md, "Batch-1 inference")
+MIN_ONEDNN_PIXELS = 600
+
+
+def conv3x3_bias_relu_by_size(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+    """:func:`conv3x3_bias_relu` where the layer has at least :data:`MIN_ONEDNN_PIXELS` output
+    pixels (batch included), XLA's ``relu(conv + b)`` below: the same values, chosen by the
+    static shape (at batch 1 GateNet's first three layers go to oneDNN, the last three to XLA)."""
+    if x.ndim == 4 and x.shape[0] * x.shape[1] * x.shape[2] < MIN_ONEDNN_PIXELS:
+        _check(x, w)
+        return jax.nn.relu(lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=DIMENSION_NUMBERS) + b)
+    return conv3x3_bias_relu(x, w, b)
+
+
 def supported(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
               feature_group_count=1, batch_group_count=1, precision=None, preferred_element_type=None) -> bool:
     """Whether these ``lax.conv_general_dilated`` arguments are the case :func:`conv3x3` computes."""

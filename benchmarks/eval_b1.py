@@ -1,0 +1,158 @@
+"""Where GateNet's batch-1 inference time goes: per layer, and whole passes by formulation.
+
+    python -m benchmarks.eval_b1 [--batch 1] [--calls 500] [--rounds 15] [--json OUT]
+
+The eval pass of a trained model with BatchNorm folded once (``gatejax.fastconv.apply_folded``,
+what ``benchmarks.train_speed``'s ``gatejax-fastconv*`` workers and the ONNX export run), on
+float32 160x120 input, GateNet 3x4 (random weights: the time does not depend on them).
+
+1. **per layer**: each block's ``relu(conv + bias)`` by XLA and by oneDNN
+   (``gatejax.onednn.conv3x3_bias_relu``, one custom call) and its 2x2 max-pool as pairwise
+   maxima (``gatejax.fastconv.max_pool_2x2``) and as reshape + max
+   (``gatejax.model.max_pool_2x2``), each jitted alone: medians of ``--rounds`` rounds of
+   ``--calls // 5`` calls, every entry including one dispatch (the ``dispatch`` row: a jitted
+   ``x + 1`` on the input).
+2. **whole passes**, interleaved (``--rounds`` rounds of ``--calls`` calls each, so load from
+   other processes hits them alike), ratios to ``xla`` of the same run:
+   ``xla`` (XLA's convs and pairwise pooling: ``apply_folded`` alone), ``onednn-all`` (every
+   conv in oneDNN: the batch-1 path before 2026-12-15), ``onednn-by-size``
+   (``conv3x3_bias_relu_by_size``: oneDNN for layers with at least ``MIN_ONEDNN_PIXELS``
+   output pixels, XLA below: ``benchmarks.train_speed``'s oneDNN workers since), and both
+   oneDNN variants with reshape pooling instead of pairwise (``-reshape``). All five give the
+   same output (checked, 1e-4).
+
+Needs the oneDNN backend (``GATEJAX_ONEDNN_ROOT`` or an ``onednn`` extra); timed figures need an
+idle machine (the load average is printed and written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+GRID = (3, 4)
+SIZE = (160, 120)
+
+
+def _timed(f, args, calls: int, rounds: int) -> float:
+    """Median over rounds of the mean wall time per call (us)."""
+    import numpy as np
+
+    f(*args).block_until_ready()
+    per = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(calls):
+            y = f(*args)
+        y.block_until_ready()
+        per.append((time.perf_counter() - t) / calls * 1e6)
+    return float(np.median(per))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.eval_b1", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--batch", type=int, default=1, help="images per call (default 1)")
+    ap.add_argument("--calls", type=int, default=500, help="calls per round of the whole passes (default 500)")
+    ap.add_argument("--rounds", type=int, default=15, help="interleaved rounds (default 15)")
+    ap.add_argument("--json", default=None, help="write the tables here")
+    args = ap.parse_args(argv)
+    if args.batch < 1 or args.calls < 5 or args.rounds < 1:
+        ap.error("--batch must be >= 1, --calls >= 5 and --rounds >= 1")
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gatejax import fastconv as F
+    from gatejax import model, onednn
+    from gatejax import train as T
+
+    ok, reason = onednn.availability()
+    if not ok:
+        print(f"error: the oneDNN backend is unavailable: {reason}", file=sys.stderr)
+        return 2
+    load0 = os.getloadavg()
+    state = F.create_train_state(jax.random.PRNGKey(0), T.TrainConfig(), 1)
+    folded = jax.jit(F.fold_batchnorm)(state.variables)
+    head = state.params["head"]
+    w, h = SIZE
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (args.batch, h, w, 3)), jnp.float32)
+    per_calls = max(1, args.calls // 5)
+
+    # 1. per layer
+    layers = [{"layer": "dispatch", "us": _timed(jax.jit(lambda a: a + 1.0), (x,), per_calls, args.rounds)}]
+    xla_conv = jax.jit(lambda a, k, b: jax.nn.relu(F._conv(a, k) + b))
+    dnn_conv = jax.jit(onednn.conv3x3_bias_relu)
+    pair, reshape = jax.jit(F.max_pool_2x2), jax.jit(model.max_pool_2x2)
+    a = x
+    for i, (k, b) in enumerate(folded):
+        row = {"layer": i, "input": list(a.shape[1:]), "conv_xla_us": _timed(xla_conv, (a, k, b), per_calls, args.rounds),
+               "conv_onednn_us": _timed(dnn_conv, (a, k, b), per_calls, args.rounds)}
+        a = dnn_conv(a, k, b)
+        if i < len(folded) - 1:
+            row["pool_pairwise_us"] = _timed(pair, (a,), per_calls, args.rounds)
+            row["pool_reshape_us"] = _timed(reshape, (a,), per_calls, args.rounds)
+            a = reshape(a)
+        layers.append(row)
+
+    # 2. whole passes
+    def pass_with(conv, pool):
+        def f(folded, head, images):
+            y = images
+            for i, (k, b) in enumerate(folded):
+                y = conv(y, k, b)
+                if i < len(folded) - 1:
+                    y = pool(y)
+            return F._head({"head": head}, y, GRID)
+
+        return jax.jit(f)
+
+    variants = {
+        "xla": jax.jit(lambda fo, hd, im: F.apply_folded(fo, hd, im, GRID)),
+        "onednn-all": jax.jit(lambda fo, hd, im: F.apply_folded(fo, hd, im, GRID, onednn.conv3x3_bias_relu)),
+        "onednn-all-reshape": pass_with(onednn.conv3x3_bias_relu, model.max_pool_2x2),
+        "onednn-by-size": jax.jit(lambda fo, hd, im: F.apply_folded(fo, hd, im, GRID, onednn.conv3x3_bias_relu_by_size)),
+        "onednn-by-size-reshape": pass_with(onednn.conv3x3_bias_relu_by_size, model.max_pool_2x2),
+    }
+    ref = np.asarray(variants["xla"](folded, head, x))
+    for name, f in variants.items():
+        np.testing.assert_allclose(np.asarray(f(folded, head, x)), ref, rtol=1e-4, atol=1e-4, err_msg=name)
+    times = {name: [] for name in variants}
+    for _ in range(args.rounds):
+        for name, f in variants.items():
+            times[name].append(_timed(f, (folded, head, x), args.calls, 1))
+    passes = {name: {"median_us": float(np.median(v)), "min_us": float(np.min(v))} for name, v in times.items()}
+    for p in passes.values():
+        p["x_xla"] = p["median_us"] / passes["xla"]["median_us"]
+    load1 = os.getloadavg()
+
+    print(f"\nBatch {args.batch}, 160x120, GateNet 3x4, folded BatchNorm ({onednn.availability()[1]}, jax {jax.__version__})\n")
+    print(f"dispatch (a jitted x + 1): {layers[0]['us']:.1f} us\n")
+    print("| layer | input (H, W, C) | conv XLA us | conv oneDNN us | pool pairwise us | pool reshape us |")
+    print("|---|---|---:|---:|---:|---:|")
+    for r in layers[1:]:
+        pp, pr = r.get("pool_pairwise_us"), r.get("pool_reshape_us")
+        print(f"| {r['layer']} | {tuple(r['input'])} | {r['conv_xla_us']:.1f} | {r['conv_onednn_us']:.1f} | "
+              f"{'' if pp is None else f'{pp:.1f}'} | {'' if pr is None else f'{pr:.1f}'} |")
+    print(f"\n| whole pass | median us | min us | / xla |\n|---|---:|---:|---:|")
+    for name, p in passes.items():
+        print(f"| {name} | {p['median_us']:.1f} | {p['min_us']:.1f} | {p['x_xla']:.2f} |")
+    print(f"\nload average: {load0[0]:.1f} before, {load1[0]:.1f} after (1-min; {os.cpu_count()} cores)")
+    if args.json:
+        from pathlib import Path
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({
+            "machine": {"cores": os.cpu_count(), "jax": jax.__version__, "onednn": onednn.availability()[1]},
+            "load_before": list(load0), "load_after": list(load1), "args": vars(args), "layers": layers,
+            "passes": passes, "min_onednn_pixels": onednn.conv.MIN_ONEDNN_PIXELS}, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
