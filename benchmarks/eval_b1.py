@@ -138,7 +138,7 @@ def main(argv=None) -> int:
         pp, pr = r.get("pool_pairwise_us"), r.get("pool_reshape_us")
         print(f"| {r['layer']} | {tuple(r['input'])} | {r['conv_xla_us']:.1f} | {r['conv_onednn_us']:.1f} | "
               f"{'' if pp is None else f'{pp:.1f}'} | {'' if pr is None else f'{pr:.1f}'} |")
-    print(f"\n| whole pass | median us | min us | / xla |\n|---|---:|---:|---:|")
+    print("\n| whole pass | median us | min us | / xla |\n|---|---:|---:|---:|")
     for name, p in passes.items():
         print(f"| {name} | {p['median_us']:.1f} | {p['min_us']:.1f} | {p['x_xla']:.2f} |")
     print(f"\nload average: {load0[0]:.1f} before, {load1[0]:.1f} after (1-min; {os.cpu_count()} cores)")
