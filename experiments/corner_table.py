@@ -12,9 +12,11 @@ cell rule. On the same images the script scores, with the same Eq. 2 and detecti
 * **on the same cells**: per scene label, the gate cells where the corner detector has a
   gate, its errors there beside GateNet's errors on those cells (and GateNet's on all);
 * **as detectors** (Table I, Eq. 2: every gate cell counts, a missed gate's cell with its
-  zero prediction): GateNet, the corner detector alone, and the two combined (the corner
+  zero prediction): GateNet, the corner detector alone, the two combined (the corner
   gate where it has one, GateNet's cell elsewhere, counted when its confidence is above
-  ``--gatenet-threshold``).
+  ``--gatenet-threshold``) and fused: combined, less GateNet's cells that a corner gate
+  accounts for (``gatejax.corners.gates.explained``: the cell meets the gate's corner box and
+  GateNet's distance there is within 50 % of the gate's; one gate, one detection).
 
 The dataset needs only images and GateNet's labels (no corner labels).
 """
@@ -43,6 +45,9 @@ def main(argv=None) -> int:
     ap.add_argument("--gatenet-threshold", type=float, default=None,
                     help="combined detector: a GateNet cell without a corner gate counts only above this "
                          "confidence (default: --threshold); choose it on the val split")
+    ap.add_argument("--three-corners", action="store_true",
+                    help="also solve gates with three of their four corners found (P3P from a parallelogram start; "
+                         "gatejax.corners.gates.quantities)")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
     args = ap.parse_args(argv)
     net_t = args.threshold if args.gatenet_threshold is None else args.gatenet_threshold
@@ -79,11 +84,13 @@ def main(argv=None) -> int:
     outs = np.concatenate([cdrv.predict(variables, cconf.arch, ds.images[idx[s:s + 256]])
                            for s in tqdm(range(0, len(idx), 256), desc="corner UNet", leave=False)])
     found = cdrv.detect(outs, cconf)
-    whole = [(j, c) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.all()]
+    need = 3 if args.three_corners else 4
+    whole = [(j, c, p) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.sum() >= need]
     with jax.enable_x64(True):  # PnP in float64 (gatejax.corners.gates)
-        q = cg.quantities(camera, np.stack([c for _, c in whole]) if whole else np.zeros((0, 4, 2)))
+        q = cg.quantities(camera, np.stack([c for _, c, _ in whole]) if whole else np.zeros((0, 4, 2)),
+                          present=np.stack([p for _, _, p in whole]) if whole else np.zeros((0, 4), bool))
     per_image = [[] for _ in idx]
-    for k, (j, _) in enumerate(whole):
+    for k, (j, _, _) in enumerate(whole):
         if q["ok"][k]:
             per_image[j].append(k)
     corner_pred = np.stack([cg.grid(q["center_px"][ks], q["distance_m"][ks], q["yaw_rad"][ks], np.ones(len(ks)),
@@ -93,6 +100,14 @@ def main(argv=None) -> int:
     net_kept = net_pred.copy()
     net_kept[..., 0] = np.where(net_pred[..., 0] > net_t, net_pred[..., 0], 0.0)
     hybrid = np.where(has[..., None], corner_pred, net_kept)
+    fused = hybrid.copy()
+    for j, ks in enumerate(per_image):
+        if ks:
+            # a missing corner (three-corner gates) takes a seen one's place: the box is the seen corners'
+            quads = np.stack([np.where(whole[k][2][:, None], whole[k][1], whole[k][1][np.argmax(whole[k][2])])
+                              for k in ks])
+            gone = cg.explained(net_pred[j], quads, q["distance_m"][ks], config.image_size) & ~has[j]
+            fused[j, ..., 0] = np.where(gone, 0.0, fused[j, ..., 0])
     scene = ds.scene[idx]
 
     # the same cells
@@ -119,7 +134,7 @@ def main(argv=None) -> int:
     print("\n".join(lines))
 
     tables = {name: metrics.evaluate(p, target, scene, args.threshold)
-              for name, p in (("gatenet", net_pred), ("corners", corner_pred), ("combined", hybrid))}
+              for name, p in (("gatenet", net_pred), ("corners", corner_pred), ("combined", hybrid), ("fused", fused))}
     rows = ["| detector | single E_c | E_d (m) | E_θ | all E_c | E_d | E_θ | all P | all R |", "|---|---|---|---|---|---|---|---|---|"]
     for name, t in tables.items():
         s, o = t["labels"].get("single", {}), t["overall"]
@@ -127,15 +142,17 @@ def main(argv=None) -> int:
                     f"{s.get('e_theta', float('nan')):.3f} | {o['e_c']:.3f} | {o['e_d']:.3f} | {o['e_theta']:.3f} | "
                     f"{o['precision']:.3f} | {o['recall']:.3f} |")
     print(f"\nTable I (Eq. 2 per sample, every gate cell; detection at confidence {args.threshold:g}; "
-          f"combined: GateNet's cells above {net_t:g}):\n")
+          f"combined: GateNet's cells above {net_t:g}; fused: less those a corner gate explains):\n")
     print("\n".join(rows))
-    print(f"\n(corner gates with 4 corners: {len(whole)}, PnP OK: {int(q['ok'].sum())})")
+    print(f"\n(corner gates with {need} or more corners: {len(whole)}, solved: {int(q['ok'].sum())}"
+          + (f"; with 3: {int((q['corners'] == 3).sum())}, solved {int(q['ok'][q['corners'] == 3].sum())})" if need == 3 else ")"))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(checkpoint.clean_json(
             {"gatenet": str(args.checkpoint), "corners": str(args.corners), "data": str(root), "split": args.split,
              "threshold": args.threshold, "gatenet_threshold": net_t, "same_cells": same, "tables": tables,
-             "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum())}), indent=1) + "\n")
+             "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum()), "three_corners": bool(args.three_corners),
+             "three_corner_gates": int((q["corners"] == 3).sum())}), indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -58,3 +58,54 @@ def test_bad_shapes_are_rejected():
     with pytest.raises(ValueError, match=r"\(n, 4, 2\)"):
         cg.quantities(None, np.zeros((2, 3, 2)))
     assert cg.quantities(None, np.zeros((0, 4, 2)))["ok"].shape == (0,)
+
+
+def test_three_corners_fit_exactly_and_mostly_give_the_true_pose(rendered):
+    """A gate with one corner dropped: every solved pose fits the three seen corners exactly
+    (P3P), and the parallelogram start picks the true one of P3P's solutions for most gates
+    (the others are another exact fit: the ambiguity three points leave)."""
+    ds = rendered
+    whole = ds.mask & ds.corner_visible.all(-1)
+    corners = ds.corners_px[whole]
+    exact, solved = 0, 0
+    for m in range(4):
+        present = np.ones(corners.shape[:2], bool)
+        present[:, m] = False
+        with jax.enable_x64(True):
+            q = cg.quantities(ds.camera, corners, present=present)
+        assert (q["corners"] == 3).all()
+        ok = q["ok"]
+        solved += int(ok.sum())
+        assert q["rms_px"][ok].max() < 1e-6
+        right = ok & (np.linalg.norm(q["center_px"] - ds.center_px[whole], axis=-1) < 1e-3) \
+            & (np.abs(q["distance_m"] - ds.distance_m[whole]) < 1e-5)
+        exact += int(right.sum())
+    assert solved >= 0.9 * 4 * len(corners)
+    assert exact >= 0.6 * solved, (exact, solved)
+    # fewer than three corners: not solved; a bad present shape: rejected
+    two = np.zeros(corners.shape[:2], bool)
+    two[:, :2] = True
+    with jax.enable_x64(True):
+        assert not cg.quantities(ds.camera, corners, present=two)["ok"].any()
+    with pytest.raises(ValueError, match="present"):
+        cg.quantities(ds.camera, corners, present=two[:, :3])
+
+
+def test_explained_cells_meet_the_gates_box_at_its_distance():
+    """GateNet cells whose box meets a corner gate's corner box and whose distance is within
+    the tolerance are the gate's; a farther gate seen through it (distance off) is not."""
+    net = np.zeros((3, 4, 5))
+    net[..., 3] = 4.0
+    net[2, 3, 3] = 12.0  # another gate, far behind
+    quad = np.array([[42.0, 2.0], [118.0, 2.0], [118.0, 79.0], [42.0, 79.0]])  # 160x120, cells 40x40
+    got = cg.explained(net, quad[None], np.array([4.5]), SIZE)
+    want = np.zeros((3, 4), bool)
+    want[0:2, 1:3] = True
+    np.testing.assert_array_equal(got, want)
+    # the far gate's cell meets a wider box but its distance is not the gate's
+    wide = quad + np.array([[0, 0], [40, 0], [40, 40], [0, 40]])
+    got = cg.explained(net, wide[None], np.array([4.5]), SIZE)
+    assert got[2, 3] == False and got[1, 3] and got[2, 2]  # noqa: E712
+    assert not cg.explained(net, np.zeros((0, 4, 2)), np.zeros(0), SIZE).any()
+    with pytest.raises(ValueError, match="distance_tol"):
+        cg.explained(net, quad[None], np.array([4.5]), SIZE, distance_tol=0.0)
