@@ -144,7 +144,16 @@ def main(argv=None) -> int:
     print(f"\nTable I (Eq. 2 per sample, every gate cell; detection at confidence {args.threshold:g}; "
           f"combined: GateNet's cells above {net_t:g}; fused: less those a corner gate explains):\n")
     print("\n".join(rows))
-    print(f"\n(corner gates with {need} or more corners: {len(whole)}, solved: {int(q['ok'].sum())}"
+    # GateNet's false positives next to a gate cell (8 neighbours): its duplicates of a gate it sees
+    net_fp = (net_pred[..., 0] > args.threshold) & ~gate
+    near = np.zeros_like(gate)
+    padded = np.pad(gate, ((0, 0), (1, 1), (1, 1)))
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            near |= padded[:, 1 + dr:1 + dr + gate.shape[1], 1 + dc:1 + dc + gate.shape[2]]
+    fp_next = int((net_fp & near).sum())
+    print(f"\nGateNet's false positives: {int(net_fp.sum())}, next to a gate cell: {fp_next}")
+    print(f"(corner gates with {need} or more corners: {len(whole)}, solved: {int(q['ok'].sum())}"
           + (f"; with 3: {int((q['corners'] == 3).sum())}, solved {int(q['ok'][q['corners'] == 3].sum())})" if need == 3 else ")"))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -152,7 +161,8 @@ def main(argv=None) -> int:
             {"gatenet": str(args.checkpoint), "corners": str(args.corners), "data": str(root), "split": args.split,
              "threshold": args.threshold, "gatenet_threshold": net_t, "same_cells": same, "tables": tables,
              "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum()), "three_corners": bool(args.three_corners),
-             "three_corner_gates": int((q["corners"] == 3).sum())}), indent=1) + "\n")
+             "three_corner_gates": int((q["corners"] == 3).sum()),
+             "gatenet_fp": int(net_fp.sum()), "gatenet_fp_next_to_gate": fp_next}), indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

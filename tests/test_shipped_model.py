@@ -89,5 +89,6 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     assert fused["fp"] < comb["fp"] and fused["tp"] >= 0.95 * comb["tp"]  # few of its gates lost (1 % on val)
     assert fused["precision"] > comb["precision"]
     assert result["three_corner_gates"] > 0
+    assert result["gatenet_fp_next_to_gate"] >= 0.8 * result["gatenet_fp"] > 0  # its false positives are duplicates
     assert corner_table.main(["--data", str(fresh), "--gatenet-threshold", "1.5"]) == 2
     assert "--gatenet-threshold must be in (0, 1)" in capsys.readouterr().err
