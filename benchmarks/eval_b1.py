@@ -18,8 +18,9 @@ float32 160x120 input, GateNet 3x4 (random weights: the time does not depend on 
    conv in oneDNN: the batch-1 path before 2026-12-15), ``onednn-by-size``
    (``conv3x3_bias_relu_by_size``: oneDNN for layers with at least ``MIN_ONEDNN_PIXELS``
    output pixels, XLA below: ``benchmarks.train_speed``'s oneDNN workers since), and both
-   oneDNN variants with reshape pooling instead of pairwise (``-reshape``). All five give the
-   same output (checked, 1e-4).
+   oneDNN variants with reshape pooling instead of pairwise (``-reshape``), and
+   ``onednn-stem``: by-size with its oneDNN blocks, pooling included, in one custom call
+   (``gatejax.onednn.eval_stem_by_size``). All six give the same output (checked, 1e-4).
 
 Needs the oneDNN backend (``GATEJAX_ONEDNN_ROOT`` or an ``onednn`` extra); timed figures need an
 idle machine (the load average is printed and written).
@@ -117,6 +118,8 @@ def main(argv=None) -> int:
         "onednn-all-reshape": pass_with(onednn.conv3x3_bias_relu, model.max_pool_2x2),
         "onednn-by-size": jax.jit(lambda fo, hd, im: F.apply_folded(fo, hd, im, GRID, onednn.conv3x3_bias_relu_by_size)),
         "onednn-by-size-reshape": pass_with(onednn.conv3x3_bias_relu_by_size, model.max_pool_2x2),
+        "onednn-stem": jax.jit(lambda fo, hd, im: F.apply_folded(fo, hd, im, GRID, onednn.conv3x3_bias_relu_by_size,
+                                                                 onednn.eval_stem_by_size)),
     }
     ref = np.asarray(variants["xla"](folded, head, x))
     for name, f in variants.items():

@@ -179,15 +179,16 @@ class _JaxRunner:
 
             self._infer = infer
         else:
-            conv_bias_relu = None
-            if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU
+            conv_bias_relu = stem = None
+            if conv_backend == "onednn":  # eval blocks as fused oneDNN conv + bias + ReLU (+ pool)
                 from gatejax import onednn
 
-                conv_bias_relu = onednn.conv3x3_bias_relu_by_size  # XLA's for the small late layers
+                # the large leading blocks in one oneDNN call, XLA's convs for the small late layers
+                conv_bias_relu, stem = onednn.conv3x3_bias_relu_by_size, onednn.eval_stem_by_size
 
             @jax.jit
             def infer_folded(folded, head, images_u8):
-                return F.apply_folded(folded, head, images_u8.astype(jnp.float32) / 255.0, GRID, conv_bias_relu)
+                return F.apply_folded(folded, head, images_u8.astype(jnp.float32) / 255.0, GRID, conv_bias_relu, stem)
 
             self._fold = jax.jit(F.fold_batchnorm)
             self._infer_folded = infer_folded

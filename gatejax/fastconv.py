@@ -165,15 +165,24 @@ def apply_eval(variables: Variables, images_float01: jax.Array, grid: tuple[int,
 
 
 def apply_folded(folded: list[tuple[jax.Array, jax.Array]], head: Any, images_float01: jax.Array,
-                 grid: tuple[int, int], conv_bias_relu=None) -> jax.Array:
+                 grid: tuple[int, int], conv_bias_relu=None, stem=None) -> jax.Array:
     """:func:`apply_eval` on weights folded once (:func:`fold_batchnorm`) and the head's
     ``{"kernel", "bias"}``: the inference of a fixed model, where folding at every call
-    repeats the same work per frame (``benchmarks.train_speed``'s batch-1 path)."""
+    repeats the same work per frame (``benchmarks.train_speed``'s batch-1 path).
+
+    ``stem(x, blocks) -> (x, k)``: runs the first ``k`` of the pooled ``blocks`` (conv + bias +
+    ReLU + pool each) itself, e.g. :func:`gatejax.onednn.eval_stem_by_size` in one oneDNN call;
+    the remaining blocks go through ``conv_bias_relu`` as without it."""
     x = images_float01
     filters = [int(k.shape[-1]) for k, _ in folded]
     skip = model.skip_pools_for(filters, int(head["kernel"].shape[0]), (x.shape[2], x.shape[1]))
     pools = model.n_pools(filters, skip)
+    start = 0
+    if stem is not None:
+        x, start = stem(x, folded[:pools])
     for i, (kernel, bias) in enumerate(folded):
+        if i < start:
+            continue
         x = jax.nn.relu(_conv(x, kernel) + bias) if conv_bias_relu is None else conv_bias_relu(x, kernel, bias)
         if i < pools:
             x = max_pool_2x2(x)

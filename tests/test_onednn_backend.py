@@ -130,6 +130,43 @@ def test_by_size_sends_small_layers_to_xla_with_the_same_values(backend):
         sum(p >= oc.MIN_ONEDNN_PIXELS for p in pixels) == 3
 
 
+@pytest.mark.parametrize("shape", [(1, 120, 160, 3), (3, 61, 83, 5)], ids=["b1-160x120", "b3-odd"])
+def test_eval_stem_equals_the_blocks_it_replaces(backend, shape):
+    """One custom call for conv + bias + ReLU + 2x2 pool of several blocks equals XLA's blocks
+    (odd sizes drop the last row / column as the model's pooling); under vmap; empty batch."""
+    from gatejax import fastconv
+
+    n, h, w, c = shape
+    rng = np.random.default_rng(h)
+    blocks, ci = [], c
+    for co in (16, 32, 16):
+        k = jnp.asarray(rng.standard_normal((3, 3, ci, co)) * np.sqrt(2 / (9 * ci)), jnp.float32)
+        blocks.append((k, jnp.asarray(rng.standard_normal(co) * 0.3, jnp.float32)))
+        ci = co
+    x = jnp.asarray(rng.uniform(0, 1, shape), jnp.float32)
+    ref = x
+    for k, b in blocks:
+        ref = model.max_pool_2x2(jax.nn.relu(xla_conv(ref, k) + b))
+    got = jax.jit(onednn.eval_stem)(x, blocks)
+    assert got.shape == ref.shape == (n, h // 8, w // 8, 16)
+    assert rel_err(got, ref) <= 1e-5 and float(jnp.max(got)) > 0.1
+    assert rel_err(jax.jit(onednn.eval_stem)(x, blocks[:1]), model.max_pool_2x2(jax.nn.relu(xla_conv(x, blocks[0][0]) + blocks[0][1]))) <= 1e-5
+    xs = jnp.stack([x, 1.0 - x])
+    vm = jax.vmap(onednn.eval_stem, in_axes=(0, None))(xs, blocks)
+    assert rel_err(vm[0], got) <= 1e-5 and rel_err(vm[1], onednn.eval_stem(1.0 - x, blocks)) <= 1e-5
+    assert onednn.eval_stem(x[:0], blocks).shape == (0,) + ref.shape[1:]
+    with pytest.raises(ValueError, match="too small"):
+        onednn.eval_stem(x[:, :4, :4], blocks)
+    # in the folded pass: the blocks >= MIN_ONEDNN_PIXELS in one call, the rest as before
+    v = model.init_variables(jax.random.PRNGKey(3), (3, 4), (w, h))
+    f = jax.jit(lambda v, x: fastconv.apply_folded(fastconv.fold_batchnorm(v), v["params"]["head"], x, (3, 4),
+                                                   onednn.conv3x3_bias_relu_by_size, onednn.eval_stem_by_size))
+    xi = x[..., :3]
+    assert rel_err(f(v, xi), model.apply_eval(v, xi, (3, 4))) <= 1e-5
+    hlo = f.lower(v, xi).as_text()
+    assert hlo.count("custom_call @gatejax_onednn_eval_stem") == 1
+
+
 def test_not_a_copy_of_the_input(backend):
     # a wrong handler (say, one that returned its input or zeros) must fail the comparison
     x, k, dy = random_inputs(2, 7, 9, 5, 5)

@@ -33,8 +33,9 @@ import time
 from pathlib import Path
 
 CSRC = Path(__file__).resolve().parent / "csrc"
-# the convolutions (conv_ffi.cpp) and the BatchNorm + ReLU + pool of a train block (block_ffi.cpp)
-SOURCES = (CSRC / "conv_ffi.cpp", CSRC / "block_ffi.cpp")
+# the convolutions (conv_ffi.cpp), the BatchNorm + ReLU + pool of a train block (block_ffi.cpp)
+# and the leading blocks of the folded eval pass in one call (eval_ffi.cpp)
+SOURCES = (CSRC / "conv_ffi.cpp", CSRC / "block_ffi.cpp", CSRC / "eval_ffi.cpp")
 CXXFLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared")
 # (runtime wheel, headers wheel), preferred first; see the module docstring
 WHEELS = (("onednn-cpu-gomp", "onednn-devel-cpu-gomp"), ("onednn", "onednn-devel"))

@@ -42,6 +42,8 @@ TARGETS = {  # ffi target name -> symbol in the library
     # BatchNorm + ReLU (+ pool) of a train block and its backward (gatejax.onednn.fused)
     "gatejax_onednn_bn_relu_pool_fwd": "GatejaxOnednnBnReluPoolFwd",
     "gatejax_onednn_bn_relu_pool_bwd": "GatejaxOnednnBnReluPoolBwd",
+    # the leading conv + bias + ReLU + pool blocks of the folded eval pass in one call
+    "gatejax_onednn_eval_stem": "GatejaxOnednnEvalStem",
 }
 DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
 
@@ -157,6 +159,41 @@ def conv3x3_bias_relu_by_size(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.A
         _check(x, w)
         return jax.nn.relu(lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=DIMENSION_NUMBERS) + b)
     return conv3x3_bias_relu(x, w, b)
+
+
+def eval_stem(x: jax.Array, blocks) -> jax.Array:
+    """``maxpool2x2(relu(conv3x3(x, w) + b))`` for each ``(w, b)`` of ``blocks`` in turn, in one
+    oneDNN custom call (``csrc/eval_ffi.cpp``): the folded eval pass's leading blocks without a
+    call and a pooling op per block. Inference only (no derivatives); float32; under ``vmap``
+    a loop of calls."""
+    blocks = [tuple(wb) for wb in blocks]
+    if not blocks:
+        return x
+    n, h, w, c = x.shape
+    for k, b in blocks:
+        _check(jax.ShapeDtypeStruct((n, h, w, c), x.dtype), k)
+        if b.shape != (k.shape[3],) or b.dtype != jnp.float32:
+            raise ValueError(f"eval_stem needs float32 biases of shape ({k.shape[3]},); got {b.shape} {b.dtype}")
+        if h < 2 or w < 2:
+            raise ValueError(f"eval_stem pools every block: a {h}x{w} map is too small")
+        h, w, c = h // 2, w // 2, k.shape[3]
+    if n == 0:
+        return jnp.zeros((0, h, w, c), jnp.float32)
+    load()
+    out = jax.ShapeDtypeStruct((n, h, w, c), jnp.float32)
+    args = [a for wb in blocks for a in wb]
+    return jax.ffi.ffi_call("gatejax_onednn_eval_stem", out, vmap_method="sequential")(x, *args)
+
+
+def eval_stem_by_size(x: jax.Array, blocks) -> tuple[jax.Array, int]:
+    """:func:`eval_stem` of the leading ``blocks`` whose outputs have at least
+    :data:`MIN_ONEDNN_PIXELS` pixels (batch included); returns the map and how many blocks it
+    ran (the rest is the caller's: :func:`gatejax.fastconv.apply_folded`'s ``stem``)."""
+    n, h, w = x.shape[:3]
+    k = 0
+    while k < len(blocks) and n * h * w >= MIN_ONEDNN_PIXELS and h >= 2 and w >= 2:
+        k, h, w = k + 1, h // 2, w // 2
+    return eval_stem(x, blocks[:k]), k
 
 
 def supported(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
