@@ -1,7 +1,7 @@
 """Table I of the corner detector beside GateNet: centre, distance and yaw from a gate's corners.
 
     python -m experiments.corner_table [--corners corners-unet-synth10k] [--checkpoint gatenet-3x4-synth40k]
-                                       [--data DIR] [--split test] [--json OUT]
+                                       [--data DIR] [--split test] [--three-corners] [--json OUT]
 
 The corner UNet (``gatejax.corners``) finds each gate's four inner corners; one-gate PnP on
 the 1.5 m opening turns a gate with all four into GateNet's three quantities (centre pixel,

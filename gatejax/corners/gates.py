@@ -162,13 +162,13 @@ def explained(net_pred: np.ndarray, corners_px: np.ndarray, distance_m: np.ndarr
     partly seen gate), and those are the same gate as the corner detector's. The distance
     test keeps a farther gate seen through a near gate's opening.
     """
+    if not distance_tol > 0:
+        raise ValueError(f"distance_tol must be > 0, got {distance_tol}")
     rows, cols = net_pred.shape[:2]
     out = np.zeros((rows, cols), bool)
     corners = np.asarray(corners_px, np.float64).reshape(-1, 4, 2)
     if len(corners) == 0:
         return out
-    if not distance_tol > 0:
-        raise ValueError(f"distance_tol must be > 0, got {distance_tol}")
     cw, ch = encoding.cell_size((rows, cols), image_size)
     x0 = np.arange(cols)[None, :] * cw  # (1, C) cell boxes
     y0 = np.arange(rows)[:, None] * ch  # (R, 1)
