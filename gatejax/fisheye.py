@@ -582,7 +582,10 @@ def _apply(R, p):
     return jnp.einsum("...ij,...j->...i", R, p)
 
 
-def _mount_rotation(mount: Mount, dtype):
+def mount_rotation(mount: Mount | None = None, dtype=jnp.float32) -> Array:
+    """The camera mount's rotation, optical frame -> body frame (3, 3): Eq. 7's
+    ``Ry(pitch) OPTICAL_TO_BODY`` (:func:`camera_to_body` without the offset)."""
+    mount = Mount() if mount is None else mount
     pitch = jnp.asarray(mount.pitch_rad, dtype)
     return _rot_y(pitch) @ jnp.asarray(OPTICAL_TO_BODY, dtype)
 
@@ -593,7 +596,7 @@ def camera_to_body(points_cam: Array, mount: Mount | None = None) -> Array:
     mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     points_cam = jnp.asarray(points_cam)
     dtype = _float_dtype(points_cam)
-    R = _mount_rotation(mount, dtype)
+    R = mount_rotation(mount, dtype)
     return _apply(R, points_cam.astype(dtype)) + jnp.asarray(mount.offset_m, dtype)
 
 
@@ -603,7 +606,7 @@ def body_to_camera(points_body: Array, mount: Mount | None = None) -> Array:
     mount = Mount() if mount is None else mount  # a fresh default: see _jit's note on x64
     points_body = jnp.asarray(points_body)
     dtype = _float_dtype(points_body)
-    R = _mount_rotation(mount, dtype)
+    R = mount_rotation(mount, dtype)
     return _apply(jnp.swapaxes(R, -1, -2),
                   points_body.astype(dtype) - jnp.asarray(mount.offset_m, dtype))
 

@@ -458,7 +458,7 @@ def drone_pose(pose: CameraPose, mount: fisheye.Mount | None = None) -> tuple[Ar
     """
     mount = fisheye.Mount() if mount is None else mount
     dtype = pose.translation.dtype
-    r_bc = fisheye._mount_rotation(mount, dtype)  # optical -> body
+    r_bc = fisheye.mount_rotation(mount, dtype)  # optical -> body
     r_wc = pose.rotation.T  # optical -> world
     r_wb = r_wc @ r_bc.T
     position = camera_center(pose) - r_wb @ jnp.asarray(mount.offset_m, dtype)

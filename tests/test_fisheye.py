@@ -185,6 +185,13 @@ def test_mount_pitch_tilts_optical_axis_up():
     np.testing.assert_allclose(fe.camera_to_body(jnp.array([1.0, 2.0, 3.0]), level),
                                [3.0, -1.0, -2.0], atol=1e-6)
     np.testing.assert_allclose(fe.camera_to_body(jnp.zeros(3)), [0.05, 0.0, 0.01])
+    # mount_rotation is camera_to_body without the offset, a rotation
+    p = jnp.array([0.3, -1.2, 2.5])
+    for m in (fe.Mount(), level, fe.Mount(pitch_rad=-0.5, offset_m=np.array([0.1, 0.2, 0.3]))):
+        r = fe.mount_rotation(m)
+        np.testing.assert_allclose(r @ p, fe.camera_to_body(p, m) - fe.camera_to_body(jnp.zeros(3), m), atol=1e-6)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(fe.mount_rotation(), fe.mount_rotation(fe.Mount()))
 
 
 def test_rotation_matrix_convention():

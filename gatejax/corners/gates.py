@@ -123,7 +123,7 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
     rot = np.where(ok[:, None, None], rot, np.eye(3))
     t = np.where(ok[:, None], t, np.array([0.0, 0.0, 1.0]))
     center = np.asarray(fisheye.project(camera, jnp.asarray(t, dtype)), np.float64)
-    body = np.asarray(fisheye._mount_rotation(mount or fisheye.Mount(), jnp.float64))  # optical -> body
+    body = np.asarray(fisheye.mount_rotation(mount, jnp.float64))  # optical -> body
     normal = rot[:, :, 0] @ body.T  # the gate's axes (columns of world -> optical) in the body frame
     up = rot[:, :, 2] @ body.T
     heading = np.array([1.0, 0.0, 0.0]) - up[:, 0:1] * up  # body x on the horizontal plane
