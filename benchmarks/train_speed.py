@@ -171,6 +171,7 @@ class _JaxRunner:
             apply_eval = model.apply_eval
         self.weights = T.LossWeights()
 
+        self._fastconv = fastconv
         self._folded = None  # fastconv: BatchNorm folded once per trained state, not per frame
         if not fastconv:
             @jax.jit
@@ -198,7 +199,7 @@ class _JaxRunner:
         return float(m["loss"])  # blocks until the step is done
 
     def infer(self, images):
-        if not hasattr(self, "_infer"):  # fastconv: a fixed model is folded once (as the export does)
+        if self._fastconv:  # a fixed model is folded once (as the export does)
             if self._folded is None or self._folded[0] is not self.state.params:
                 self._folded = (self.state.params, self._fold(self.state.variables), self.state.params["head"])
             return np.asarray(self._infer_folded(self._folded[1], self._folded[2], images))

@@ -103,10 +103,8 @@ def main(argv=None) -> int:
     fused = hybrid.copy()
     for j, ks in enumerate(per_image):
         if ks:
-            # a missing corner (three-corner gates) takes a seen one's place: the box is the seen corners'
-            quads = np.stack([np.where(whole[k][2][:, None], whole[k][1], whole[k][1][np.argmax(whole[k][2])])
-                              for k in ks])
-            gone = cg.explained(net_pred[j], quads, q["distance_m"][ks], config.image_size) & ~has[j]
+            gone = cg.explained(net_pred[j], np.stack([whole[k][1] for k in ks]), q["distance_m"][ks],
+                                config.image_size, present=np.stack([whole[k][2] for k in ks])) & ~has[j]
             fused[j, ..., 0] = np.where(gone, 0.0, fused[j, ..., 0])
     scene = ds.scene[idx]
 

@@ -106,6 +106,12 @@ def test_explained_cells_meet_the_gates_box_at_its_distance():
     wide = quad + np.array([[0, 0], [40, 0], [40, 40], [0, 40]])
     got = cg.explained(net, wide[None], np.array([4.5]), SIZE)
     assert got[2, 3] == False and got[1, 3] and got[2, 2]  # noqa: E712
+    # a corner not found (three-corner gates) does not widen the box, wherever its pixel is
+    stray = quad.copy()
+    stray[2] = [158.0, 118.0]
+    found = np.array([[True, True, False, True]])
+    np.testing.assert_array_equal(cg.explained(net, stray[None], np.array([4.5]), SIZE, present=found), want)
+    assert cg.explained(net, stray[None], np.array([4.5]), SIZE)[2, 2]  # counted, it would
     assert not cg.explained(net, np.zeros((0, 4, 2)), np.zeros(0), SIZE).any()
     with pytest.raises(ValueError, match="distance_tol"):
         cg.explained(net, quad[None], np.array([4.5]), SIZE, distance_tol=0.0)

@@ -152,11 +152,12 @@ def grid(center_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, sco
 
 
 def explained(net_pred: np.ndarray, corners_px: np.ndarray, distance_m: np.ndarray, image_size: tuple[int, int],
-              distance_tol: float = 0.5) -> np.ndarray:
+              distance_tol: float = 0.5, present: np.ndarray | None = None) -> np.ndarray:
     """GateNet cells of one image that a corner gate accounts for: ``(R, C)`` bool.
 
-    A cell is explained by a gate (``corners_px (n, 4, 2)``, its PnP ``distance_m (n,)``) when
-    the cell's box meets the bounding box of the gate's four corners and GateNet's distance
+    A cell is explained by a gate (``corners_px (n, 4, 2)``, its PnP ``distance_m (n,)``; with
+    ``present (n, 4)`` only the corners found count) when the cell's box meets the bounding box
+    of the gate's corners and GateNet's distance
     there is within ``distance_tol`` (relative) of the gate's: GateNet fires in several cells
     of a gate it sees (its neighbours of the centre cell, most of all for a near or a
     partly seen gate), and those are the same gate as the corner detector's. The distance
@@ -169,12 +170,15 @@ def explained(net_pred: np.ndarray, corners_px: np.ndarray, distance_m: np.ndarr
     corners = np.asarray(corners_px, np.float64).reshape(-1, 4, 2)
     if len(corners) == 0:
         return out
+    seen = np.ones(corners.shape[:2], bool) if present is None else np.asarray(present, bool).reshape(-1, 4)
     cw, ch = encoding.cell_size((rows, cols), image_size)
     x0 = np.arange(cols)[None, :] * cw  # (1, C) cell boxes
     y0 = np.arange(rows)[:, None] * ch  # (R, 1)
     d_net = np.asarray(net_pred[..., encoding.DIST], np.float64)
-    for quad, d in zip(corners, np.asarray(distance_m, np.float64).reshape(-1)):
-        lo, hi = quad.min(0), quad.max(0)
+    for quad, found, d in zip(corners, seen, np.asarray(distance_m, np.float64).reshape(-1)):
+        if not found.any():
+            continue
+        lo, hi = quad[found].min(0), quad[found].max(0)
         meets = (lo[0] < x0 + cw) & (hi[0] > x0) & (lo[1] < y0 + ch) & (hi[1] > y0)
         out |= meets & (np.abs(d_net - d) <= distance_tol * d)
     return out

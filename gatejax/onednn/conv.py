@@ -151,11 +151,16 @@ def conv3x3_bias_relu(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
 MIN_ONEDNN_PIXELS = 600
 
 
+def _worth_onednn(n: int, h: int, w: int) -> bool:
+    """A layer with this many output pixels (N * H * W) is faster in oneDNN than in XLA."""
+    return n * h * w >= MIN_ONEDNN_PIXELS
+
+
 def conv3x3_bias_relu_by_size(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
     """:func:`conv3x3_bias_relu` where the layer has at least :data:`MIN_ONEDNN_PIXELS` output
     pixels (batch included), XLA's ``relu(conv + b)`` below: the same values, chosen by the
     static shape (at batch 1 GateNet's first three layers go to oneDNN, the last three to XLA)."""
-    if x.ndim == 4 and x.shape[0] * x.shape[1] * x.shape[2] < MIN_ONEDNN_PIXELS:
+    if x.ndim == 4 and not _worth_onednn(*x.shape[:3]):
         _check(x, w)
         return jax.nn.relu(lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=DIMENSION_NUMBERS) + b)
     return conv3x3_bias_relu(x, w, b)
@@ -191,7 +196,7 @@ def eval_stem_by_size(x: jax.Array, blocks) -> tuple[jax.Array, int]:
     ran (the rest is the caller's: :func:`gatejax.fastconv.apply_folded`'s ``stem``)."""
     n, h, w = x.shape[:3]
     k = 0
-    while k < len(blocks) and n * h * w >= MIN_ONEDNN_PIXELS and h >= 2 and w >= 2:
+    while k < len(blocks) and _worth_onednn(n, h, w) and h >= 2 and w >= 2:
         k, h, w = k + 1, h // 2, w // 2
     return eval_stem(x, blocks[:k]), k
 
