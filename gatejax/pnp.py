@@ -146,6 +146,32 @@ def _residual_fn(camera, pixels, points, weights, base: CameraPose):
     return res
 
 
+def solve_small(a: Array, b: Array) -> Array:
+    """``a^-1 b`` for a small square ``a (n, n)`` and ``b (n,)``: Gaussian elimination with
+    partial pivoting, unrolled in plain ``jnp`` ops (a singular ``a`` gives non-finite values).
+
+    The Levenberg-Marquardt loop solves its two systems with this rather than
+    ``jnp.linalg.solve``: under ``vmap`` over thousands of problems, jaxlib 0.10's LAPACK
+    kernels split a batch over XLA's intra-op thread pool and wait for it from a pool thread,
+    and two such solves running side by side on a 2-thread pool wait for each other forever
+    (seen here: both workers in ``ParallelBatchMap`` under ``lapack_dgetrf_ffi``).
+    """
+    n = a.shape[-1]
+    if a.shape != (n, n) or b.shape != (n,):
+        raise ValueError(f"solve_small needs a (n, n) and b (n,), got {a.shape} and {b.shape}")
+    m = jnp.concatenate([a, b[:, None]], axis=1)
+    rows = jnp.arange(n)
+    for k in range(n):
+        p = k + jnp.argmax(jnp.abs(m[k:, k]))
+        m = m[jnp.where(rows == k, p, jnp.where(rows == p, k, rows))]  # swap rows k and p
+        f = m[k + 1:, k] / m[k, k]
+        m = m.at[k + 1:].add(-f[:, None] * m[k])
+    x = jnp.zeros(n, m.dtype)
+    for k in reversed(range(n)):
+        x = x.at[k].set((m[k, n] - m[k, k + 1:n] @ x[k + 1:]) / m[k, k])
+    return x
+
+
 def levenberg_marquardt(res, theta0: Array, iterations: int, tol: float, scale: Array = 1.0):
     """Minimise ``1/2 |res(theta)|^2`` from ``theta0`` by Levenberg-Marquardt.
 
@@ -178,8 +204,8 @@ def levenberg_marquardt(res, theta0: Array, iterations: int, tol: float, scale: 
         def finite(v):
             return jnp.where(jnp.all(jnp.isfinite(v)), v, jnp.zeros_like(v))
 
-        gauss_newton = finite(jnp.linalg.solve(h + mu * jnp.eye(h.shape[0], dtype=dtype), -g))
-        damped = finite(jnp.linalg.solve(h + lam * jnp.diag(diag + mu), -g))
+        gauss_newton = finite(solve_small(h + mu * jnp.eye(h.shape[0], dtype=dtype), -g))
+        damped = finite(solve_small(h + lam * jnp.diag(diag + mu), -g))
         # Near the optimum (the Gauss-Newton step promises less than 1e-8 of the cost) the
         # cost's round-off (~1e-14 of it) can refuse steps that J^T r still gets right:
         # there, Gauss-Newton steps are taken as they are (they shrink geometrically) until

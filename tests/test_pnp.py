@@ -272,3 +272,19 @@ def test_bad_input_gives_a_status_and_no_nan(flight_views):
     for c in cases[:4]:
         jac = _JAC(_cam(), c["px"], c["world"], c["vis"])
         assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(jac))
+
+
+def test_solve_small_is_lapacks_solve_with_pivoting():
+    """The LM loop's own small solve (no LAPACK call: see its docstring) equals numpy's
+    ``solve`` on random systems, pivots past a zero on the diagonal, flags a singular matrix
+    with non-finite values (LM's step guard) and rejects bad shapes."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(300, 6, 6)) + 3.0 * np.eye(6)
+    b = rng.normal(size=(300, 6))
+    x = np.asarray(jax.jit(jax.vmap(pnp.solve_small))(a, b))
+    np.testing.assert_allclose(x, np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-10, atol=1e-12)
+    swap = jnp.asarray([[0.0, 1.0, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
+    np.testing.assert_allclose(pnp.solve_small(swap, jnp.asarray([3.0, 4.0, 8.0])), [2.0, 3.0, 2.0])
+    assert not np.isfinite(np.asarray(pnp.solve_small(jnp.ones((3, 3)), jnp.ones(3)))).all()
+    with pytest.raises(ValueError, match="solve_small"):
+        pnp.solve_small(jnp.ones((3, 2)), jnp.ones(3))
