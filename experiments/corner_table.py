@@ -1,7 +1,7 @@
 """Table I of the corner detector beside GateNet: centre, distance and yaw from a gate's corners.
 
     python -m experiments.corner_table [--corners corners-unet-synth10k] [--checkpoint gatenet-3x4-synth40k]
-                                       [--data DIR] [--split test] [--three-corners] [--json OUT]
+                                       [--data DIR] [--split test] [--three-corners] [--two-corners] [--json OUT]
 
 The corner UNet (``gatejax.corners``) finds each gate's four inner corners; one-gate PnP on
 the 1.5 m opening turns a gate with all four into GateNet's three quantities (centre pixel,
@@ -15,8 +15,9 @@ cell rule. On the same images the script scores, with the same Eq. 2 and detecti
   zero prediction): GateNet, the corner detector alone, the two combined (the corner
   gate where it has one, GateNet's cell elsewhere, counted when its confidence is above
   ``--gatenet-threshold``) and fused: combined, less GateNet's cells that a corner gate
-  accounts for (``gatejax.corners.gates.explained``: the cell meets the gate's corner box and
-  GateNet's distance there is within 50 % of the gate's; one gate, one detection).
+  accounts for (``gatejax.corners.gates.explained``: the cell meets the box of the gate's four
+  corners as its pose projects them, and GateNet's distance there is within 50 % of the
+  gate's; one gate, one detection).
 
 The dataset needs only images and GateNet's labels (no corner labels).
 """
@@ -46,8 +47,10 @@ def main(argv=None) -> int:
                     help="combined detector: a GateNet cell without a corner gate counts only above this "
                          "confidence (default: --threshold); choose it on the val split")
     ap.add_argument("--three-corners", action="store_true",
-                    help="also solve gates with three of their four corners found (P3P from a parallelogram start; "
-                         "gatejax.corners.gates.quantities)")
+                    help="also solve gates with three of their four corners found (the gate upright, the drone nearly "
+                         "level: gatejax.corners.gates.quantities)")
+    ap.add_argument("--two-corners", action="store_true",
+                    help="also solve gates with two corners found (implies --three-corners; upright and facing priors)")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
     args = ap.parse_args(argv)
     net_t = args.threshold if args.gatenet_threshold is None else args.gatenet_threshold
@@ -84,11 +87,12 @@ def main(argv=None) -> int:
     outs = np.concatenate([cdrv.predict(variables, cconf.arch, ds.images[idx[s:s + 256]])
                            for s in tqdm(range(0, len(idx), 256), desc="corner UNet", leave=False)])
     found = cdrv.detect(outs, cconf)
-    need = 3 if args.three_corners else 4
+    need = 2 if args.two_corners else 3 if args.three_corners else 4
     whole = [(j, c, p) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.sum() >= need]
     with jax.enable_x64(True):  # PnP in float64 (gatejax.corners.gates)
         q = cg.quantities(camera, np.stack([c for _, c, _ in whole]) if whole else np.zeros((0, 4, 2)),
-                          present=np.stack([p for _, _, p in whole]) if whole else np.zeros((0, 4), bool))
+                          present=np.stack([p for _, _, p in whole]) if whole else np.zeros((0, 4), bool),
+                          min_corners=need)
     per_image = [[] for _ in idx]
     for k, (j, _, _) in enumerate(whole):
         if q["ok"][k]:
@@ -103,8 +107,11 @@ def main(argv=None) -> int:
     fused = hybrid.copy()
     for j, ks in enumerate(per_image):
         if ks:
-            gone = cg.explained(net_pred[j], np.stack([whole[k][1] for k in ks]), q["distance_m"][ks],
-                                config.image_size, present=np.stack([whole[k][2] for k in ks])) & ~has[j]
+            # the box of the gate's four corners as its pose projects them (a corner not found included)
+            x0, y0, x1, y1 = q["box_px"][ks].T
+            quads = np.stack([np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1),
+                              np.stack([x0, y1], -1)], 1)
+            gone = cg.explained(net_pred[j], quads, q["distance_m"][ks], config.image_size) & ~has[j]
             fused[j, ..., 0] = np.where(gone, 0.0, fused[j, ..., 0])
     scene = ds.scene[idx]
 
@@ -152,14 +159,16 @@ def main(argv=None) -> int:
     fp_next = int((net_fp & near).sum())
     print(f"\nGateNet's false positives: {int(net_fp.sum())}, next to a gate cell: {fp_next}")
     print(f"(corner gates with {need} or more corners: {len(whole)}, solved: {int(q['ok'].sum())}"
-          + (f"; with 3: {int((q['corners'] == 3).sum())}, solved {int(q['ok'][q['corners'] == 3].sum())})" if need == 3 else ")"))
+          + "".join(f"; with {c}: {int((q['corners'] == c).sum())}, solved {int(q['ok'][q['corners'] == c].sum())}"
+                    for c in (3, 2) if c >= need) + ")")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(checkpoint.clean_json(
             {"gatenet": str(args.checkpoint), "corners": str(args.corners), "data": str(root), "split": args.split,
              "threshold": args.threshold, "gatenet_threshold": net_t, "same_cells": same, "tables": tables,
              "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum()), "three_corners": bool(args.three_corners),
-             "three_corner_gates": int((q["corners"] == 3).sum()),
+             "two_corners": bool(args.two_corners), "three_corner_gates": int((q["corners"] == 3).sum()),
+             "two_corner_gates": int((q["corners"] == 2).sum()),
              "gatenet_fp": int(net_fp.sum()), "gatenet_fp_next_to_gate": fp_next}), indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0

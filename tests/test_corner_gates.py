@@ -60,10 +60,10 @@ def test_bad_shapes_are_rejected():
     assert cg.quantities(None, np.zeros((0, 4, 2)))["ok"].shape == (0,)
 
 
-def test_three_corners_fit_exactly_and_mostly_give_the_true_pose(rendered):
-    """A gate with one corner dropped: every solved pose fits the three seen corners exactly
-    (P3P), and the parallelogram start picks the true one of P3P's solutions for most gates
-    (the others are another exact fit: the ambiguity three points leave)."""
+def test_three_corners_give_the_true_pose_of_an_upright_gate(rendered):
+    """A gate with one corner dropped: three points of a square leave P3P's few exact fits;
+    the upright prior (the gate stands, the drone flies nearly level) picks the true one,
+    and the exact fit from there returns the labels for most gates."""
     ds = rendered
     whole = ds.mask & ds.corner_visible.all(-1)
     corners = ds.corners_px[whole]
@@ -76,19 +76,49 @@ def test_three_corners_fit_exactly_and_mostly_give_the_true_pose(rendered):
         assert (q["corners"] == 3).all()
         ok = q["ok"]
         solved += int(ok.sum())
-        assert q["rms_px"][ok].max() < 1e-6
         right = ok & (np.linalg.norm(q["center_px"] - ds.center_px[whole], axis=-1) < 1e-3) \
             & (np.abs(q["distance_m"] - ds.distance_m[whole]) < 1e-5)
+        assert q["rms_px"][right].max() < 1e-6
         exact += int(right.sum())
     assert solved >= 0.9 * 4 * len(corners)
-    assert exact >= 0.6 * solved, (exact, solved)
-    # fewer than three corners: not solved; a bad present shape: rejected
+    # 96 of 112 here (the parallelogram start of before: about 3 in 4); small far gates are the rest
+    assert exact >= 0.8 * 4 * len(corners), (exact, solved, 4 * len(corners))
+    # fewer than three corners: not solved unless min_corners allows two; bad arguments rejected
     two = np.zeros(corners.shape[:2], bool)
     two[:, :2] = True
     with jax.enable_x64(True):
         assert not cg.quantities(ds.camera, corners, present=two)["ok"].any()
     with pytest.raises(ValueError, match="present"):
         cg.quantities(ds.camera, corners, present=two[:, :3])
+    with pytest.raises(ValueError, match="min_corners"):
+        cg.quantities(ds.camera, corners, present=two, min_corners=1)
+
+
+def test_two_corners_place_an_upright_gate_and_four_give_its_box(rendered):
+    """Two corners of the 1.5 m opening (a bar: TL-TR or BL-BR) fix an upright gate's
+    position up to the drone's small tilt: the distance within 15 % and the centre in the
+    label's grid cell for most gates; a post (TL-BL) leaves the turn about it to a weak
+    prior, so only the distance is asked there. ``box_px`` of a four-corner gate is its
+    corners' box."""
+    ds = rendered
+    whole = ds.mask & ds.corner_visible.all(-1)
+    corners = ds.corners_px[whole]
+    cell = np.floor(ds.center_px[whole] / 40.0)
+    for pair, cells in (((0, 1), 0.8), ((3, 2), 0.8), ((0, 3), None)):
+        present = np.zeros(corners.shape[:2], bool)
+        present[:, list(pair)] = True
+        with jax.enable_x64(True):
+            q = cg.quantities(ds.camera, corners, present=present, min_corners=2)
+        ok = q["ok"]
+        assert ok.mean() >= 0.9 and (q["corners"] == 2).all()
+        rel = np.abs(q["distance_m"] - ds.distance_m[whole]) / ds.distance_m[whole]
+        assert np.median(rel[ok]) < 0.15, (pair, np.median(rel[ok]))
+        if cells is not None:
+            same = (np.floor(q["center_px"] / 40.0) == cell).all(-1)
+            assert same[ok].mean() >= cells, (pair, same[ok].mean())
+    with jax.enable_x64(True):
+        q = cg.quantities(ds.camera, corners)
+    np.testing.assert_allclose(q["box_px"], np.concatenate([corners.min(1), corners.max(1)], 1), atol=1e-3)
 
 
 def test_explained_cells_meet_the_gates_box_at_its_distance():

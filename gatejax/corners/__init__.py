@@ -15,7 +15,7 @@ One concept per module, pure functions of arrays and pytrees (numpy or jnp), no 
 * :mod:`~gatejax.corners.train` -- :class:`CornerConfig`, train state, jitted train / eval
   steps on the optimiser and schedule of :mod:`gatejax.train` (a recipe's fields);
 * :mod:`~gatejax.corners.gates` -- GateNet's centre pixel, distance and relative yaw from a
-  gate's corners (PnP on the opening; three corners by P3P), GateNet's grid of an image's
+  gate's corners (PnP on the opening; two or three corners with the gate upright), GateNet's grid of an image's
   gates, and the GateNet cells a corner gate accounts for;
 * :mod:`~gatejax.corners.flight` -- the detector on a simulated flight: rendered frames,
   detections put in the map gates' slots (oracle association) and localised by PnP;

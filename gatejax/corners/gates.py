@@ -50,49 +50,111 @@ def _solve(camera: fisheye.Camera, corners_px: jax.Array) -> pnp.PnPResult:
     return jax.jit(jax.vmap(lambda c: pnp.solve(camera, c[None], world, seen)))(corners_px)
 
 
-def _solve_three(camera: fisheye.Camera, corners_px: jax.Array, present: jax.Array):
-    """Poses of gates with exactly three corners ``(n, 4, 2)`` (the missing one's pixel unused).
+# Gates stand upright and the drone flies nearly level: the renderer draws its pitch from
+# U(-0.15, 0.12) and its roll from U(-0.12, 0.12) rad (std 0.08 and 0.07), so the gate's up
+# axis in the body frame is the body's up within ~0.1 rad. With fewer than four corners this
+# prior is what picks the pose.
+TILT_SIGMA_RAD = 0.1
+# A gate with two corners may still turn about the line through them (one post seen): a weak
+# prior turns its normal towards the camera (sigma in rad), used for two-corner gates only.
+FACING_SIGMA_RAD = 0.7
+MAX_TILT_RAD = 0.35  # a solution tilted more than this (3.5 sigma) is not an upright gate
+_YAW_STARTS = (-0.9, -0.45, 0.0, 0.45, 0.9)  # rad about the corners' bearing
 
-    Three points of a known square fix a pose only up to P3P's few solutions; the start picks
-    one: the missing corner completed as a parallelogram on the plane ``z = 1`` of the
-    optical frame (exact for a gate seen face-on or far, close otherwise), then
-    :func:`gatejax.pnp.gate_pose` on the four rays; :func:`gatejax.pnp.refine` fits the three
-    seen corners from there. Returns ``(rotation, translation, ok, rms_px)``. Another of
-    P3P's solutions fits the three corners as exactly: the start decides, and on the
-    renderer's exact corners it is the true pose for about 3 in 4 gates
-    (``tests/test_corner_gates.py``).
+
+def _upright_rotation(theta: jax.Array, to_optical: jax.Array) -> jax.Array:
+    """Gate frame -> optical frame for ``theta = (relative yaw, pitch, roll, t)``: the gate
+    turned by the yaw about the vertical, seen by a drone with that pitch and roll (yaw 0)."""
+    z = jnp.zeros((), theta.dtype)
+    return to_optical @ fisheye.rotation_matrix(z, theta[1], theta[2]).T @ fisheye.rotation_matrix(theta[0], z, z)
+
+
+def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.Array,
+                   mount: fisheye.Mount | None = None):
+    """Poses of gates with two or three corners ``(n, 4, 2)`` (the missing ones' pixels unused).
+
+    Least squares over the gate's relative yaw, the drone's pitch and roll and the gate's
+    position: the seen corners' reprojection error (px) plus the priors ``pitch, roll ~
+    N(0, TILT_SIGMA_RAD)`` and, for two corners, ``yaw - bearing ~ N(0, FACING_SIGMA_RAD)``.
+    Three corners of a square leave P3P's few exact solutions: the upright prior picks
+    one, and a plain reprojection refinement (:func:`gatejax.pnp.refine`) then fits the three
+    corners from it (kept when it stays upright). Two corners of the 1.5 m opening fix an
+    upright gate's position and yaw (the two rays, their distance apart, the level bar or the
+    vertical post). Started from five yaws about the corners' bearing at the depth their
+    angular separation gives; the least cost wins. Returns ``(rotation, translation, ok,
+    rms_px)``; ``rms_px`` over the seen corners.
     """
-    world = jnp.asarray(GATE_FRAME_CORNERS, corners_px.dtype)
+    dtype = corners_px.dtype
+    world = jnp.asarray(GATE_FRAME_CORNERS, dtype)
+    body = fisheye.mount_rotation(mount, dtype)  # optical -> body
+    to_optical = body.T
+    chord = jnp.linalg.norm(world[:, None] - world[None], axis=-1)
+    tol = 1e-10 if jnp.finfo(dtype).bits > 32 else 1e-5
 
     def one(px, seen):
+        w = seen.astype(dtype)
+        n = jnp.sum(w)
         rays, ray_ok = fisheye.pixel_rays(camera, px)
-        m = jnp.argmin(seen)  # the missing corner; its neighbours m +- 1, its opposite m + 2
-        z = rays[:, 2:3]
-        front = jnp.all(jnp.where(seen, z[:, 0] > 0.2, True))  # within ~78 deg of the axis
-        plane = rays / jnp.where(z > 0.2, z, 1.0)
-        plane = plane.at[m].set(plane[(m + 1) % 4] + plane[(m + 3) % 4] - plane[(m + 2) % 4])
-        start = jax.tree.map(jax.lax.stop_gradient, pnp.gate_pose(plane, world))
-        pose, cost, converged, _ = pnp.refine(camera, px, world, seen.astype(px.dtype), start)
-        ok = (converged & front & jnp.all(jnp.where(seen, ray_ok, True)) & jnp.isfinite(cost)
-              & (pose.translation[2] > 0) & jnp.all(jnp.isfinite(pose.rotation)))
-        return pose.rotation, pose.translation, ok, jnp.sqrt(2.0 * cost / 3.0)
+        pair = w[:, None] * w[None] * (1.0 - jnp.eye(4, dtype=dtype))
+        half_angle = jnp.sqrt(jnp.maximum((1.0 - jnp.clip(rays @ rays.T, -1.0, 1.0)) / 2.0, 1e-12))
+        depth = jnp.sum(pair * chord / (2.0 * half_angle)) / jnp.maximum(jnp.sum(pair), 1.0)
+        mean_ray = body @ jnp.sum(rays * w[:, None], 0)
+        bearing = jnp.arctan2(mean_ray[1], mean_ray[0])
+        facing = jnp.where(n <= 2, 1.0 / FACING_SIGMA_RAD, 0.0).astype(dtype)
+
+        def res(theta):
+            cam = world @ _upright_rotation(theta, to_optical).T + theta[3:]
+            r = ((fisheye.project(camera, cam) - px) * w[:, None]).reshape(-1)
+            centre = body @ theta[3:]
+            turn = theta[0] - jnp.arctan2(centre[1], centre[0])
+            turn = turn - 2 * jnp.pi * jnp.round(turn / (2 * jnp.pi))
+            return jnp.concatenate([r, theta[1:3] / TILT_SIGMA_RAD, (facing * turn)[None]])
+
+        def run(offset):
+            level = jnp.zeros(6, dtype).at[0].set(bearing + offset)  # the yaw, level, at the origin
+            rot = _upright_rotation(level, to_optical)
+            t0 = jnp.sum((depth * rays - world @ rot.T) * w[:, None], 0) / jnp.maximum(n, 1.0)
+            theta0 = level.at[3:].set(t0)
+            theta, cost, converged, _ = pnp.levenberg_marquardt(res, theta0, pnp.MAX_ITERATIONS, tol, 1.0 + depth)
+            return theta, jnp.where(converged & (theta[5] > 0), cost, jnp.inf)
+
+        thetas, costs = jax.vmap(run)(jnp.asarray(_YAW_STARTS, dtype))
+        best = jnp.argmin(costs)
+        theta = thetas[best]
+        rot, t = _upright_rotation(theta, to_optical), theta[3:]
+        upright = jnp.isfinite(costs[best]) & (jnp.max(jnp.abs(theta[1:3])) < MAX_TILT_RAD)
+        # three corners: the exact fit nearest the upright pose, if it stays upright
+        pose, _, converged, _ = pnp.refine(camera, px, world, w, pnp.CameraPose(rot, t))
+        tilt = jnp.arccos(jnp.clip((body @ pose.rotation[:, 2])[2], -1.0, 1.0))
+        polish = (n >= 3) & converged & (tilt < MAX_TILT_RAD) & jnp.all(jnp.isfinite(pose.rotation)) \
+            & (pose.translation[2] > 0)
+        rot = jnp.where(polish, pose.rotation, rot)
+        t = jnp.where(polish, pose.translation, t)
+        err = jnp.linalg.norm(fisheye.project(camera, world @ rot.T + t) - px, axis=-1)
+        rms = jnp.sqrt(jnp.sum(w * err * err) / jnp.maximum(n, 1.0))
+        ok = upright & (n >= 2) & jnp.all(jnp.where(seen, ray_ok, True)) & (t[2] > 0) & jnp.isfinite(rms)
+        return rot, t, ok, rms
 
     return jax.jit(jax.vmap(one))(corners_px, present)
 
 
 def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | None = None,
-               present: Any = None) -> dict[str, np.ndarray]:
+               present: Any = None, min_corners: int = 3) -> dict[str, np.ndarray]:
     """Centre, distance and yaw of ``n`` gates from their corners ``(n, 4, 2)`` (pixels).
 
     ``present (n, 4)`` bool (default all): a gate with all four corners is solved by one-gate
-    PnP; one with exactly three by :func:`_solve_three` (P3P's ambiguity resolved by a
-    parallelogram start: less certain than four, and its ``rms_px`` is ~0 whichever solution
-    it found: three points fit exactly); fewer than three is not ``ok``.
+    PnP; one with two or three (from ``min_corners``, 2, 3 or 4) by :func:`_solve_upright`
+    (the gate upright, the drone nearly level: less certain than four; with three corners its
+    ``rms_px`` is ~0, three points fit exactly, with two always); fewer is not ``ok``. The
+    pose also gives ``box_px (n, 4)``: ``x0, y0, x1, y1`` of all four corners as it projects
+    them, not clipped (a corner not found may lie outside the image).
 
     Returns numpy arrays: ``ok (n,)`` (solved), ``center_px (n, 2)``, ``distance_m (n,)``,
-    ``yaw_rad (n,)`` (meaningful where ``ok``), ``rms_px (n,)`` and ``corners (n,)`` (the
-    corners used).
+    ``yaw_rad (n,)``, ``box_px (n, 4)`` (meaningful where ``ok``), ``rms_px (n,)`` and
+    ``corners (n,)`` (the corners used).
     """
+    if min_corners not in (2, 3, 4):
+        raise ValueError(f"min_corners must be 2, 3 or 4, got {min_corners}")
     corners = np.asarray(corners_px, np.float64)
     if corners.ndim != 3 or corners.shape[1:] != (4, 2):
         raise ValueError(f"corners_px must be (n, 4, 2), got {corners.shape}")
@@ -102,27 +164,30 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
     if len(corners) == 0:
         z = np.zeros(0)
         return {"ok": z.astype(bool), "center_px": np.zeros((0, 2)), "distance_m": z, "yaw_rad": z, "rms_px": z,
-                "corners": z.astype(int)}
+                "corners": z.astype(int), "box_px": np.zeros((0, 4))}
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     count = seen.sum(1)
     rot = np.tile(np.eye(3), (len(corners), 1, 1))
     t = np.zeros((len(corners), 3))
     ok = np.zeros(len(corners), bool)
     rms = np.zeros(len(corners))
-    full, three = count == 4, count == 3
+    full, few = count == 4, (count >= min_corners) & (count < 4)
     if full.any():
         r = _solve(camera, jnp.asarray(corners[full], dtype))
         rot[full], t[full] = np.asarray(r.pose.rotation, np.float64), np.asarray(r.pose.translation, np.float64)
         ok[full] = np.asarray(r.status) == pnp.Status.OK
         rms[full] = np.asarray(r.rms_px, np.float64)
-    if three.any():
-        px = np.where(seen[three][..., None], corners[three], 0.0)
-        r3, t3, ok3, rms3 = _solve_three(camera, jnp.asarray(px, dtype), jnp.asarray(seen[three]))
-        rot[three], t[three], ok[three] = np.asarray(r3, np.float64), np.asarray(t3, np.float64), np.asarray(ok3)
-        rms[three] = np.where(ok[three], np.asarray(rms3, np.float64), 0.0)
+    if few.any():
+        px = np.where(seen[few][..., None], corners[few], 0.0)
+        r3, t3, ok3, rms3 = _solve_upright(camera, jnp.asarray(px, dtype), jnp.asarray(seen[few]), mount)
+        rot[few], t[few], ok[few] = np.asarray(r3, np.float64), np.asarray(t3, np.float64), np.asarray(ok3)
+        rms[few] = np.where(ok[few], np.asarray(rms3, np.float64), 0.0)
     rot = np.where(ok[:, None, None], rot, np.eye(3))
     t = np.where(ok[:, None], t, np.array([0.0, 0.0, 1.0]))
     center = np.asarray(fisheye.project(camera, jnp.asarray(t, dtype)), np.float64)
+    quad = np.asarray(fisheye.project(camera, jnp.asarray(GATE_FRAME_CORNERS @ np.swapaxes(rot, 1, 2) + t[:, None],
+                                                          dtype)), np.float64)
+    box = np.concatenate([quad.min(1), quad.max(1)], axis=1)
     body = np.asarray(fisheye.mount_rotation(mount, jnp.float64))  # optical -> body
     normal = rot[:, :, 0] @ body.T  # the gate's axes (columns of world -> optical) in the body frame
     up = rot[:, :, 2] @ body.T
@@ -130,7 +195,7 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
     yaw = np.arctan2(np.einsum("ij,ij->i", up, np.cross(heading, normal)), np.einsum("ij,ij->i", heading, normal))
     yaw = yaw - np.pi * np.round(yaw / np.pi)  # modulo pi (encoding.yaw_difference)
     return {"ok": ok, "center_px": center, "distance_m": np.linalg.norm(t, axis=-1), "yaw_rad": yaw,
-            "rms_px": rms, "corners": count}
+            "rms_px": rms, "corners": count, "box_px": box}
 
 
 def grid(center_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, score: np.ndarray,
