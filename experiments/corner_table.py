@@ -31,6 +31,7 @@ from pathlib import Path
 from gatejax import cli
 
 LABELS = ("single", "multiple", "occlusion", "partial", "close", "far")
+GATENET_YAW_SIGMA_RAD = 0.35  # the prior on a two-corner gate's yaw from GateNet's (chosen on val: 0.2 and 0.35 alike)
 
 
 @cli.guard
@@ -50,7 +51,8 @@ def main(argv=None) -> int:
                     help="also solve gates with three of their four corners found (the gate upright, the drone nearly "
                          "level: gatejax.corners.gates.quantities)")
     ap.add_argument("--two-corners", action="store_true",
-                    help="also solve gates with two corners found (implies --three-corners; upright and facing priors)")
+                    help="also solve gates with two corners found (implies --three-corners; upright prior, and "
+                         "GateNet's yaw in the cell the gate explains, else a facing prior)")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
     args = ap.parse_args(argv)
     net_t = args.threshold if args.gatenet_threshold is None else args.gatenet_threshold
@@ -87,19 +89,31 @@ def main(argv=None) -> int:
     outs = np.concatenate([cdrv.predict(variables, cconf.arch, ds.images[idx[s:s + 256]])
                            for s in tqdm(range(0, len(idx), 256), desc="corner UNet", leave=False)])
     found = cdrv.detect(outs, cconf)
+    net_pred, target, _ = driver.predict(state, data, idx)
     need = 2 if args.two_corners else 3 if args.three_corners else 4
     whole = [(j, c, p) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.sum() >= need]
+    quads = np.stack([c for _, c, _ in whole]) if whole else np.zeros((0, 4, 2))
+    seen = np.stack([p for _, _, p in whole]) if whole else np.zeros((0, 4), bool)
     with jax.enable_x64(True):  # PnP in float64 (gatejax.corners.gates)
-        q = cg.quantities(camera, np.stack([c for _, c, _ in whole]) if whole else np.zeros((0, 4, 2)),
-                          present=np.stack([p for _, _, p in whole]) if whole else np.zeros((0, 4), bool),
-                          min_corners=need)
+        q = cg.quantities(camera, quads, present=seen, min_corners=need)
+    if args.two_corners and len(whole):
+        # a two-corner gate turns about its post: GateNet's yaw where its first pose meets GateNet's cells
+        yaw, has_yaw = np.zeros(len(whole)), np.zeros(len(whole), bool)
+        for k, (j, _, p) in enumerate(whole):
+            if q["ok"][k] and p.sum() == 2:
+                y, f = cg.gatenet_yaw(net_pred[j], q["box_px"][k:k + 1], q["distance_m"][k:k + 1], config.image_size)
+                yaw[k], has_yaw[k] = y[0], f[0]
+        if has_yaw.any():
+            with jax.enable_x64(True):
+                q = cg.quantities(camera, quads, present=seen, min_corners=need, yaw_prior=yaw,
+                                  yaw_sigma=np.where(has_yaw, GATENET_YAW_SIGMA_RAD, 0.0))
+        print(f"two-corner gates placed with GateNet's yaw: {int(has_yaw.sum())} of {int((seen.sum(1) == 2).sum())}")
     per_image = [[] for _ in idx]
     for k, (j, _, _) in enumerate(whole):
         if q["ok"][k]:
             per_image[j].append(k)
     corner_pred = np.stack([cg.grid(q["center_px"][ks], q["distance_m"][ks], q["yaw_rad"][ks], np.ones(len(ks)),
                                     config.grid, config.image_size) for ks in per_image])
-    net_pred, target, _ = driver.predict(state, data, idx)
     has = corner_pred[..., 0] > 0.5
     net_kept = net_pred.copy()
     net_kept[..., 0] = np.where(net_pred[..., 0] > net_t, net_pred[..., 0], 0.0)
@@ -108,10 +122,8 @@ def main(argv=None) -> int:
     for j, ks in enumerate(per_image):
         if ks:
             # the box of the gate's four corners as its pose projects them (a corner not found included)
-            x0, y0, x1, y1 = q["box_px"][ks].T
-            quads = np.stack([np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1),
-                              np.stack([x0, y1], -1)], 1)
-            gone = cg.explained(net_pred[j], quads, q["distance_m"][ks], config.image_size) & ~has[j]
+            gone = cg.explained(net_pred[j], cg.box_quads(q["box_px"][ks]), q["distance_m"][ks],
+                                config.image_size) & ~has[j]
             fused[j, ..., 0] = np.where(gone, 0.0, fused[j, ..., 0])
     scene = ds.scene[idx]
 

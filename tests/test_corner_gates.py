@@ -116,9 +116,36 @@ def test_two_corners_place_an_upright_gate_and_four_give_its_box(rendered):
         if cells is not None:
             same = (np.floor(q["center_px"] / 40.0) == cell).all(-1)
             assert same[ok].mean() >= cells, (pair, same[ok].mean())
+    # a post with the gate's yaw known (GateNet's, in corner_table) is placed like a bar
+    post = np.zeros(corners.shape[:2], bool)
+    post[:, [0, 3]] = True
+    with jax.enable_x64(True):
+        q = cg.quantities(ds.camera, corners, present=post, min_corners=2, yaw_prior=ds.yaw_rad[whole],
+                          yaw_sigma=0.05)
+    ok = q["ok"]
+    assert ok.mean() >= 0.9
+    assert (np.floor(q["center_px"] / 40.0) == cell).all(-1)[ok].mean() >= 0.8
+    rel = np.abs(q["distance_m"] - ds.distance_m[whole]) / ds.distance_m[whole]
+    assert np.median(rel[ok]) < 0.1
     with jax.enable_x64(True):
         q = cg.quantities(ds.camera, corners)
     np.testing.assert_allclose(q["box_px"], np.concatenate([corners.min(1), corners.max(1)], 1), atol=1e-3)
+    np.testing.assert_allclose(cg.box_quads(q["box_px"][:1])[0].min(0), q["box_px"][0, :2])
+
+
+def test_gatenet_yaw_is_the_most_confident_explained_cell():
+    net = np.zeros((3, 4, 5))
+    net[..., 3] = 4.0
+    net[0, 1, [0, 4]] = (0.9, 0.3)
+    net[1, 1, [0, 4]] = (0.6, -0.2)
+    net[2, 3, [0, 4]] = (0.95, 0.7)  # outside the box
+    box = np.array([[42.0, 2.0, 118.0, 79.0], [130.0, 90.0, 150.0, 110.0]])
+    yaw, found = cg.gatenet_yaw(net, box, np.array([4.5, 40.0]), SIZE)
+    assert found.tolist() == [True, False] and yaw[0] == 0.3
+    net[0, 1, 0] = 0.2
+    yaw, found = cg.gatenet_yaw(net, box[:1], np.array([4.5]), SIZE)
+    assert found[0] and yaw[0] == -0.2
+    assert not cg.gatenet_yaw(net, box[:1], np.array([4.5]), SIZE, min_confidence=0.7)[1][0]
 
 
 def test_explained_cells_meet_the_gates_box_at_its_distance():

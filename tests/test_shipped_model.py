@@ -73,9 +73,10 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     from experiments import corner_table
 
     out = tmp_path / "t.json"
-    assert corner_table.main(["--data", str(fresh), "--split", "all", "--three-corners", "--json", str(out)]) == 0
+    assert corner_table.main(["--data", str(fresh), "--split", "all", "--two-corners", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "Table I" in printed and "| combined |" in printed and "| fused |" in printed
+    assert "placed with GateNet's yaw" in printed
     result = json.loads(out.read_text())
     single = result["same_cells"]["single"]
     assert single["with_corner_gate"] >= 0.8 * single["gate_cells"] > 0
@@ -88,7 +89,7 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     comb, fused = tables["combined"]["overall"], tables["fused"]["overall"]
     assert fused["fp"] < comb["fp"] and fused["tp"] >= 0.95 * comb["tp"]  # few of its gates lost (1 % on val)
     assert fused["precision"] > comb["precision"]
-    assert result["three_corner_gates"] > 0
+    assert result["three_corner_gates"] > 0 and result["two_corner_gates"] > 0 and result["two_corners"]
     assert result["gatenet_fp_next_to_gate"] >= 0.8 * result["gatenet_fp"] > 0  # its false positives are duplicates
     assert corner_table.main(["--data", str(fresh), "--gatenet-threshold", "1.5"]) == 2
     assert "--gatenet-threshold must be in (0, 1)" in capsys.readouterr().err

@@ -70,7 +70,8 @@ def _upright_rotation(theta: jax.Array, to_optical: jax.Array) -> jax.Array:
 
 
 def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.Array,
-                   mount: fisheye.Mount | None = None):
+                   mount: fisheye.Mount | None = None, yaw_prior: jax.Array | None = None,
+                   yaw_sigma: jax.Array | None = None):
     """Poses of gates with two or three corners ``(n, 4, 2)`` (the missing ones' pixels unused).
 
     Least squares over the gate's relative yaw, the drone's pitch and roll and the gate's
@@ -80,8 +81,10 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
     one, and a plain reprojection refinement (:func:`gatejax.pnp.refine`) then fits the three
     corners from it (kept when it stays upright). Two corners of the 1.5 m opening fix an
     upright gate's position and yaw (the two rays, their distance apart, the level bar or the
-    vertical post). Started from five yaws about the corners' bearing at the depth their
-    angular separation gives; the least cost wins. Returns ``(rotation, translation, ok,
+    vertical post). ``yaw_prior, yaw_sigma (n,)`` (rad; where ``yaw_sigma`` > 0) replace the
+    facing prior of a two-corner gate by ``yaw ~ N(yaw_prior, yaw_sigma)`` modulo pi (another
+    detector's yaw for the gate: GateNet's). Started from five yaws about the corners' bearing
+    at the depth their angular separation gives; the least cost wins. Returns ``(rotation, translation, ok,
     rms_px)``; ``rms_px`` over the seen corners.
     """
     dtype = corners_px.dtype
@@ -91,7 +94,7 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
     chord = jnp.linalg.norm(world[:, None] - world[None], axis=-1)
     tol = 1e-10 if jnp.finfo(dtype).bits > 32 else 1e-5
 
-    def one(px, seen):
+    def one(px, seen, prior, sigma):
         w = seen.astype(dtype)
         n = jnp.sum(w)
         rays, ray_ok = fisheye.pixel_rays(camera, px)
@@ -100,7 +103,8 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
         depth = jnp.sum(pair * chord / (2.0 * half_angle)) / jnp.maximum(jnp.sum(pair), 1.0)
         mean_ray = body @ jnp.sum(rays * w[:, None], 0)
         bearing = jnp.arctan2(mean_ray[1], mean_ray[0])
-        facing = jnp.where(n <= 2, 1.0 / FACING_SIGMA_RAD, 0.0).astype(dtype)
+        given = sigma > 0
+        facing = jnp.where(n <= 2, 1.0 / jnp.where(given, sigma, FACING_SIGMA_RAD), 0.0).astype(dtype)
 
         def res(theta):
             cam = world @ _upright_rotation(theta, to_optical).T + theta[3:]
@@ -108,6 +112,8 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
             centre = body @ theta[3:]
             turn = theta[0] - jnp.arctan2(centre[1], centre[0])
             turn = turn - 2 * jnp.pi * jnp.round(turn / (2 * jnp.pi))
+            off = theta[0] - prior
+            turn = jnp.where(given, off - jnp.pi * jnp.round(off / jnp.pi), turn)  # labels' yaw: modulo pi
             return jnp.concatenate([r, theta[1:3] / TILT_SIGMA_RAD, (facing * turn)[None]])
 
         def run(offset):
@@ -135,11 +141,15 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
         ok = upright & (n >= 2) & jnp.all(jnp.where(seen, ray_ok, True)) & (t[2] > 0) & jnp.isfinite(rms)
         return rot, t, ok, rms
 
-    return jax.jit(jax.vmap(one))(corners_px, present)
+    n = corners_px.shape[0]
+    prior = jnp.zeros(n, dtype) if yaw_prior is None else jnp.asarray(yaw_prior, dtype)
+    sigma = jnp.zeros(n, dtype) if yaw_sigma is None else jnp.asarray(yaw_sigma, dtype)
+    return jax.jit(jax.vmap(one))(corners_px, present, prior, sigma)
 
 
 def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | None = None,
-               present: Any = None, min_corners: int = 3) -> dict[str, np.ndarray]:
+               present: Any = None, min_corners: int = 3, yaw_prior: Any = None,
+               yaw_sigma: Any = None) -> dict[str, np.ndarray]:
     """Centre, distance and yaw of ``n`` gates from their corners ``(n, 4, 2)`` (pixels).
 
     ``present (n, 4)`` bool (default all): a gate with all four corners is solved by one-gate
@@ -179,7 +189,9 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
         rms[full] = np.asarray(r.rms_px, np.float64)
     if few.any():
         px = np.where(seen[few][..., None], corners[few], 0.0)
-        r3, t3, ok3, rms3 = _solve_upright(camera, jnp.asarray(px, dtype), jnp.asarray(seen[few]), mount)
+        pri = None if yaw_prior is None else np.broadcast_to(np.asarray(yaw_prior, np.float64), count.shape)[few]
+        sig = None if yaw_sigma is None else np.broadcast_to(np.asarray(yaw_sigma, np.float64), count.shape)[few]
+        r3, t3, ok3, rms3 = _solve_upright(camera, jnp.asarray(px, dtype), jnp.asarray(seen[few]), mount, pri, sig)
         rot[few], t[few], ok[few] = np.asarray(r3, np.float64), np.asarray(t3, np.float64), np.asarray(ok3)
         rms[few] = np.where(ok[few], np.asarray(rms3, np.float64), 0.0)
     rot = np.where(ok[:, None, None], rot, np.eye(3))
@@ -214,6 +226,31 @@ def grid(center_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, sco
         out[row[k], col[k]] = (score[k], center_px[k, 0] / cw - col[k], center_px[k, 1] / ch - row[k],
                                distance_m[k], yaw_rad[k])
     return out
+
+
+def box_quads(box_px: np.ndarray) -> np.ndarray:
+    """Boxes ``(n, 4)`` (``x0, y0, x1, y1``, as :func:`quantities` gives them) as corner quads
+    ``(n, 4, 2)`` (TL, TR, BR, BL) for :func:`explained`."""
+    x0, y0, x1, y1 = np.asarray(box_px, np.float64).reshape(-1, 4).T
+    return np.stack([np.stack([x0, y0], -1), np.stack([x1, y0], -1), np.stack([x1, y1], -1),
+                     np.stack([x0, y1], -1)], 1)
+
+
+def gatenet_yaw(net_pred: np.ndarray, box_px: np.ndarray, distance_m: np.ndarray, image_size: tuple[int, int],
+                min_confidence: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """GateNet's yaw for each gate of one image: the yaw in the most confident GateNet cell the
+    gate :func:`explained` (its ``box_px (n, 4)`` and ``distance_m (n,)``), if that cell's
+    confidence is above ``min_confidence``. Returns ``(yaw (n,), found (n,) bool)``: the prior
+    that places a two-corner gate (``quantities(yaw_prior=, yaw_sigma=)``)."""
+    box = np.asarray(box_px, np.float64).reshape(-1, 4)
+    yaw, found = np.zeros(len(box)), np.zeros(len(box), bool)
+    for k in range(len(box)):
+        ex = explained(net_pred, box_quads(box[k:k + 1]), np.asarray(distance_m).reshape(-1)[k:k + 1], image_size)
+        conf = np.where(ex, net_pred[..., encoding.CONF], -np.inf)
+        r, c = np.unravel_index(np.argmax(conf), conf.shape)
+        if conf[r, c] > min_confidence:
+            yaw[k], found[k] = net_pred[r, c, encoding.YAW], True
+    return yaw, found
 
 
 def explained(net_pred: np.ndarray, corners_px: np.ndarray, distance_m: np.ndarray, image_size: tuple[int, int],
