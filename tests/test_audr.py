@@ -1,10 +1,8 @@
 """AU-DR reader/writer: the authors' format as it is, ours, round trips and bad input."""
 
 import json
-import shutil
 
 import cv2
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

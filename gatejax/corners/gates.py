@@ -84,8 +84,8 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
     vertical post). ``yaw_prior, yaw_sigma (n,)`` (rad; where ``yaw_sigma`` > 0) replace the
     facing prior of a two-corner gate by ``yaw ~ N(yaw_prior, yaw_sigma)`` modulo pi (another
     detector's yaw for the gate: GateNet's). Started from five yaws about the corners' bearing
-    at the depth their angular separation gives; the least cost wins. Returns ``(rotation, translation, ok,
-    rms_px)``; ``rms_px`` over the seen corners.
+    at the depth their angular separation gives; the least cost wins. Returns ``(rotation,
+    translation, ok, rms_px)``; ``rms_px`` over the seen corners.
     """
     dtype = corners_px.dtype
     world = jnp.asarray(GATE_FRAME_CORNERS, dtype)
@@ -157,7 +157,9 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
     (the gate upright, the drone nearly level: less certain than four; with three corners its
     ``rms_px`` is ~0, three points fit exactly, with two always); fewer is not ``ok``. The
     pose also gives ``box_px (n, 4)``: ``x0, y0, x1, y1`` of all four corners as it projects
-    them, not clipped (a corner not found may lie outside the image).
+    them, not clipped (a corner not found may lie outside the image). ``yaw_prior, yaw_sigma``
+    (scalars or ``(n,)``, rad): a two-corner gate's yaw ~ N(prior, sigma) where sigma > 0 (see
+    :func:`gatenet_yaw`), else the facing prior.
 
     Returns numpy arrays: ``ok (n,)`` (solved), ``center_px (n, 2)``, ``distance_m (n,)``,
     ``yaw_rad (n,)``, ``box_px (n, 4)`` (meaningful where ``ok``), ``rms_px (n,)`` and
