@@ -225,6 +225,44 @@ def test_flax_module_with_swapped_convs_matches(backend):
     assert hlo.count("custom_call @gatejax_onednn_conv_fwd") == 6  # all six convs of the module
 
 
+def test_corner_unet_train_step_on_onednn_matches_xla(backend):
+    """The corner UNet's whole train step (flip, jitter, targets, loss, Adam) with
+    ``conv_backend="onednn"``: the same loss and weights as on XLA's convs, every 3x3 conv of
+    the UNet (encoder, decoder with its concatenated skips) a oneDNN call, the 1x1 head XLA's."""
+    from gatejax.corners import model as CM
+    from gatejax.corners import train as CT
+
+    size = (48, 40)
+    rng = np.random.default_rng(3)
+    batch = {"images": rng.integers(0, 255, (4, 40, 48, 3)).astype(np.uint8),
+             "corners_px": rng.uniform(4, 36, (4, 2, 4, 2)).astype(np.float32),
+             "corner_visible": rng.random((4, 2, 4)) < 0.8, "mask": np.array([[1, 1], [1, 0], [0, 0], [1, 1]], bool)}
+    states, losses = {}, {}
+    for backend_name in ("xla", "onednn"):
+        tc = T.TrainConfig(batch_size=4, conv_backend=backend_name, flip_prob=0.5, brightness=0.2)
+        cfg = CT.CornerConfig(depth=2, width=4, stride=2, image_size=size, train=tc)
+        assert cfg.program.conv_backend == backend_name
+        state = CT.create_state(jax.random.PRNGKey(0), cfg, steps_per_epoch=10)
+        losses[backend_name] = []
+        for _ in range(3):
+            state, m = CT.train_step(state, batch)
+            losses[backend_name].append(float(m["loss"]))
+        states[backend_name] = state
+    np.testing.assert_allclose(losses["onednn"], losses["xla"], rtol=1e-4)
+    for name, layer in states["xla"].params.items():
+        for key, b in layer.items():
+            if key == "bias" and name != "conv_head":
+                continue  # before a train-mode BatchNorm: zero gradient, Adam scales its round-off up
+            assert rel_err(states["onednn"].params[name][key], b) < 1e-4, f"{name}/{key}"
+    arch = CM.Arch(2, 4, 2)
+    v = CM.init_variables(jax.random.PRNGKey(0), arch, size)
+    x = jnp.zeros((2, 40, 48, 3), jnp.float32)
+    hlo = jax.jit(lambda p: onednn.with_onednn_convs(CM.apply_train)({"params": p, "batch_stats": v["batch_stats"]},
+                                                                      x, arch)[0]).lower(v["params"]).as_text()
+    n3x3 = sum(1 for name, layer in v["params"].items() if name.startswith("conv") and layer["kernel"].shape[0] == 3)
+    assert n3x3 == 8 and hlo.count("custom_call @gatejax_onednn_conv_fwd") == n3x3
+
+
 # ----------------------------------------------------------------------------- jit, vmap, donation
 
 

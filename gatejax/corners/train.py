@@ -6,7 +6,9 @@ augmentations are those of :mod:`gatejax.train`, read from a
 ``gatejax.train.RECIPES`` plus overrides): ``learning_rate``, ``lr_schedule``,
 ``lr_boundaries`` / ``lr_multipliers`` (epochs), ``lr_final_fraction``, ``warmup_steps``,
 ``adam_*``, ``weight_decay``, ``decoupled_weight_decay``, ``batch_size``, ``flip_prob``,
-``brightness`` / ``contrast`` / ``saturation``, ``seed`` and ``image_size``; its other
+``brightness`` / ``contrast`` / ``saturation``, ``seed``, ``image_size`` and ``conv_backend``
+(``"onednn"``: the train step's 3x3 convs by :func:`gatejax.onednn.conv3x3`, the same math
+as XLA's; eval, checkpoints and the weights never see it); its other
 fields (GateNet's grid, loss, kernels, validation and stopping rule, warm start) do not
 apply, and the number of epochs only converts epoch boundaries into steps. The horizontal flip mirrors the corners
 (``x -> W - 1 - x``) and exchanges left and right (:data:`gatejax.corners.FLIP_PERMUTATION`);
@@ -17,7 +19,7 @@ A batch::
     {"images": uint8 (B, H, W, 3), "corners_px": (B, G, 4, 2), "corner_visible": bool (B, G, 4),
      "mask": bool (B, G)}
 
-The static part (:class:`Program`: architecture, input size, batch size) fixes the compiled
+The static part (:class:`Program`: architecture, input size, batch size, conv backend) fixes the compiled
 step; target widths, loss weights and the recipe's numbers are data in the state.
 """
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import typing
+import warnings
 from typing import Any, Mapping, NamedTuple
 
 import jax
@@ -45,7 +48,8 @@ BATCH_KEYS = ("images", "corners_px", "corner_visible", "mask")
 # do not apply
 TRAIN_FIELDS = ("image_size", "batch_size", "learning_rate", "lr_schedule", "lr_boundaries", "lr_multipliers",
                 "lr_final_fraction", "warmup_steps", "adam_b1", "adam_b2", "adam_eps", "weight_decay",
-                "decoupled_weight_decay", "flip_prob", "brightness", "contrast", "saturation", "seed")
+                "decoupled_weight_decay", "flip_prob", "brightness", "contrast", "saturation", "seed",
+                "conv_backend")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +89,7 @@ class CornerConfig:
 
     @property
     def program(self) -> "Program":
-        return Program(self.arch, self.image_size, int(self.train.batch_size))
+        return Program(self.arch, self.image_size, int(self.train.batch_size), self.train.conv_backend)
 
     @property
     def loss_weights(self) -> LossWeights:
@@ -116,6 +120,7 @@ class Program(NamedTuple):
     arch: M.Arch
     image_size: tuple[int, int]
     batch_size: int
+    conv_backend: str = "xla"  # "onednn": the train step's 3x3 convs through gatejax.onednn
 
 
 def make_hparams(config: CornerConfig, steps_per_epoch: int, total_steps: int | None = None) -> dict[str, Any]:
@@ -177,16 +182,31 @@ def make_targets(state: CornerState, batch: Mapping[str, jax.Array]) -> dict[str
                          p.arch.stride, h["sigma_px"], h["paf_width_px"])
 
 
+def _apply_train_fn(conv_backend: str):
+    """:func:`gatejax.corners.model.apply_train`, its 3x3 convs by oneDNN for ``"onednn"``
+    where the backend can be built (else XLA's, with an ``UnavailableWarning`` saying why)."""
+    if conv_backend == "onednn":
+        from gatejax import onednn
+
+        ok, reason = onednn.availability()
+        if ok:
+            return onednn.with_onednn_convs(M.apply_train)
+        warnings.warn(f"conv_backend='onednn' unavailable, training with XLA's convolutions: {reason}",
+                      onednn.UnavailableWarning, stacklevel=2)
+    return M.apply_train
+
+
 def _train_step(state: CornerState, batch):
     h = state.hparams
+    apply_train = _apply_train_fn(state.program.conv_backend)
     flip_key, photo_key = jax.random.split(jax.random.fold_in(state.rng, state.step))
     batch = flip(batch, flip_key, h["flip_prob"], state.program.image_size[0])
     images = T.photometric(T.to_float01(batch["images"]), photo_key, h["brightness"], h["contrast"], h["saturation"])
     target = make_targets(state, batch)
 
     def objective(params):
-        out, batch_stats = M.apply_train({"params": params, "batch_stats": state.batch_stats}, images,
-                                         state.program.arch)
+        out, batch_stats = apply_train({"params": params, "batch_stats": state.batch_stats}, images,
+                                       state.program.arch)
         data_loss, parts = loss(out, target, h["loss"])
         l2 = h["weight_decay"] * T.l2_penalty(params)
         return data_loss + l2, (data_loss, parts, l2, batch_stats)

@@ -15,7 +15,8 @@ with BatchNorm folded (no derivatives).
 supported case (the above, any spelling of it) to :func:`conv3x3`, everything else to XLA.
 :func:`flax_apply_train` is :func:`gatejax.model.apply_train` with every 3x3 'SAME' ``nn.Conv``
 of the module computed by :func:`conv3x3` (a Flax method interceptor; the module and its
-variables are untouched, so checkpoints, eval and the ONNX export never see this).
+variables are untouched, so checkpoints, eval and the ONNX export never see this);
+:func:`with_onednn_convs` does the same to any apply function (the corner UNet's train step).
 
 The shared library is built on first use (:mod:`gatejax.onednn.build`); :func:`load` raises
 :class:`~gatejax.onednn.build.BackendUnavailable` with a one-line reason when it cannot be.
@@ -24,6 +25,7 @@ The shared library is built on first use (:mod:`gatejax.onednn.build`); :func:`l
 from __future__ import annotations
 
 import ctypes
+import functools
 import threading
 from typing import Any
 
@@ -262,11 +264,23 @@ def _swap_conv(next_fun, args, kwargs, context):
     return y
 
 
+def with_onednn_convs(apply_fn):
+    """``apply_fn`` (a Flax ``module.apply`` of any model) with every 3x3 'SAME' ``nn.Conv`` it
+    runs computed by :func:`conv3x3` (bias added after it); other convs stay XLA's. The module
+    and its variables are untouched."""
+
+    @functools.wraps(apply_fn)
+    def wrapped(*args, **kwargs):
+        import flax.linen as nn
+
+        with nn.intercept_methods(_swap_conv):
+            return apply_fn(*args, **kwargs)
+
+    return wrapped
+
+
 def flax_apply_train(variables, images, grid):
     """:func:`gatejax.model.apply_train` with the module's 3x3 'SAME' convs by :func:`conv3x3`."""
-    import flax.linen as nn
-
     from gatejax import model
 
-    with nn.intercept_methods(_swap_conv):
-        return model.apply_train(variables, images, grid)
+    return with_onednn_convs(model.apply_train)(variables, images, grid)

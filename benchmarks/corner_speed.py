@@ -1,0 +1,159 @@
+"""Train-step time of the corner UNet (issue 15's detector) on XLA's and on oneDNN's convolutions.
+
+    python -m benchmarks.corner_speed [--json OUT] [--steps 20] [--rounds 3] [--batch 16]
+                                      [--only xla,onednn]
+
+``gatejax.corners.train.train_step`` as ``experiments.train_corners`` runs it (the default
+UNet: depth 3, width 8, stride 2, 121k parameters; 160x120 uint8 images with corner labels
+drawn at random; flip, photometric jitter and the heatmap / PAF targets inside the step),
+once with ``conv_backend="xla"`` and once with ``"onednn"`` (every 3x3 conv of the UNet by
+:func:`gatejax.onednn.conv3x3`; the same math, ``tests/test_onednn_backend.py``). Each
+variant runs in its own subprocess with the training scripts' malloc setting
+(``gatejax.machine.HEAP_ENV``); the rounds interleave them so load from elsewhere hits both
+alike. Per worker: 3 warm-up steps (compilation included), then ``--steps`` timed steps;
+medians over steps and rounds, wall and process CPU time; the ratio is to ``xla`` in the
+same run. ``onednn`` is skipped with the reason when the backend cannot be built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from gatejax.machine import HEAP_ENV
+
+VARIANTS = ("xla", "onednn")
+IMAGE_SIZE = (160, 120)  # (W, H)
+WARMUP = 3
+
+
+def make_batch(batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random images and up to three gates' corners per image (some hidden, some padding)."""
+    rng = np.random.default_rng(seed)
+    w, h = IMAGE_SIZE
+    corners = np.stack([rng.uniform(0, w - 1, (batch, 3, 4)), rng.uniform(0, h - 1, (batch, 3, 4))], -1)
+    return {"images": rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8),
+            "corners_px": corners.astype(np.float32), "corner_visible": rng.random((batch, 3, 4)) < 0.85,
+            "mask": rng.random((batch, 3)) < 0.7}
+
+
+def worker(variant: str, steps: int, batch_size: int) -> dict:
+    import warnings
+
+    import jax
+
+    from gatejax import train as T
+    from gatejax.corners import train as CT
+
+    if variant == "onednn":
+        from gatejax import onednn
+
+        ok, reason = onednn.availability()
+        if not ok:
+            raise SystemExit(f"oneDNN backend unavailable: {reason}")
+    cfg = CT.CornerConfig(train=T.TrainConfig(**{**T.RECIPES["gatejax"], "batch_size": batch_size,
+                                                 "conv_backend": variant}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an unavailable backend must not be timed as XLA
+        state = CT.create_state(jax.random.PRNGKey(0), cfg, steps_per_epoch=375)
+        batch = jax.device_put(make_batch(batch_size))
+        for _ in range(WARMUP):
+            state, m = CT.train_step(state, batch)
+        jax.block_until_ready(m)
+        walls, cpus = [], []
+        for _ in range(steps):
+            t, c = time.perf_counter(), time.process_time()
+            state, m = CT.train_step(state, batch)
+            jax.block_until_ready(m)
+            walls.append(time.perf_counter() - t)
+            cpus.append(time.process_time() - c)
+    return {"variant": variant, "wall_s": walls, "cpu_s": cpus, "loss": float(m["loss"])}
+
+
+def _spawn(variant: str, args) -> dict | None:
+    cmd = [sys.executable, "-m", "benchmarks.corner_speed", "--worker", variant, "--steps", str(args.steps),
+           "--batch", str(args.batch)]
+    proc = subprocess.run(cmd, env={**os.environ, **HEAP_ENV}, capture_output=True, text=True,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        err = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        print(f"  {variant}: skipped ({err})", flush=True)
+        return None
+    return json.loads(lines[-1])
+
+
+def summarise(results: dict[str, list[dict]], batch: int) -> dict[str, dict]:
+    rows = {}
+    for name, runs in results.items():
+        if not runs:
+            continue
+        wall = float(np.median(np.concatenate([r["wall_s"] for r in runs])))
+        cpu = float(np.median(np.concatenate([r["cpu_s"] for r in runs])))
+        rows[name] = {"step_ms": 1e3 * wall, "cpu_ms": 1e3 * cpu, "img_per_s": batch / wall,
+                      "round_medians_ms": [1e3 * float(np.median(r["wall_s"])) for r in runs]}
+    base = rows.get("xla")
+    for row in rows.values():
+        row["speedup_vs_xla"] = base["step_ms"] / row["step_ms"] if base else float("nan")
+    return rows
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--json", help="write the numbers to this file")
+    p.add_argument("--steps", type=int, default=20, help="timed steps per worker (default 20)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
+    p.add_argument("--batch", type=int, default=16, help="batch size (default 16, as the corner runs)")
+    p.add_argument("--only", default=",".join(VARIANTS), help="comma list of xla, onednn")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.steps < 1 or args.rounds < 1 or args.batch < 1:
+        p.error("--steps, --rounds and --batch must be >= 1")
+    if args.worker:
+        print(json.dumps(worker(args.worker, args.steps, args.batch)), flush=True)
+        return
+    names = [n for n in args.only.split(",") if n]
+    for n in names:
+        if n not in VARIANTS:
+            p.error(f"unknown variant {n!r} (choose from {', '.join(VARIANTS)})")
+
+    from gatejax import machine as _machine
+
+    machine = _machine.describe()
+    load_before = os.getloadavg()
+    print(f"machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']}; "
+          f"load average {load_before[0]:.1f}", flush=True)
+    results: dict[str, list[dict]] = {n: [] for n in names}
+    for rnd in range(args.rounds):
+        for n in names:
+            t = time.perf_counter()
+            res = _spawn(n, args)
+            if res:
+                results[n].append(res)
+                print(f"  round {rnd + 1} {n}: step {1e3 * np.median(res['wall_s']):.0f} ms "
+                      f"(cpu {1e3 * np.median(res['cpu_s']):.0f} ms), {time.perf_counter() - t:.0f} s", flush=True)
+    load_after = os.getloadavg()
+    rows = summarise(results, args.batch)
+    print(f"\ncorner UNet train step, batch {args.batch}, {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}; medians of "
+          f"{args.steps} steps x {args.rounds} rounds")
+    print(f"| {'convs':8} | {'step ms':>8} | {'cpu ms':>7} | {'img/s':>6} | {'vs xla':>6} | round medians ms |")
+    print(f"|{'-' * 10}|{'-' * 10}:|{'-' * 8}:|{'-' * 7}:|{'-' * 7}:|{'-' * 18}|")
+    for n, r in rows.items():
+        rounds = ", ".join(f"{v:.0f}" for v in r["round_medians_ms"])
+        print(f"| {n:8} | {r['step_ms']:8.1f} | {r['cpu_ms']:7.1f} | {r['img_per_s']:6.0f} | "
+              f"{r['speedup_vs_xla']:5.2f}x | {rounds} |")
+    print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after (1-min; {machine['cores']} cores)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"machine": machine, "load_before": load_before, "load_after": load_after,
+                       "args": vars(args), "rows": rows, "raw": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
