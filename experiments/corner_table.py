@@ -2,6 +2,7 @@
 
     python -m experiments.corner_table [--corners corners-unet-synth10k] [--checkpoint gatenet-3x4-synth40k]
                                        [--data DIR] [--split test] [--three-corners] [--two-corners] [--json OUT]
+                                       [--gatenet-threshold T] [--scan-gatenet-thresholds 0.7,0.75,0.8]
 
 The corner UNet (``gatejax.corners``) finds each gate's four inner corners; one-gate PnP on
 the 1.5 m opening turns a gate with all four into GateNet's three quantities (centre pixel,
@@ -19,7 +20,10 @@ cell rule. On the same images the script scores, with the same Eq. 2 and detecti
   corners as its pose projects them, and GateNet's distance there is within 50 % of the
   gate's; one gate, one detection).
 
-The dataset needs only images and GateNet's labels (no corner labels).
+``--scan-gatenet-thresholds`` adds the fused detector's precision, recall and single-gate
+errors at each listed GateNet threshold from the same predictions: choose the threshold on
+``--split val``, then score the test split at it. The dataset needs only images and
+GateNet's labels (no corner labels).
 """
 
 from __future__ import annotations
@@ -53,11 +57,23 @@ def main(argv=None) -> int:
     ap.add_argument("--two-corners", action="store_true",
                     help="also solve gates with two corners found (implies --three-corners; upright prior, and "
                          "GateNet's yaw in the cell the gate explains, else a facing prior)")
+    ap.add_argument("--scan-gatenet-thresholds", default=None, metavar="T1,T2,...",
+                    help="also print the fused detector's P / R and single-gate errors at each of these GateNet "
+                         "thresholds (one pass; for choosing --gatenet-threshold on the val split)")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
     args = ap.parse_args(argv)
     net_t = args.threshold if args.gatenet_threshold is None else args.gatenet_threshold
     if not 0.0 < args.threshold < 1.0 or not 0.0 < net_t < 1.0:
         raise cli.UsageError("--threshold and --gatenet-threshold must be in (0, 1)")
+    scan = []
+    if args.scan_gatenet_thresholds is not None:
+        try:
+            scan = [float(v) for v in args.scan_gatenet_thresholds.split(",") if v.strip()]
+        except ValueError:
+            raise cli.UsageError(f"--scan-gatenet-thresholds takes numbers separated by commas, got "
+                                 f"{args.scan_gatenet_thresholds!r}") from None
+        if not scan or not all(0.0 < v < 1.0 for v in scan):
+            raise cli.UsageError("--scan-gatenet-thresholds must be one or more values in (0, 1)")
 
     import jax
     import numpy as np
@@ -115,16 +131,23 @@ def main(argv=None) -> int:
     corner_pred = np.stack([cg.grid(q["center_px"][ks], q["distance_m"][ks], q["yaw_rad"][ks], np.ones(len(ks)),
                                     config.grid, config.image_size) for ks in per_image])
     has = corner_pred[..., 0] > 0.5
-    net_kept = net_pred.copy()
-    net_kept[..., 0] = np.where(net_pred[..., 0] > net_t, net_pred[..., 0], 0.0)
-    hybrid = np.where(has[..., None], corner_pred, net_kept)
-    fused = hybrid.copy()
+    gone = np.zeros_like(has)  # GateNet's cells a corner gate accounts for (independent of the thresholds)
     for j, ks in enumerate(per_image):
         if ks:
             # the box of the gate's four corners as its pose projects them (a corner not found included)
-            gone = cg.explained(net_pred[j], cg.box_quads(q["box_px"][ks]), q["distance_m"][ks],
-                                config.image_size) & ~has[j]
-            fused[j, ..., 0] = np.where(gone, 0.0, fused[j, ..., 0])
+            gone[j] = cg.explained(net_pred[j], cg.box_quads(q["box_px"][ks]), q["distance_m"][ks],
+                                   config.image_size) & ~has[j]
+
+    def combine(t):
+        """(combined, fused) with GateNet's cells counted above ``t``."""
+        net_kept = net_pred.copy()
+        net_kept[..., 0] = np.where(net_pred[..., 0] > t, net_pred[..., 0], 0.0)
+        hybrid = np.where(has[..., None], corner_pred, net_kept)
+        fused = hybrid.copy()
+        fused[..., 0] = np.where(gone, 0.0, fused[..., 0])
+        return hybrid, fused
+
+    hybrid, fused = combine(net_t)
     scene = ds.scene[idx]
 
     # the same cells
@@ -162,6 +185,18 @@ def main(argv=None) -> int:
           f"combined: GateNet's cells above {net_t:g}; fused: less those a corner gate explains):\n")
     print("\n".join(rows))
     # GateNet's false positives next to a gate cell (8 neighbours): its duplicates of a gate it sees
+    scanned = []
+    if scan:
+        print("\nfused at each GateNet threshold (all labels P / R; single gate E_c / E_d / E_θ):\n")
+        print("| GateNet threshold | all P | all R | single E_c | E_d (m) | E_θ |\n|---:|---:|---:|---:|---:|---:|")
+        for t in scan:
+            tf = metrics.evaluate(combine(t)[1], target, scene, args.threshold)
+            s, o = tf["labels"].get("single", {}), tf["overall"]
+            scanned.append({"gatenet_threshold": t, "precision": o["precision"], "recall": o["recall"],
+                            "tp": o["tp"], "fp": o["fp"],
+                            "single": [s.get(k, float("nan")) for k in ("e_c", "e_d", "e_theta")]})
+            print(f"| {t:g} | {o['precision']:.3f} | {o['recall']:.3f} | {s.get('e_c', float('nan')):.3f} | "
+                  f"{s.get('e_d', float('nan')):.3f} | {s.get('e_theta', float('nan')):.3f} |")
     net_fp = (net_pred[..., 0] > args.threshold) & ~gate
     near = np.zeros_like(gate)
     padded = np.pad(gate, ((0, 0), (1, 1), (1, 1)))
@@ -181,7 +216,8 @@ def main(argv=None) -> int:
              "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum()), "three_corners": bool(args.three_corners),
              "two_corners": bool(args.two_corners), "three_corner_gates": int((q["corners"] == 3).sum()),
              "two_corner_gates": int((q["corners"] == 2).sum()),
-             "gatenet_fp": int(net_fp.sum()), "gatenet_fp_next_to_gate": fp_next}), indent=1) + "\n")
+             "gatenet_fp": int(net_fp.sum()), "gatenet_fp_next_to_gate": fp_next, "scan": scanned}),
+            indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -73,7 +73,8 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     from experiments import corner_table
 
     out = tmp_path / "t.json"
-    assert corner_table.main(["--data", str(fresh), "--split", "all", "--two-corners", "--json", str(out)]) == 0
+    assert corner_table.main(["--data", str(fresh), "--split", "all", "--two-corners", "--json", str(out),
+                              "--scan-gatenet-thresholds", "0.7,0.9"]) == 0
     printed = capsys.readouterr().out
     assert "Table I" in printed and "| combined |" in printed and "| fused |" in printed
     assert "placed with GateNet's yaw" in printed
@@ -91,5 +92,13 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     assert fused["precision"] > comb["precision"]
     assert result["three_corner_gates"] > 0 and result["two_corner_gates"] > 0 and result["two_corners"]
     assert result["gatenet_fp_next_to_gate"] >= 0.8 * result["gatenet_fp"] > 0  # its false positives are duplicates
+    # the scan rescoring the same predictions: at the run's own threshold it is the fused row;
+    # a higher GateNet threshold keeps a subset of GateNet's cells (the corner gates stay)
+    at07, at09 = result["scan"]
+    assert at07["gatenet_threshold"] == 0.7 and at07["precision"] == fused["precision"] and at07["tp"] == fused["tp"]
+    assert at09["tp"] <= at07["tp"] and at09["fp"] <= at07["fp"] and at09["recall"] <= at07["recall"]
+    assert "fused at each GateNet threshold" in printed
     assert corner_table.main(["--data", str(fresh), "--gatenet-threshold", "1.5"]) == 2
     assert "--gatenet-threshold must be in (0, 1)" in capsys.readouterr().err
+    assert corner_table.main(["--data", str(fresh), "--scan-gatenet-thresholds", "0.7,x"]) == 2
+    assert "--scan-gatenet-thresholds takes numbers" in capsys.readouterr().err
