@@ -123,22 +123,10 @@ def main(argv=None) -> None:
         if n not in VARIANTS:
             p.error(f"unknown variant {n!r} (choose from {', '.join(VARIANTS)})")
 
-    from gatejax import machine as _machine
+    from benchmarks import _rounds
 
-    machine = _machine.describe()
-    load_before = os.getloadavg()
-    print(f"machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']}; "
-          f"load average {load_before[0]:.1f}", flush=True)
-    results: dict[str, list[dict]] = {n: [] for n in names}
-    for rnd in range(args.rounds):
-        for n in names:
-            t = time.perf_counter()
-            res = _spawn(n, args)
-            if res:
-                results[n].append(res)
-                print(f"  round {rnd + 1} {n}: step {1e3 * np.median(res['wall_s']):.0f} ms "
-                      f"(cpu {1e3 * np.median(res['cpu_s']):.0f} ms), {time.perf_counter() - t:.0f} s", flush=True)
-    load_after = os.getloadavg()
+    machine, load_before, load_after, results = _rounds.run(names, args.rounds, lambda n: _spawn(n, args),
+                                                            "wall_s", "cpu_s")
     rows = summarise(results, args.batch)
     print(f"\ncorner UNet train step, batch {args.batch}, {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}; medians of "
           f"{args.steps} steps x {args.rounds} rounds")

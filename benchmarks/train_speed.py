@@ -385,27 +385,14 @@ def main(argv=None) -> None:
         print(json.dumps(worker(args.worker, args.steps, args.batch, args.worker_data_wait)), flush=True)
         return
 
-    from gatejax import machine as _machine
+    from benchmarks import _rounds
 
     names = [n for n in args.only.split(",") if n]
     for n in names:
         if n not in WORKERS:
             p.error(f"unknown framework {n!r}")
-    machine = _machine.describe()
-    load_before = os.getloadavg()
-    print(f"machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']}; "
-          f"load average {load_before[0]:.1f}", flush=True)
-    results: dict[str, list[dict]] = {n: [] for n in names}
-    for rnd in range(args.rounds):
-        for n in names:
-            t = time.perf_counter()
-            res = _spawn(n, args)
-            if res:
-                results[n].append(res)
-                print(f"  round {rnd + 1} {n}: step {1e3 * np.median(res['train_wall_s']):.0f} ms "
-                      f"(cpu {1e3 * np.median(res['train_cpu_s']):.0f} ms), {time.perf_counter() - t:.0f} s",
-                      flush=True)
-    load_after = os.getloadavg()
+    machine, load_before, load_after, results = _rounds.run(names, args.rounds, lambda n: _spawn(n, args),
+                                                            "train_wall_s", "train_cpu_s")
     rows = summarise(results, args.batch)
     print_table(rows, args.batch)
     print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after "
