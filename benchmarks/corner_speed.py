@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import time
 
 import numpy as np
 
+from benchmarks import _rounds
 from gatejax.machine import HEAP_ENV
 
 VARIANTS = ("xla", "onednn")
@@ -49,6 +47,7 @@ def worker(variant: str, steps: int, batch_size: int) -> dict:
     import jax
 
     from gatejax import train as T
+    from gatejax.onednn import UnavailableWarning
     from gatejax.corners import train as CT
 
     if variant == "onednn":
@@ -60,7 +59,7 @@ def worker(variant: str, steps: int, batch_size: int) -> dict:
     cfg = CT.CornerConfig(train=T.TrainConfig(**{**T.RECIPES["gatejax"], "batch_size": batch_size,
                                                  "conv_backend": variant}))
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # an unavailable backend must not be timed as XLA
+        warnings.simplefilter("error", UnavailableWarning)  # an unavailable backend must not be timed as XLA
         state = CT.create_state(jax.random.PRNGKey(0), cfg, steps_per_epoch=375)
         batch = jax.device_put(make_batch(batch_size))
         for _ in range(WARMUP):
@@ -77,16 +76,8 @@ def worker(variant: str, steps: int, batch_size: int) -> dict:
 
 
 def _spawn(variant: str, args) -> dict | None:
-    cmd = [sys.executable, "-m", "benchmarks.corner_speed", "--worker", variant, "--steps", str(args.steps),
-           "--batch", str(args.batch)]
-    proc = subprocess.run(cmd, env={**os.environ, **HEAP_ENV}, capture_output=True, text=True,
-                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if proc.returncode != 0 or not lines:
-        err = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        print(f"  {variant}: skipped ({err})", flush=True)
-        return None
-    return json.loads(lines[-1])
+    argv = ["--worker", variant, "--steps", str(args.steps), "--batch", str(args.batch)]
+    return _rounds.spawn_json("benchmarks.corner_speed", argv, HEAP_ENV, variant)
 
 
 def summarise(results: dict[str, list[dict]], batch: int) -> dict[str, dict]:
@@ -118,13 +109,7 @@ def main(argv=None) -> None:
     if args.worker:
         print(json.dumps(worker(args.worker, args.steps, args.batch)), flush=True)
         return
-    names = [n for n in args.only.split(",") if n]
-    for n in names:
-        if n not in VARIANTS:
-            p.error(f"unknown variant {n!r} (choose from {', '.join(VARIANTS)})")
-
-    from benchmarks import _rounds
-
+    names = _rounds.names(p, args.only, VARIANTS, "variant")
     machine, load_before, load_after, results = _rounds.run(names, args.rounds, lambda n: _spawn(n, args),
                                                             "wall_s", "cpu_s")
     rows = summarise(results, args.batch)
@@ -137,10 +122,7 @@ def main(argv=None) -> None:
         print(f"| {n:8} | {r['step_ms']:8.1f} | {r['cpu_ms']:7.1f} | {r['img_per_s']:6.0f} | "
               f"{r['speedup_vs_xla']:5.2f}x | {rounds} |")
     print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after (1-min; {machine['cores']} cores)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"machine": machine, "load_before": load_before, "load_after": load_after,
-                       "args": vars(args), "rows": rows, "raw": results}, f, indent=1)
+    _rounds.write_json(args.json, machine, load_before, load_after, args, rows, results)
 
 
 if __name__ == "__main__":

@@ -39,12 +39,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 import time
 
 import numpy as np
 
+from benchmarks import _rounds
 from gatejax.machine import HEAP_ENV
 
 GRID = (3, 4)
@@ -298,21 +297,12 @@ def worker(kind: str, steps: int, batch_size: int, data_wait: bool) -> dict:
 
 def _spawn(name: str, args) -> dict | None:
     kind, env_extra = WORKERS[name]
-    env = {**os.environ, **env_extra}
-    cmd = [sys.executable, "-m", "benchmarks.train_speed", "--worker", kind,
-           "--steps", str(args.steps), "--batch", str(args.batch)]
+    argv = ["--worker", kind, "--steps", str(args.steps), "--batch", str(args.batch)]
     if args.data_wait and name == "gatejax":
-        cmd.append("--data-wait")
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True,
-                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if proc.returncode != 0 or not lines:
-        err = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        hint = "; install the bench extra: pip install -e .[bench]" if "ModuleNotFoundError" in err else ""
-        print(f"  {name}: skipped ({err}{hint})", flush=True)
-        return None
-    res = json.loads(lines[-1])
-    res["name"] = name
+        argv.append("--data-wait")
+    res = _rounds.spawn_json("benchmarks.train_speed", argv, env_extra, name)
+    if res is not None:
+        res["name"] = name
     return res
 
 
@@ -385,22 +375,14 @@ def main(argv=None) -> None:
         print(json.dumps(worker(args.worker, args.steps, args.batch, args.worker_data_wait)), flush=True)
         return
 
-    from benchmarks import _rounds
-
-    names = [n for n in args.only.split(",") if n]
-    for n in names:
-        if n not in WORKERS:
-            p.error(f"unknown framework {n!r}")
+    names = _rounds.names(p, args.only, WORKERS, "framework")
     machine, load_before, load_after, results = _rounds.run(names, args.rounds, lambda n: _spawn(n, args),
                                                             "train_wall_s", "train_cpu_s")
     rows = summarise(results, args.batch)
     print_table(rows, args.batch)
     print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after "
           f"(1-min; {machine['cores']} cores)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"machine": machine, "load_before": load_before, "load_after": load_after,
-                       "args": vars(args), "rows": rows, "raw": results}, f, indent=1)
+    _rounds.write_json(args.json, machine, load_before, load_after, args, rows, results)
 
 
 if __name__ == "__main__":

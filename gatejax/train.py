@@ -438,8 +438,7 @@ def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
     if conv_backend == "onednn":
         from gatejax import onednn
 
-        ok, reason = onednn.availability()
-        if ok:
+        if onednn.usable_for_training():
             if kernels == "fastconv":
                 from gatejax import fastconv
 
@@ -447,10 +446,6 @@ def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
                 block = onednn.block_train if onednn.fused_blocks() else None
                 return functools.partial(fastconv.apply_train, conv=onednn.conv3x3, block=block)
             return onednn.flax_apply_train
-        import warnings
-
-        warnings.warn(f"conv_backend='onednn' unavailable, training with XLA's convolutions: {reason}",
-                      onednn.UnavailableWarning, stacklevel=2)
     if kernels == "fastconv":
         from gatejax import fastconv
 

@@ -443,6 +443,12 @@ def test_fallback_to_xla_with_a_warning(monkeypatch):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             assert fn is T._apply_train_fn(kernels, "xla")
+    # the corner UNet's train step falls back the same way (the same one helper)
+    from gatejax.corners import model as CM
+    from gatejax.corners import train as CT
+
+    with pytest.warns(onednn.UnavailableWarning, match="training with XLA's convolutions"):
+        assert CT._apply_train_fn("onednn") is CM.apply_train
     # and a train step with the switch on still trains, on XLA (batch 3: a program no other test
     # traced, so jit's trace cache cannot hand back a step traced while the backend was there)
     config = T.TrainConfig(image_size=(64, 48), batch_size=3, conv_backend="onednn")

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import typing
-import warnings
 from typing import Any, Mapping, NamedTuple
 
 import jax
@@ -188,11 +187,8 @@ def _apply_train_fn(conv_backend: str):
     if conv_backend == "onednn":
         from gatejax import onednn
 
-        ok, reason = onednn.availability()
-        if ok:
+        if onednn.usable_for_training():
             return onednn.with_onednn_convs(M.apply_train)
-        warnings.warn(f"conv_backend='onednn' unavailable, training with XLA's convolutions: {reason}",
-                      onednn.UnavailableWarning, stacklevel=2)
     return M.apply_train
 
 

@@ -11,9 +11,10 @@ compiled on first use (:mod:`gatejax.onednn.build`) and, when oneDNN or a compil
 from gatejax.onednn.build import BackendUnavailable, UnavailableWarning
 from gatejax.onednn.conv import (availability, conv3x3, conv3x3_bias_relu, conv3x3_bias_relu_by_size,
                                  conv_general_dilated, eval_stem, eval_stem_by_size, flax_apply_train, load,
-                                 supported, with_onednn_convs)
+                                 supported, usable_for_training, with_onednn_convs)
 from gatejax.onednn.fused import block_train, bn_relu_pool
 from gatejax.onednn.fused import enabled as fused_blocks
 
 __all__ = ["BackendUnavailable", "availability", "block_train", "bn_relu_pool", "conv3x3", "conv3x3_bias_relu", "conv3x3_bias_relu_by_size", "conv_general_dilated", "eval_stem", "eval_stem_by_size", "flax_apply_train", "fused_blocks",
-           "load", "supported", "UnavailableWarning", "with_onednn_convs"]
+           "load", "supported", "UnavailableWarning", "usable_for_training",
+           "with_onednn_convs"]

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from gatejax.onednn import build as _build
-from gatejax.onednn.build import BackendUnavailable
+from gatejax.onednn.build import BackendUnavailable, UnavailableWarning
 
 TARGETS = {  # ffi target name -> symbol in the library
     "gatejax_onednn_conv_fwd": "GatejaxOnednnConvFwd",
@@ -99,6 +99,19 @@ def availability() -> tuple[bool, str]:
     except BackendUnavailable as e:
         return False, str(e)
     return True, f"oneDNN {info['onednn']} ({info['source']})"
+
+
+def usable_for_training() -> bool:
+    """Whether a train step asked for ``conv_backend="onednn"`` gets it; when not, an
+    :class:`~gatejax.onednn.build.UnavailableWarning` says why and that XLA's convolutions train
+    instead (GateNet's and the corner UNet's train steps)."""
+    ok, reason = availability()
+    if not ok:
+        import warnings
+
+        warnings.warn(f"conv_backend='onednn' unavailable, training with XLA's convolutions: {reason}",
+                      UnavailableWarning, stacklevel=3)
+    return ok
 
 
 def _call(target: str, out_shape: tuple[int, ...], *args: jax.Array) -> jax.Array:
