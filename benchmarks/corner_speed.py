@@ -47,8 +47,8 @@ def worker(variant: str, steps: int, batch_size: int) -> dict:
     import jax
 
     from gatejax import train as T
-    from gatejax.onednn import UnavailableWarning
     from gatejax.corners import train as CT
+    from gatejax.onednn import UnavailableWarning
 
     if variant == "onednn":
         from gatejax import onednn
