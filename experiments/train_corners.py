@@ -16,6 +16,11 @@ state goes to ``OUT/latest`` every ``--checkpoint-every`` steps and at every val
 process died continues from ``OUT/latest`` with the same result as an uninterrupted run; a
 finished run is not retrained; other arguments or data in an existing ``--out`` are an error
 naming what differs (``--force`` starts over).
+
+``--centre-head 1`` adds the centre head (gate-centre heatmap, log distance and yaw at the
+centre, trained on the GateNet labels the dataset carries anyway): with it the corner UNet
+also finds the gates whose corners it cannot see, and ``python -m experiments.corner_table
+--residual centres`` fuses the two without GateNet.
 """
 
 from __future__ import annotations
@@ -43,6 +48,9 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--checkpoint-every", type=int, default=100,
                     help="write the resume checkpoint every this many steps (default 100; also at validations)")
     ap.add_argument("--force", action="store_true", help="discard the run in --out and start over")
+    ap.add_argument("--keep-validations", action="store_true",
+                    help="keep every validation's inference checkpoint under OUT/validations/<step> (for "
+                         "python -m benchmarks.corner_route's curve)")
     ap.add_argument("--no-progress", action="store_true", help="a log line every 10 steps instead of a progress bar")
     ap.add_argument("--quiet", action="store_true", help="no progress bar, no per-step log")
     group = ap.add_argument_group("corner detector (gatejax.corners.train.CornerConfig)")
@@ -111,7 +119,8 @@ def main(argv=None) -> int:
     print(f"data: {args.data} ({len(data.train)} train / {len(data.val)} val / {len(data.test)} test)  "
           f"out: {args.out}", flush=True)
     result = driver.train(config, data, args.out, args.steps, args.eval_every, args.eval_images, log,
-                          checkpoint_every=args.checkpoint_every, progress=progress, force=args.force)
+                          checkpoint_every=args.checkpoint_every, progress=progress, force=args.force,
+                          keep_validations=args.keep_validations)
     v = result["validations"][-1]
     print(f"done: {args.steps} steps in {result['wall_s']:.0f} s; val ({v['images']} images): corner error "
           f"{_num(v['corner_error_mean_px'], 2)} px, gate P {_num(v['gate_precision'])} R {_num(v['gate_recall'])}",

@@ -72,3 +72,26 @@ def describe() -> dict:
         "heap": HEAP if not any(k in os.environ for k in HEAP_ENV) else
         "glibc malloc from the environment: " + " ".join(f"{k}={os.environ[k]}" for k in HEAP_ENV if k in os.environ),
     }
+
+
+def cpu_times() -> dict[str, int] | None:
+    """The whole machine's CPU time counters (``/proc/stat``'s ``cpu`` line, in clock ticks:
+    ``user nice system idle iowait irq softirq steal``), or None where there is none."""
+    names = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    try:
+        with open("/proc/stat") as f:
+            first = f.readline().split()
+    except OSError:
+        return None
+    if not first or first[0] != "cpu":
+        return None
+    return {n: int(v) for n, v in zip(names, first[1:9])}
+
+
+def steal_share(before: dict[str, int] | None, after: dict[str, int] | None) -> float | None:
+    """The share of the machine's CPU time stolen by the hypervisor between two :func:`cpu_times`
+    readings (0 on bare metal; a virtual CPU that waits for its host reads as steal), or None."""
+    if not before or not after:
+        return None
+    total = sum(after.values()) - sum(before.values())
+    return (after["steal"] - before["steal"]) / total if total > 0 else None

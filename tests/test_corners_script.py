@@ -211,6 +211,11 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_runs_weights(tiny, tmp_
     assert _timeless(again["history"]) == _timeless(expected["history"])
     assert [h["step"] for h in again["history"]] == [7]  # LOG_EVERY 10: the window crossed the interruption
     assert _timeless(again["validations"]) == _timeless(expected["validations"])
+    # each process that trained the run is a segment: its steps, the load and the CPU steal meanwhile
+    assert [(g["from_step"], g["to_step"]) for g in again["segments"]] == [(0, 4), (4, 7)]
+    assert [(g["from_step"], g["to_step"]) for g in expected["segments"]] == [(0, 7)]
+    assert all(g["load_end"] >= 0 and (g["steal_share"] is None or 0 <= g["steal_share"] <= 1)
+               for g in again["segments"])
     va, _, sa, _ = ck.load(part)
     vb, _, sb, _ = ck.load(full)
     assert sa == sb == 7
@@ -244,3 +249,27 @@ def test_resume_with_other_arguments_names_what_differs(tiny, tmp_path, capsys):
     old.mkdir()
     (old / "results.json").write_text("{}")
     assert "without a resume checkpoint" in _error(capsys, ["--data", str(tiny), "--out", str(old), *args])
+
+
+def test_a_centre_head_run_keeps_every_validation_and_reports_the_centre_cells(tiny, tmp_path):
+    """--centre-head 1 --keep-validations: the UNet has the centre head's channels, every
+    validation's inference checkpoint stays under OUT/validations/<step> (the last one also at
+    OUT/<step>), and the validations report the centre head's cell precision / recall."""
+    out = tmp_path / "c"
+    assert train_corners.main(["--data", str(tiny), "--out", str(out), "--steps", "4", "--batch-size", "4",
+                               "--image-size", "64x48", "--depth", "2", "--width", "4", "--eval-every", "2",
+                               "--eval-images", "4", "--centre-head", "1", "--keep-validations", "--quiet"]) == 0
+    assert sorted(p.name for p in (out / "validations").iterdir()) == ["2", "4"]
+    v2, config, step, _ = ck.load(out / "validations" / "2")
+    v4, _, step4, _ = ck.load(out / "validations" / "4")
+    assert (step, step4) == (2, 4) and config.centre_head == 1
+    last, _, _, _ = ck.load(out)
+    k = lambda v: np.asarray(v["params"]["conv_head"]["kernel"])  # noqa: E731
+    assert k(v2).shape[-1] == M.CHANNELS + M.CENTRE_CHANNELS
+    np.testing.assert_array_equal(k(v4), k(last))
+    assert not np.array_equal(k(v2), k(v4))
+    res = json.loads((out / "results.json").read_text())
+    assert all("centre_recall" in v and "centre_tp" in v for v in res["validations"])
+    assert "centre" in res["history"][-1] and "centre_reg" in res["history"][-1]
+    driver.clear(out)  # --force's cleaning removes the kept validations too
+    assert not (out / "validations").exists()

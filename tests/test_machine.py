@@ -54,3 +54,17 @@ def test_keep_heap_serves_a_freed_large_block_again_without_fresh_pages():
     off = _probe("keep", GATEJAX_HEAP="system")
     assert off["note"] == "system malloc (GATEJAX_HEAP=system)"
     assert min(off["faults"][1:]) >= min(system["faults"][1:]) // 2  # as the default, not kept
+
+
+def test_steal_share_from_two_cpu_time_readings():
+    from gatejax import machine
+
+    a = {"user": 100, "nice": 0, "system": 20, "idle": 60, "iowait": 0, "irq": 0, "softirq": 0, "steal": 20}
+    b = {**a, "user": 160, "idle": 80, "steal": 40}  # 100 ticks more, 20 of them stolen
+    assert machine.steal_share(a, b) == 0.2
+    assert machine.steal_share(a, a) is None and machine.steal_share(None, b) is None
+    now = machine.cpu_times()
+    if now is not None:  # Linux: the counters only grow
+        assert set(now) == set(a) and all(v >= 0 for v in now.values())
+        later = machine.cpu_times()
+        assert all(later[k] >= now[k] for k in now)

@@ -4,12 +4,13 @@ One concept per module, pure functions of arrays and pytrees (numpy or jnp), no 
 
 * :mod:`~gatejax.corners.model` -- the Flax UNet (depth, base width and output stride as
   parameters): 4 corner heatmaps (TL, TR, BR, BL) and 4 two-channel PAFs (TL-TR, TR-BR,
-  BR-BL, BL-TL) on the output grid;
+  BR-BL, BL-TL) on the output grid; optionally a centre head (gate-centre heatmap, log
+  distance, yaw) for the gates whose corners are out of view;
 * :mod:`~gatejax.corners.targets` -- heatmap and PAF targets (and the PAF loss mask) from
-  the corner labels, respecting visibility;
+  the corner labels, respecting visibility; the centre head's from GateNet's labels;
 * :mod:`~gatejax.corners.loss` -- weighted MSE on heatmaps + masked L2 on PAFs;
 * :mod:`~gatejax.corners.decode` -- peaks (max-pool NMS) with sub-pixel refinement, PAF
-  line integrals, grouping of corners into gates;
+  line integrals, grouping of corners into gates; the centre head's gate centres;
 * :mod:`~gatejax.corners.metrics` -- corner error (px) of matched corners, corner and gate
   precision / recall;
 * :mod:`~gatejax.corners.train` -- :class:`CornerConfig`, train state, jitted train / eval

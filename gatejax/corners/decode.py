@@ -17,7 +17,9 @@ Two stages, both pure:
   constraint), so each gate holds at most one corner of each type and each corner is in one
   gate. Gates with fewer than ``min_corners`` corners are dropped.
 
-:func:`decode` is both for one image.
+:func:`decode` is both for one image. :func:`centres` decodes the centre head (a UNet with
+``centre_head=1``): the peaks of its centre heatmap (NMS over a wider window: one gate, one
+peak) with the distance and yaw read at each peak.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gatejax.corners import LIMBS
-from gatejax.corners.model import split
+from gatejax.corners.model import centre_maps, split
 
 LOG_FLOOR = 1e-4
 
@@ -63,10 +65,11 @@ def _vertex(lo, mid, hi):
     return jnp.clip(off, -0.5, 0.5)
 
 
-def peaks(heatmaps: jax.Array, threshold: float, max_peaks: int, stride: int):
-    """``(xy_px (4, K, 2), score (4, K), valid (4, K))`` of one image's ``heatmaps (h, w, 4)``."""
+def peaks(heatmaps: jax.Array, threshold: float, max_peaks: int, stride: int, window: int = 3):
+    """``(xy_px (C, K, 2), score (C, K), valid (C, K))`` of one image's ``heatmaps (h, w, C)``
+    (non-maximum suppression over ``window`` x ``window`` cells)."""
     h, w, c = heatmaps.shape
-    pooled = jax.lax.reduce_window(heatmaps, -jnp.inf, jax.lax.max, (3, 3, 1), (1, 1, 1), "SAME")
+    pooled = jax.lax.reduce_window(heatmaps, -jnp.inf, jax.lax.max, (window, window, 1), (1, 1, 1), "SAME")
     is_peak = (heatmaps >= pooled) & (heatmaps > threshold)
     flat = jnp.where(is_peak, heatmaps, -jnp.inf).reshape(h * w, c).T  # (4, h*w)
     score, idx = jax.lax.top_k(flat, max_peaks)
@@ -125,6 +128,43 @@ def decode_maps(outputs: jax.Array, stride: int, threshold: float = 0.3, max_pea
 
 
 _decode_maps_jit = jax.jit(decode_maps, static_argnames=("stride", "max_peaks", "samples"))
+
+
+class Centres(NamedTuple):
+    """Gate centres of one image from the centre head (numpy, strongest first):
+    ``xy_px (N, 2)`` input pixels, ``score (N,)`` the heatmap peak, ``distance_m (N,)``,
+    ``yaw_rad (N,)`` in ``(-pi/2, pi/2]``."""
+
+    xy_px: np.ndarray
+    score: np.ndarray
+    distance_m: np.ndarray
+    yaw_rad: np.ndarray
+
+
+CENTRE_WINDOW = 7  # cells: at stride 2, 14 input pixels (the centre Gaussian has sigma 4 px)
+
+
+def _centre_maps(outputs, stride: int, threshold, max_peaks: int):
+    heat, reg = centre_maps(outputs)
+    xy, score, valid = peaks(heat[..., None], threshold, max_peaks, stride, CENTRE_WINDOW)
+    s = float(stride)
+    r = _bilinear(reg, (xy[0] - (s - 1) / 2) / s)  # (K, 3)
+    return xy[0], score[0], valid[0], r
+
+
+_centre_maps_jit = jax.jit(_centre_maps, static_argnames=("stride", "max_peaks"))
+
+
+def centres(outputs, stride: int, threshold: float = 0.3, max_peaks: int = 12) -> Centres:
+    """One image's raw outputs ``(h, w, 16)`` (a UNet with the centre head) -> :class:`Centres`:
+    the peaks of the centre heatmap above ``threshold`` (NMS over :data:`CENTRE_WINDOW` cells,
+    sub-pixel as the corners'), the distance ``exp(log d)`` and the yaw
+    ``atan2(sin 2 yaw, cos 2 yaw) / 2`` bilinear at each peak."""
+    xy, score, valid, r = (np.asarray(v) for v in _centre_maps_jit(jnp.asarray(outputs), stride, threshold, max_peaks))
+    yaw = 0.5 * np.arctan2(r[valid, 1], r[valid, 2])
+    yaw = np.where(yaw <= -np.pi / 2, yaw + np.pi, yaw)
+    return Centres(xy[valid].astype(np.float64), score[valid].astype(np.float64),
+                   np.exp(r[valid, 0]).astype(np.float64), yaw.astype(np.float64))
 
 
 def group(maps: Maps, min_score: float = 0.3, min_fraction: float = 0.7, min_corners: int = 2) -> Gates:

@@ -11,8 +11,11 @@ Layout of a run folder::
     OUT/latest/<step>/{state,meta}  the training checkpoint: weights, Adam, step, rng; the run's
                                     settings, history and timings (gatejax.corners.checkpoint)
     OUT/<step>/{state,meta}         the inference checkpoint of the last validation
+    OUT/validations/<step>/<step>/  with keep_validations: every validation's (a curve's points)
     OUT/config.json                 the CornerConfig of the run
     OUT/results.json                history (loss per logged step, validation metrics), final test metrics, timings
+                                    and, per process that trained it, the load average at its start and end and
+                                    the share of the machine's CPU time the hypervisor stole meanwhile
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import functools
 import itertools
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -28,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gatejax import fisheye
+from gatejax import fisheye, machine
 from gatejax.checkpoint import CheckpointError, clean_json
 from gatejax.corners import checkpoint as ck
 from gatejax.corners import decode as D
@@ -46,9 +50,10 @@ LATEST = "latest"  # OUT/latest/<step>: the training checkpoint (resume point)
 
 
 def batch_of(ds, indices: np.ndarray) -> dict[str, np.ndarray]:
-    """The corner batch (:data:`gatejax.corners.train.BATCH_KEYS`) of dataset samples ``indices``."""
+    """The corner batch (:data:`gatejax.corners.train.BATCH_KEYS` and ``CENTRE_KEYS``) of dataset samples ``indices``."""
     return {"images": ds.images[indices], "corners_px": ds.corners_px[indices],
-            "corner_visible": ds.corner_visible[indices], "mask": ds.mask[indices]}
+            "corner_visible": ds.corner_visible[indices], "mask": ds.mask[indices],
+            "center_px": ds.center_px[indices], "distance_m": ds.distance_m[indices], "yaw_rad": ds.yaw_rad[indices]}
 
 
 def has_corner_labels(ds) -> bool:
@@ -61,7 +66,8 @@ _apply = jax.jit(M.apply_eval, static_argnums=(2,))
 
 
 def predict(variables, arch: M.Arch, images: np.ndarray, batch_size: int = 32) -> np.ndarray:
-    """Eval-mode outputs ``(N, h, w, 12)`` of uint8 images ``(N, H, W, 3)``, in fixed-size batches."""
+    """Eval-mode outputs ``(N, h, w, 12)`` (16 with the centre head) of uint8 images ``(N, H, W, 3)``,
+    in fixed-size batches."""
     outs = []
     for start in range(0, len(images), batch_size):
         chunk = images[start:start + batch_size]
@@ -108,7 +114,12 @@ def assess(variables, config: CT.CornerConfig, ds, indices: np.ndarray, radius_p
     result = {k: float(sum(float(p[k]) * s for p, s in zip(parts, sizes)) / max(1, sum(sizes))) for k in parts[0]}
     gates = detect(out, config)
     counts = [CM.match_image(g, ds.corners_px[i], ds.corner_visible[i], radius_px) for g, i in zip(gates, indices)]
-    return {**result, **CM.summarise(counts), "radius_px": radius_px}
+    result = {**result, **CM.summarise(counts), "radius_px": radius_px}
+    if config.centre_head:  # the centre head as a GateNet-style cell detector on the recipe's grid
+        found = [D.centres(o, config.stride, config.centre_threshold, config.max_peaks).xy_px for o in out]
+        result.update(CM.centre_cells(found, ds.center_px[indices], ds.mask[indices], tuple(config.train.grid),
+                                      config.image_size))
+    return result
 
 
 class ResumeError(CheckpointError):
@@ -144,7 +155,7 @@ def clear(out: str | Path) -> None:
 
     out = Path(out)
     for p in out.iterdir() if out.is_dir() else ():
-        if p.is_dir() and (p.name == LATEST or p.name.isdigit()):
+        if p.is_dir() and (p.name in (LATEST, "validations") or p.name.isdigit()):
             shutil.rmtree(p)
         elif p.name in ("config.json", "results.json"):
             p.unlink()
@@ -184,7 +195,7 @@ def _resume(out: Path, settings: dict[str, Any]) -> tuple[CT.CornerState | None,
 def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every: int = 0,
           eval_images: int = 200, log: Log = lambda s: None, camera: dict[str, Any] | None = None,
           checkpoint_every: int = 100, progress: bool = False, force: bool = False,
-          on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
+          on_step: Callable[[int], None] | None = None, keep_validations: bool = False) -> dict[str, Any]:
     """Train ``steps`` Adam steps on ``data.train`` (or resume them); returns (and writes)
     ``results.json``'s dict.
 
@@ -198,6 +209,8 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
     or data raise :class:`ResumeError` naming what differs; ``force`` starts over. A
     finished run is returned as it is. ``progress``: a tqdm bar (else a ``log`` line every
     ``LOG_EVERY`` steps); ``on_step(step)`` after every step (tests interrupt there).
+    ``keep_validations``: every validation's inference checkpoint also stays, under
+    ``OUT/validations/<step>`` (the points of a time-to-accuracy curve; it changes no weight).
     """
     from tqdm import tqdm
 
@@ -232,12 +245,18 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
     meta["val_samples_assessed"] = len(val)
     t0, cpu0 = time.perf_counter(), time.process_time()
     wall0, cpu_before = meta["wall_s"], meta["cpu_s"]
+    # what else the machine did while this process trained (a resumed run has several segments)
+    machine0 = machine.cpu_times()
+    segment = {"from_step": int(state.step), "load_start": os.getloadavg()[0]}
+    meta.setdefault("segments", []).append(segment)
     window: list[dict[str, Any]] = list(meta["window"])  # metrics since the last log entry
     step = step0 = int(state.step)
 
     def clock():
         meta["wall_s"] = wall0 + time.perf_counter() - t0
         meta["cpu_s"] = cpu_before + time.process_time() - cpu0
+        segment.update(to_step=step, load_end=os.getloadavg()[0], steal_share=machine.steal_share(machine0,
+                                                                                                   machine.cpu_times()))
 
     def checkpoint():
         clock()
@@ -252,9 +271,13 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
         log(f"step {step}: val loss {v['loss']:.3f} (heatmap {v['heatmap']:.3f}, paf {v['paf']:.3f}); corners "
             f"error {v['corner_error_mean_px']:.2f} px (median {v['corner_error_median_px']:.2f}), P "
             f"{v['corner_precision']:.3f} R {v['corner_recall']:.3f}; gates P {v['gate_precision']:.3f} "
-            f"R {v['gate_recall']:.3f} ({v['gates_detected']}/{v['gates_labelled']})")
-        ck.save(out, state.variables, config, step, {"camera": meta["camera"], "data": str(data.root),
-                                                     "data_fingerprint": data.fingerprint, "validation": v})
+            f"R {v['gate_recall']:.3f} ({v['gates_detected']}/{v['gates_labelled']})"
+            + (f"; centre cells P {v['centre_precision']:.3f} R {v['centre_recall']:.3f}" if "centre_recall" in v else ""))
+        extra = {"camera": meta["camera"], "data": str(data.root), "data_fingerprint": data.fingerprint,
+                 "validation": v}
+        ck.save(out, state.variables, config, step, extra)
+        if keep_validations:
+            ck.save(out / "validations" / str(step), state.variables, config, step, extra)
 
     bar = tqdm(total=steps, initial=step, desc="corner steps", disable=not progress, dynamic_ncols=True,
                leave=False)
@@ -312,7 +335,7 @@ def _result(meta: dict[str, Any], out: Path) -> dict[str, Any]:
             "data_fingerprint": s["data_fingerprint"], "eval_every": s["eval_every"],
             "train_samples": meta["train_samples"], "val_samples_assessed": meta["val_samples_assessed"],
             "history": meta["history"], "validations": meta["validations"], "wall_s": meta["wall_s"],
-            "cpu_s": meta["cpu_s"], "devices": [str(d) for d in jax.devices()]}
+            "cpu_s": meta["cpu_s"], "segments": meta.get("segments", []), "devices": [str(d) for d in jax.devices()]}
 
 
 def frame_pipeline(variables, config: CT.CornerConfig):

@@ -102,3 +102,28 @@ def summarise(counts: list[ImageCounts]) -> dict[str, float]:
         "gate_precision": ratio(tot("gates_detected"), tot("gates_predicted")),
         "gate_recall": ratio(tot("gates_detected"), tot("gates_labelled")),
     }
+
+
+def centre_cells(centres_xy_px: list[np.ndarray], center_px: np.ndarray, mask: np.ndarray,
+                 grid: tuple[int, int], image_size: tuple[int, int]) -> dict[str, float]:
+    """Cell-level detection of the centre head as GateNet's (``gatejax.metrics``): each
+    predicted centre ``centres_xy_px[i] (n_i, 2)`` marks the cell that holds it, each labelled
+    gate (``center_px (N, G, 2)``, ``mask (N, G)``) its cell, both by the encoder's rule (a
+    centre outside the image in the nearest border cell). Returns ``centre_precision``,
+    ``centre_recall`` (NaN with nothing to count) and ``centre_tp`` / ``fp`` / ``fn``."""
+    rows, cols = grid
+    cw, ch = image_size[0] / cols, image_size[1] / rows
+
+    def cells(xy):
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        c = np.clip(np.floor(xy[:, 0] / cw), 0, cols - 1).astype(int)
+        r = np.clip(np.floor(xy[:, 1] / ch), 0, rows - 1).astype(int)
+        return set(zip(r.tolist(), c.tolist()))
+
+    tp = fp = fn = 0
+    for pred, c, m in zip(centres_xy_px, np.asarray(center_px), np.asarray(mask, bool)):
+        p, t = cells(pred), cells(c[m])
+        tp, fp, fn = tp + len(p & t), fp + len(p - t), fn + len(t - p)
+    ratio = lambda a, b: a / b if b else float("nan")  # noqa: E731
+    return {"centre_precision": ratio(tp, tp + fp), "centre_recall": ratio(tp, tp + fn),
+            "centre_tp": tp, "centre_fp": fp, "centre_fn": fn}

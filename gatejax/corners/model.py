@@ -6,7 +6,12 @@ A UNet (Ronneberger et al. 2015) with ``depth`` 2x2 max-poolings: level ``l`` ha
 down to level ``log2(stride)``; a 1x1 conv gives :data:`CHANNELS` outputs there:
 
 * ``[..., 0:4]`` corner heatmaps TL, TR, BR, BL (linear: regressed onto Gaussians);
-* ``[..., 4:12]`` PAFs of the limbs TL-TR, TR-BR, BR-BL, BL-TL, ``(x, y)`` per limb.
+* ``[..., 4:12]`` PAFs of the limbs TL-TR, TR-BR, BR-BL, BL-TL, ``(x, y)`` per limb;
+* with ``centre`` (the centre head, CenterNet's "objects as points", Zhou et al. 2019),
+  ``[..., 12:16]``: a heatmap of gate centres (linear, regressed onto Gaussians), and at
+  each cell the log distance (m) and ``(sin 2 yaw, cos 2 yaw)`` of the gate centred there:
+  GateNet's three quantities for gates the corners cannot place (too close, partly outside
+  the image, occluded).
 
 Odd sizes: pooling drops a trailing row/column (Keras 'valid', as GateNet); the decoder
 pads its upsampled map by edge values to the skip's size. The output grid is then
@@ -32,6 +37,7 @@ Variables = dict[str, Any]
 N_CORNERS = 4
 N_LIMBS = 4
 CHANNELS = N_CORNERS + 2 * N_LIMBS
+CENTRE_CHANNELS = 4  # centre heatmap, log distance, sin 2 yaw, cos 2 yaw
 
 
 class Arch(NamedTuple):
@@ -41,6 +47,7 @@ class Arch(NamedTuple):
     width: int = 8  # channels of level 0; level l has width * 2**l
     stride: int = 2  # output stride: 1, 2, 4 ... <= 2**depth
     bn_momentum: float = 0.9  # running averages for eval mode (GateNet's 0.997 lags short runs)
+    centre: int = 0  # 1: the centre head's CENTRE_CHANNELS after the CHANNELS (module docstring)
 
 
 def check_arch(arch: Arch, image_size: tuple[int, int]) -> None:
@@ -54,6 +61,8 @@ def check_arch(arch: Arch, image_size: tuple[int, int]) -> None:
         raise ValueError(f"stride must be a power of 2 from 1 to 2**depth = {2 ** int(arch.depth)}, got {s}")
     if not 0.0 <= float(arch.bn_momentum) < 1.0:
         raise ValueError(f"bn_momentum must be in [0, 1), got {arch.bn_momentum}")
+    if int(arch.centre) not in (0, 1):
+        raise ValueError(f"centre (the centre head) must be 0 or 1, got {arch.centre}")
     w, h = image_size
     if (w >> int(arch.depth)) < 1 or (h >> int(arch.depth)) < 1:
         raise ValueError(f"input size {w}x{h} is too small for depth {arch.depth} (2x2 poolings)")
@@ -75,12 +84,13 @@ def _upsample_to(x: jax.Array, shape: tuple[int, int]) -> jax.Array:
 
 
 class CornerUNet(nn.Module):
-    """UNet -> ``(B, h, w, CHANNELS)`` (module docstring)."""
+    """UNet -> ``(B, h, w, channels(centre))`` (module docstring)."""
 
     depth: int = 3
     width: int = 8
     stride: int = 2
     bn_momentum: float = 0.9
+    centre: int = 0
 
     def _block(self, x, features: int, name: str, train: bool):
         init = nn.initializers.he_normal()
@@ -93,7 +103,7 @@ class CornerUNet(nn.Module):
 
     @nn.compact
     def __call__(self, images: jax.Array, train: bool) -> jax.Array:
-        """images (B, H, W, 3) float in [0, 1] -> (B, h, w, CHANNELS)."""
+        """images (B, H, W, 3) float in [0, 1] -> (B, h, w, channels(centre))."""
         skips = []
         x = images
         for level in range(self.depth + 1):
@@ -108,11 +118,16 @@ class CornerUNet(nn.Module):
             x = self._block(x, self.width * 2**level, f"up{level}", train)
         # small initial outputs: a He-normal head starts the per-image sums of squares in the 10^4
         head_init = nn.initializers.normal(1e-2)
-        return nn.Conv(CHANNELS, (1, 1), kernel_init=head_init, name="conv_head")(x)
+        return nn.Conv(channels(self.centre), (1, 1), kernel_init=head_init, name="conv_head")(x)
+
+
+def channels(centre: int) -> int:
+    """Output channels: :data:`CHANNELS`, plus :data:`CENTRE_CHANNELS` with the centre head."""
+    return CHANNELS + (CENTRE_CHANNELS if int(centre) else 0)
 
 
 def _module(arch: Arch) -> CornerUNet:
-    return CornerUNet(int(arch.depth), int(arch.width), int(arch.stride), float(arch.bn_momentum))
+    return CornerUNet(int(arch.depth), int(arch.width), int(arch.stride), float(arch.bn_momentum), int(arch.centre))
 
 
 def init_variables(rng: jax.Array, arch: Arch, image_size: tuple[int, int]) -> Variables:
@@ -140,10 +155,20 @@ def apply_eval(variables: Variables, images_float01: jax.Array, arch: Arch) -> j
 
 
 def split(outputs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(heatmaps (..., h, w, 4), pafs (..., h, w, 4, 2))`` of the raw outputs."""
+    """``(heatmaps (..., h, w, 4), pafs (..., h, w, 4, 2))`` of the raw outputs (a centre
+    head's channels, if any, are left out: :func:`centre_maps`)."""
     heat = outputs[..., :N_CORNERS]
-    paf = outputs[..., N_CORNERS:].reshape(*outputs.shape[:-1], N_LIMBS, 2)
+    paf = outputs[..., N_CORNERS:CHANNELS].reshape(*outputs.shape[:-1], N_LIMBS, 2)
     return heat, paf
+
+
+def centre_maps(outputs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(centre heatmap (..., h, w), regression (..., h, w, 3): log distance, sin 2 yaw,
+    cos 2 yaw)`` of the raw outputs of a UNet with the centre head."""
+    if outputs.shape[-1] != CHANNELS + CENTRE_CHANNELS:
+        raise ValueError(f"outputs have {outputs.shape[-1]} channels; the centre head's are "
+                         f"{CHANNELS}..{CHANNELS + CENTRE_CHANNELS - 1} (a UNet trained with centre_head=1)")
+    return outputs[..., CHANNELS], outputs[..., CHANNELS + 1:CHANNELS + CENTRE_CHANNELS]
 
 
 def merge(heatmaps: jax.Array, pafs: jax.Array) -> jax.Array:

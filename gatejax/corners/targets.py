@@ -15,6 +15,13 @@ pixels (TL, TR, BR, BL), ``visible (G, 4)``, and ``gate_mask (G,)`` (padding Fal
   look when both ends are visible), 1 elsewhere; a band of a fully visible limb stays 1.
   Bands are drawn only when both ends lie within one image size of the image (labels far
   outside come from projections near the lens's field limit).
+* Centre head (:func:`centre_targets`, from GateNet's labels ``center_px (G, 2)``,
+  ``distance_m (G,)``, ``yaw_rad (G,)``): a Gaussian of ``centre_sigma_px`` at each gate's
+  centre, clamped into the image first (``0 <= x <= W - 1``, likewise y: a centre outside
+  goes to the border, where GateNet's encoder puts it in the nearest border cell), the max
+  over gates; and at every cell ``(log d, sin 2 yaw, cos 2 yaw)`` of the gate whose Gaussian
+  is the largest there, weighed by that Gaussian in the loss (the regression is only asked
+  for near a centre). ``sin 2 yaw, cos 2 yaw`` carry the yaw modulo pi exactly.
 """
 
 from __future__ import annotations
@@ -81,7 +88,29 @@ def targets(corners_px: jax.Array, visible: jax.Array, gate_mask: jax.Array, ima
     return {"heatmaps": heatmaps(corners_px, visible, image_size, stride, sigma_px), "pafs": paf, "paf_mask": mask}
 
 
+def centre_targets(center_px: jax.Array, distance_m: jax.Array, yaw_rad: jax.Array, gate_mask: jax.Array,
+                   image_size: tuple[int, int], stride: int, sigma_px: float) -> dict[str, jax.Array]:
+    """``{"centre" (h, w), "centre_reg" (h, w, 3)}`` of one image (module docstring)."""
+    xs, ys = cell_centres(image_size, stride)
+    w, h = image_size
+    cx = jnp.clip(center_px[:, 0], 0.0, w - 1.0)
+    cy = jnp.clip(center_px[:, 1], 0.0, h - 1.0)
+    g = jnp.exp(-((xs[None, None, :] - cx[:, None, None]) ** 2 + (ys[None, :, None] - cy[:, None, None]) ** 2)
+                / (2.0 * sigma_px**2))  # (G, h, w)
+    g = jnp.where(gate_mask[:, None, None], g, 0.0)
+    heat = jnp.max(g, axis=0, initial=0.0)
+    owner = jnp.argmax(g, axis=0)  # (h, w): the gate of the largest Gaussian (any gate where all are 0)
+    reg = jnp.stack([jnp.log(jnp.maximum(distance_m, 1e-3)), jnp.sin(2.0 * yaw_rad), jnp.cos(2.0 * yaw_rad)], -1)
+    return {"centre": heat, "centre_reg": reg[owner]}
+
+
 def batch_targets(corners_px, visible, gate_mask, image_size, stride, sigma_px, paf_width_px):
     """:func:`targets` over a leading batch axis (``vmap``)."""
     fn = lambda c, v, m: targets(c, v, m, tuple(image_size), int(stride), sigma_px, paf_width_px)  # noqa: E731
     return jax.vmap(fn)(corners_px, visible, gate_mask)
+
+
+def batch_centre_targets(center_px, distance_m, yaw_rad, gate_mask, image_size, stride, sigma_px):
+    """:func:`centre_targets` over a leading batch axis (``vmap``)."""
+    fn = lambda c, d, y, m: centre_targets(c, d, y, m, tuple(image_size), int(stride), sigma_px)  # noqa: E731
+    return jax.vmap(fn)(center_px, distance_m, yaw_rad, gate_mask)

@@ -19,6 +19,10 @@ A batch::
     {"images": uint8 (B, H, W, 3), "corners_px": (B, G, 4, 2), "corner_visible": bool (B, G, 4),
      "mask": bool (B, G)}
 
+plus, for a UNet with the centre head (``centre_head=1``), GateNet's labels
+``"center_px" (B, G, 2)``, ``"distance_m" (B, G)``, ``"yaw_rad" (B, G)`` (:data:`CENTRE_KEYS`);
+the flip mirrors the centre and negates the yaw, as GateNet's.
+
 The static part (:class:`Program`: architecture, input size, batch size, conv backend) fixes the compiled
 step; target widths, loss weights and the recipe's numbers are data in the state.
 """
@@ -39,9 +43,10 @@ from gatejax import train as T
 from gatejax.corners import FLIP_PERMUTATION
 from gatejax.corners import model as M
 from gatejax.corners.loss import LossWeights, loss
-from gatejax.corners.targets import batch_targets
+from gatejax.corners.targets import batch_centre_targets, batch_targets
 
 BATCH_KEYS = ("images", "corners_px", "corner_visible", "mask")
+CENTRE_KEYS = ("center_px", "distance_m", "yaw_rad")  # the centre head's labels (GateNet's)
 # The TrainConfig fields the corner detector uses (module docstring); the others (GateNet's
 # grid, loss, kernels, validation, stopping rule, warm start; epochs: a run is step-limited)
 # do not apply
@@ -67,6 +72,11 @@ class CornerConfig:
     loss_peak: float = 10.0
     peak_threshold: float = 0.3  # decoding: a heatmap peak above this is a corner
     max_peaks: int = 12  # decoding: candidates per corner type
+    centre_head: int = 0  # 1: also gate centres, log distance and yaw (gatejax.corners.model's centre head)
+    centre_sigma_px: float = 4.0  # the centre heatmap's Gaussian, input pixels
+    loss_centre: float = 1.0  # weight of the centre heatmap's loss (centre head)
+    loss_centre_reg: float = 1.0  # weight of the distance / yaw regression at the centres (centre head)
+    centre_threshold: float = 0.3  # decoding: a centre-heatmap peak above this is a gate
     train: T.TrainConfig = T.TrainConfig(**T.RECIPES["paper"])
 
     def __post_init__(self):
@@ -74,17 +84,19 @@ class CornerConfig:
         if isinstance(self.train, Mapping):
             object.__setattr__(self, "train", T.TrainConfig.from_dict(self.train))
         M.check_arch(self.arch, self.image_size)
-        for name in ("sigma_px", "paf_width_px"):
+        for name in ("sigma_px", "paf_width_px", "centre_sigma_px"):
             T._finite(name, getattr(self, name), 0.0, low_open=True)
-        for name in ("loss_heatmap", "loss_paf", "loss_peak"):
+        for name in ("loss_heatmap", "loss_paf", "loss_peak", "loss_centre", "loss_centre_reg"):
             T._finite(name, getattr(self, name), 0.0)
         T._finite("peak_threshold", self.peak_threshold)
+        T._finite("centre_threshold", self.centre_threshold)
         if int(self.max_peaks) < 1:
             raise ValueError(f"max_peaks must be >= 1, got {self.max_peaks}")
 
     @property
     def arch(self) -> M.Arch:
-        return M.Arch(int(self.depth), int(self.width), int(self.stride), float(self.bn_momentum))
+        return M.Arch(int(self.depth), int(self.width), int(self.stride), float(self.bn_momentum),
+                      int(self.centre_head))
 
     @property
     def program(self) -> "Program":
@@ -92,7 +104,7 @@ class CornerConfig:
 
     @property
     def loss_weights(self) -> LossWeights:
-        return LossWeights(self.loss_heatmap, self.loss_paf, self.loss_peak)
+        return LossWeights(self.loss_heatmap, self.loss_paf, self.loss_peak, self.loss_centre, self.loss_centre_reg)
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -133,6 +145,7 @@ def make_hparams(config: CornerConfig, steps_per_epoch: int, total_steps: int | 
     h.pop("lambdas", None)
     h["sigma_px"] = f32(config.sigma_px)
     h["paf_width_px"] = f32(config.paf_width_px)
+    h["centre_sigma_px"] = f32(config.centre_sigma_px)
     h["loss"] = LossWeights(*(f32(v) for v in config.loss_weights))
     return h
 
@@ -172,13 +185,24 @@ def flip(batch: Mapping[str, jax.Array], rng: jax.Array, flip_prob, width: int) 
     mirrored = jnp.stack([width - 1 - c[..., 0], c[..., 1]], -1)[:, :, perm]
     out["corners_px"] = jnp.where(f[:, None, None, None], mirrored, c)
     out["corner_visible"] = jnp.where(f[:, None, None], out["corner_visible"][:, :, perm], out["corner_visible"])
+    if "center_px" in out:  # the centre head's labels: x mirrored, yaw negated (GateNet's flip)
+        cx = out["center_px"]
+        out["center_px"] = jnp.where(f[:, None, None], jnp.stack([width - 1 - cx[..., 0], cx[..., 1]], -1), cx)
+        out["yaw_rad"] = jnp.where(f[:, None], -out["yaw_rad"], out["yaw_rad"])
     return out
 
 
 def make_targets(state: CornerState, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
     p, h = state.program, state.hparams
-    return batch_targets(batch["corners_px"], batch["corner_visible"], batch["mask"], p.image_size,
-                         p.arch.stride, h["sigma_px"], h["paf_width_px"])
+    out = batch_targets(batch["corners_px"], batch["corner_visible"], batch["mask"], p.image_size,
+                        p.arch.stride, h["sigma_px"], h["paf_width_px"])
+    if p.arch.centre:
+        missing = [k for k in CENTRE_KEYS if k not in batch]
+        if missing:
+            raise ValueError(f"a UNet with the centre head trains on GateNet's labels too; the batch lacks {missing}")
+        out.update(batch_centre_targets(batch["center_px"], batch["distance_m"], batch["yaw_rad"], batch["mask"],
+                                        p.image_size, p.arch.stride, h["centre_sigma_px"]))
+    return out
 
 
 def _apply_train_fn(conv_backend: str):
@@ -230,7 +254,7 @@ def train_step(state: CornerState, batch):
 
 @jax.jit
 def eval_step(state: CornerState, batch):
-    """``(metrics, outputs (B, h, w, 12))`` in eval mode, no augmentation."""
+    """``(metrics, outputs (B, h, w, 12 or 16))`` in eval mode, no augmentation."""
     out = M.apply_eval(state.variables, T.to_float01(batch["images"]), state.program.arch)
     total, parts = loss(out, make_targets(state, batch), state.hparams["loss"])
     return {"loss": total, **parts}, out
