@@ -3,6 +3,7 @@
     python -m experiments.corner_table [--corners corners-unet-synth10k] [--checkpoint gatenet-3x4-synth40k]
                                        [--data DIR] [--split test] [--three-corners] [--two-corners] [--json OUT]
                                        [--gatenet-threshold T] [--scan-gatenet-thresholds 0.7,0.75,0.8]
+                                       [--residual gatenet|centres]
 
 The corner UNet (``gatejax.corners``) finds each gate's four inner corners; one-gate PnP on
 the 1.5 m opening turns a gate with all four into GateNet's three quantities (centre pixel,
@@ -20,6 +21,13 @@ cell rule. On the same images the script scores, with the same Eq. 2 and detecti
   corners as its pose projects them, and GateNet's distance there is within 50 % of the
   gate's; one gate, one detection).
 
+``--residual centres`` takes the gates the corners do not place from the corner UNet's own
+centre head (a UNet trained with ``--centre-head 1``) instead of GateNet: its centre peaks
+that no corner gate explains (``gatejax.corners.gates.explained_points``: in the box of the
+gate's corners, the distance within 50 %), counted above ``--gatenet-threshold`` (then the
+centre-peak threshold), and the two-corner gates' yaw from the centre head as well: the
+fused detector is then one network. The tables add the centre head alone as a detector.
+
 ``--scan-gatenet-thresholds`` adds the fused detector's precision, recall and single-gate
 errors at each listed GateNet threshold from the same predictions: choose the threshold on
 ``--split val``, then score the test split at it. The dataset needs only images and
@@ -35,7 +43,6 @@ from pathlib import Path
 from gatejax import cli
 
 LABELS = ("single", "multiple", "occlusion", "partial", "close", "far")
-GATENET_YAW_SIGMA_RAD = 0.35  # the prior on a two-corner gate's yaw from GateNet's (chosen on val: 0.2 and 0.35 alike)
 
 
 @cli.guard
@@ -60,6 +67,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scan-gatenet-thresholds", default=None, metavar="T1,T2,...",
                     help="also print the fused detector's P / R and single-gate errors at each of these GateNet "
                          "thresholds (one pass; for choosing --gatenet-threshold on the val split)")
+    ap.add_argument("--residual", choices=("gatenet", "centres"), default="gatenet",
+                    help="where the gates the corners miss come from: GateNet's cells (default) or the corner UNet's "
+                         "centre head (a UNet trained with --centre-head 1; then GateNet is only compared with)")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON here")
     args = ap.parse_args(argv)
     net_t = args.threshold if args.gatenet_threshold is None else args.gatenet_threshold
@@ -75,14 +85,13 @@ def main(argv=None) -> int:
         if not scan or not all(0.0 < v < 1.0 for v in scan):
             raise cli.UsageError("--scan-gatenet-thresholds must be one or more values in (0, 1)")
 
-    import jax
     import numpy as np
     from tqdm import tqdm
 
     from gatejax import checkpoint, driver, fisheye, metrics
     from gatejax.corners import checkpoint as cck
     from gatejax.corners import driver as cdrv
-    from gatejax.corners import gates as cg
+    from gatejax.corners import fusion
     from gatejax.data import splits
 
     state, config, meta = driver.load_for_eval(checkpoint.resolve(args.checkpoint))
@@ -90,6 +99,12 @@ def main(argv=None) -> int:
     if root is None or not Path(root).exists():
         raise cli.UsageError(f"the dataset {root} does not exist; pass --data DIR")
     variables, cconf, _, _ = cck.load(args.corners)
+    if args.residual == "centres" and not cconf.centre_head:
+        raise cli.UsageError(f"--residual centres needs a corner UNet with the centre head; {args.corners} has none "
+                             "(train one with python -m experiments.train_corners ... --centre-head 1)")
+    if args.residual == "centres" and min([net_t, *scan]) < fusion.CENTRE_FLOOR:
+        raise cli.UsageError(f"with --residual centres the thresholds must be >= {fusion.CENTRE_FLOOR} (the centre "
+                             "peaks decoded)")
     if tuple(cconf.image_size) != tuple(config.image_size):
         raise cli.UsageError(f"the corner detector's input {cconf.image_size} differs from GateNet's {config.image_size}")
     data = splits.load_data(root, config.image_size)
@@ -106,46 +121,18 @@ def main(argv=None) -> int:
                            for s in tqdm(range(0, len(idx), 256), desc="corner UNet", leave=False)])
     found = cdrv.detect(outs, cconf)
     net_pred, target, _ = driver.predict(state, data, idx)
+    cents = fusion.centre_peaks(outs, cconf.stride, cconf.max_peaks) if cconf.centre_head else None
     need = 2 if args.two_corners else 3 if args.three_corners else 4
-    whole = [(j, c, p) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.sum() >= need]
-    quads = np.stack([c for _, c, _ in whole]) if whole else np.zeros((0, 4, 2))
-    seen = np.stack([p for _, _, p in whole]) if whole else np.zeros((0, 4), bool)
-    with jax.enable_x64(True):  # PnP in float64 (gatejax.corners.gates)
-        q = cg.quantities(camera, quads, present=seen, min_corners=need)
-    if args.two_corners and len(whole):
-        # a two-corner gate turns about its post: GateNet's yaw where its first pose meets GateNet's cells
-        yaw, has_yaw = np.zeros(len(whole)), np.zeros(len(whole), bool)
-        for k, (j, _, p) in enumerate(whole):
-            if q["ok"][k] and p.sum() == 2:
-                y, f = cg.gatenet_yaw(net_pred[j], q["box_px"][k:k + 1], q["distance_m"][k:k + 1], config.image_size)
-                yaw[k], has_yaw[k] = y[0], f[0]
-        if has_yaw.any():
-            with jax.enable_x64(True):
-                q = cg.quantities(camera, quads, present=seen, min_corners=need, yaw_prior=yaw,
-                                  yaw_sigma=np.where(has_yaw, GATENET_YAW_SIGMA_RAD, 0.0))
-        print(f"two-corner gates placed with GateNet's yaw: {int(has_yaw.sum())} of {int((seen.sum(1) == 2).sum())}")
-    per_image = [[] for _ in idx]
-    for k, (j, _, _) in enumerate(whole):
-        if q["ok"][k]:
-            per_image[j].append(k)
-    corner_pred = np.stack([cg.grid(q["center_px"][ks], q["distance_m"][ks], q["yaw_rad"][ks], np.ones(len(ks)),
-                                    config.grid, config.image_size) for ks in per_image])
-    has = corner_pred[..., 0] > 0.5
-    gone = np.zeros_like(has)  # GateNet's cells a corner gate accounts for (independent of the thresholds)
-    for j, ks in enumerate(per_image):
-        if ks:
-            # the box of the gate's four corners as its pose projects them (a corner not found included)
-            gone[j] = cg.explained(net_pred[j], cg.box_quads(q["box_px"][ks]), q["distance_m"][ks],
-                                   config.image_size) & ~has[j]
+    f = fusion.fuse(found, camera, config.grid, config.image_size, need, args.residual, net_pred=net_pred,
+                    centres=cents)
+    corner_pred, has, counts = f.corner_pred, f.has, f.counts
+    if args.two_corners:
+        print(f"two-corner gates placed with {'the centre head' if args.residual == 'centres' else 'GateNet'}'s yaw: "
+              f"{counts['two_corner_yaw_from_residual']} of {counts['two_corner_gates']}")
+    centre_pred = f.centre_pred
 
     def combine(t):
-        """(combined, fused) with GateNet's cells counted above ``t``."""
-        net_kept = net_pred.copy()
-        net_kept[..., 0] = np.where(net_pred[..., 0] > t, net_pred[..., 0], 0.0)
-        hybrid = np.where(has[..., None], corner_pred, net_kept)
-        fused = hybrid.copy()
-        fused[..., 0] = np.where(gone, 0.0, fused[..., 0])
-        return hybrid, fused
+        return fusion.combine(f, t)
 
     hybrid, fused = combine(net_t)
     scene = ds.scene[idx]
@@ -173,22 +160,27 @@ def main(argv=None) -> int:
     print("\nPer gate cell, where the corner detector has a gate in the cell (E_c in cells, E_d m, E_θ rad):\n")
     print("\n".join(lines))
 
+    detectors = [("gatenet", net_pred), ("corners", corner_pred)]
+    if centre_pred is not None:
+        detectors.append(("centres", centre_pred))
     tables = {name: metrics.evaluate(p, target, scene, args.threshold)
-              for name, p in (("gatenet", net_pred), ("corners", corner_pred), ("combined", hybrid), ("fused", fused))}
+              for name, p in (*detectors, ("combined", hybrid), ("fused", fused))}
     rows = ["| detector | single E_c | E_d (m) | E_θ | all E_c | E_d | E_θ | all P | all R |", "|---|---|---|---|---|---|---|---|---|"]
     for name, t in tables.items():
         s, o = t["labels"].get("single", {}), t["overall"]
         rows.append(f"| {name} | {s.get('e_c', float('nan')):.3f} | {s.get('e_d', float('nan')):.3f} | "
                     f"{s.get('e_theta', float('nan')):.3f} | {o['e_c']:.3f} | {o['e_d']:.3f} | {o['e_theta']:.3f} | "
                     f"{o['precision']:.3f} | {o['recall']:.3f} |")
+    what = "the centre head's unexplained peaks" if args.residual == "centres" else "GateNet's cells"
     print(f"\nTable I (Eq. 2 per sample, every gate cell; detection at confidence {args.threshold:g}; "
-          f"combined: GateNet's cells above {net_t:g}; fused: less those a corner gate explains):\n")
+          f"combined: {what} above {net_t:g}; fused: less those a corner gate explains):\n")
     print("\n".join(rows))
     # GateNet's false positives next to a gate cell (8 neighbours): its duplicates of a gate it sees
     scanned = []
     if scan:
-        print("\nfused at each GateNet threshold (all labels P / R; single gate E_c / E_d / E_θ):\n")
-        print("| GateNet threshold | all P | all R | single E_c | E_d (m) | E_θ |\n|---:|---:|---:|---:|---:|---:|")
+        print(f"\nfused at each {'centre' if args.residual == 'centres' else 'GateNet'} threshold (all labels P / R; "
+              "single gate E_c / E_d / E_θ):\n")
+        print("| threshold | all P | all R | single E_c | E_d (m) | E_θ |\n|---:|---:|---:|---:|---:|---:|")
         for t in scan:
             tf = metrics.evaluate(combine(t)[1], target, scene, args.threshold)
             s, o = tf["labels"].get("single", {}), tf["overall"]
@@ -205,17 +197,18 @@ def main(argv=None) -> int:
             near |= padded[:, 1 + dr:1 + dr + gate.shape[1], 1 + dc:1 + dc + gate.shape[2]]
     fp_next = int((net_fp & near).sum())
     print(f"\nGateNet's false positives: {int(net_fp.sum())}, next to a gate cell: {fp_next}")
-    print(f"(corner gates with {need} or more corners: {len(whole)}, solved: {int(q['ok'].sum())}"
-          + "".join(f"; with {c}: {int((q['corners'] == c).sum())}, solved {int(q['ok'][q['corners'] == c].sum())}"
-                    for c in (3, 2) if c >= need) + ")")
+    print(f"(corner gates with {need} or more corners: {counts['corner_gates']}, solved: {counts['solved']}"
+          + "".join(f"; with {c}: {counts[('three' if c == 3 else 'two') + '_corner_gates']}, solved {v}"
+                    for c, v in counts["solved_with"].items()) + ")")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(checkpoint.clean_json(
             {"gatenet": str(args.checkpoint), "corners": str(args.corners), "data": str(root), "split": args.split,
              "threshold": args.threshold, "gatenet_threshold": net_t, "same_cells": same, "tables": tables,
-             "corner_gates": len(whole), "pnp_ok": int(q["ok"].sum()), "three_corners": bool(args.three_corners),
-             "two_corners": bool(args.two_corners), "three_corner_gates": int((q["corners"] == 3).sum()),
-             "two_corner_gates": int((q["corners"] == 2).sum()),
+             "corner_gates": counts["corner_gates"], "pnp_ok": counts["solved"],
+             "three_corners": bool(args.three_corners), "two_corners": bool(args.two_corners),
+             "residual": args.residual, "three_corner_gates": counts["three_corner_gates"],
+             "two_corner_gates": counts["two_corner_gates"],
              "gatenet_fp": int(net_fp.sum()), "gatenet_fp_next_to_gate": fp_next, "scan": scanned}),
             indent=1) + "\n")
         print(f"wrote {args.json}")

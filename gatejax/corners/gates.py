@@ -213,10 +213,11 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
 
 
 def grid(center_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, score: np.ndarray,
-         grid_rc: tuple[int, int], image_size: tuple[int, int]) -> np.ndarray:
+         grid_rc: tuple[int, int], image_size: tuple[int, int], strongest: bool = False) -> np.ndarray:
     """One image's gates as a GateNet output ``(R, C, 5)``: each gate in the cell of its
     centre (clamped to the border, as ``gatejax.encoding``), the nearest gate winning a
-    cell; confidence = ``score``, 0 in the other cells (whose other channels are 0)."""
+    cell (``strongest``: the highest ``score``, for detections of unequal confidence);
+    confidence = ``score``, 0 in the other cells (whose other channels are 0)."""
     rows, cols = grid_rc
     out = np.zeros((rows, cols, 5), np.float32)
     if len(center_px) == 0:
@@ -224,7 +225,8 @@ def grid(center_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, sco
     cw, ch = encoding.cell_size(grid_rc, image_size)
     col = np.clip(np.floor(center_px[:, 0] / cw), 0, cols - 1).astype(int)
     row = np.clip(np.floor(center_px[:, 1] / ch), 0, rows - 1).astype(int)
-    for k in np.argsort(-np.asarray(distance_m), kind="stable"):  # the nearest written last wins
+    key = np.asarray(score, np.float64) if strongest else -np.asarray(distance_m, np.float64)
+    for k in np.argsort(key, kind="stable"):  # the one written last wins
         out[row[k], col[k]] = (score[k], center_px[k, 0] / cw - col[k], center_px[k, 1] / ch - row[k],
                                distance_m[k], yaw_rad[k])
     return out
@@ -286,3 +288,42 @@ def explained(net_pred: np.ndarray, corners_px: np.ndarray, distance_m: np.ndarr
         meets = (lo[0] < x0 + cw) & (hi[0] > x0) & (lo[1] < y0 + ch) & (hi[1] > y0)
         out |= meets & (np.abs(d_net - d) <= distance_tol * d)
     return out
+
+
+def explained_points(xy_px: np.ndarray, distance_m: np.ndarray, corners_px: np.ndarray, gate_distance_m: np.ndarray,
+                     distance_tol: float = 0.5) -> np.ndarray:
+    """Which detected gate centres ``xy_px (m, 2)`` (with their ``distance_m (m,)``, the
+    centre head's) a corner gate accounts for: ``(m,)`` bool. A centre is explained by a gate
+    (``corners_px (n, 4, 2)``, as its pose projects them, and its ``gate_distance_m (n,)``) when it
+    lies in the bounding box of the gate's corners and its distance is within ``distance_tol``
+    (relative) of the gate's: the rule of :func:`explained` for a point instead of a cell (the
+    distance test keeps a farther gate seen through a near gate's opening)."""
+    if not distance_tol > 0:
+        raise ValueError(f"distance_tol must be > 0, got {distance_tol}")
+    xy = np.asarray(xy_px, np.float64).reshape(-1, 2)
+    d = np.asarray(distance_m, np.float64).reshape(-1)
+    corners = np.asarray(corners_px, np.float64).reshape(-1, 4, 2)
+    dg = np.asarray(gate_distance_m, np.float64).reshape(-1)
+    if len(xy) == 0 or len(corners) == 0:
+        return np.zeros(len(xy), bool)
+    lo, hi = corners.min(1), corners.max(1)  # (n, 2)
+    inside = np.all((xy[:, None] >= lo[None]) & (xy[:, None] <= hi[None]), -1)  # (m, n)
+    close = np.abs(d[:, None] - dg[None]) <= distance_tol * dg[None]
+    return np.any(inside & close, 1)
+
+
+def centre_yaw(xy_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, score: np.ndarray,
+               box_px: np.ndarray, gate_distance_m: np.ndarray, min_score: float = 0.3):
+    """The centre head's yaw for each gate of one image, as :func:`gatenet_yaw` takes GateNet's:
+    the yaw of the strongest centre (``xy_px (m, 2)``, ``distance_m``, ``yaw_rad``, ``score (m,)``)
+    that the gate (``box_px (n, 4)``, ``gate_distance_m (n,)``) explains (:func:`explained_points`),
+    if its score is above ``min_score``. Returns ``(yaw (n,), found (n,) bool)``."""
+    box = np.asarray(box_px, np.float64).reshape(-1, 4)
+    yaw, found = np.zeros(len(box)), np.zeros(len(box), bool)
+    score = np.asarray(score, np.float64).reshape(-1)
+    for k in range(len(box)):
+        ex = explained_points(xy_px, distance_m, box_quads(box[k:k + 1]), np.asarray(gate_distance_m).reshape(-1)[k:k + 1])
+        s = np.where(ex, score, -np.inf)
+        if len(s) and s.max() > min_score:
+            yaw[k], found[k] = float(np.asarray(yaw_rad).reshape(-1)[np.argmax(s)]), True
+    return yaw, found
