@@ -102,3 +102,77 @@ def test_corner_table_scores_both_shipped_detectors_on_the_same_cells(fresh, tmp
     assert "--gatenet-threshold must be in (0, 1)" in capsys.readouterr().err
     assert corner_table.main(["--data", str(fresh), "--scan-gatenet-thresholds", "0.7,x"]) == 2
     assert "--scan-gatenet-thresholds takes numbers" in capsys.readouterr().err
+
+
+CENTRES = SHIPPED.parent / "corners-centres-synth10k"
+
+
+def test_shipped_centre_unet_fuses_alone_on_a_fresh_seed(fresh, tmp_path, capsys):
+    """The corner UNet with the centre head (5,000 oneDNN steps on data/corners10k-s3), by name:
+    small; with ``--residual centres`` corner_table fuses its corner gates and its own centre
+    peaks, no GateNet in the loop. On the 60 fresh images the centre head alone is a precise
+    detector and the fused one finds more gates than the corners alone (test split of
+    synth10k-s0: centres P 0.97 / R 0.76, corners 0.92 / 0.86, fused at 0.45 0.90 / 0.91)."""
+    import json
+
+    from experiments import corner_table
+    from gatejax.corners import checkpoint as cck
+
+    size = sum(p.stat().st_size for p in CENTRES.rglob("*") if p.is_file())
+    assert size < 1_000_000
+    _, config, step, _ = cck.load("corners-centres-synth10k")
+    assert step == 5000 and config.centre_head == 1 and config.image_size == (160, 120)
+    out = tmp_path / "c.json"
+    assert corner_table.main(["--data", str(fresh), "--split", "all", "--two-corners", "--corners",
+                              "corners-centres-synth10k", "--residual", "centres", "--gatenet-threshold", "0.45",
+                              "--scan-gatenet-thresholds", "0.3,0.45,0.7", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| centres |" in printed and "placed with the centre head's yaw" in printed
+    assert "fused at each centre threshold" in printed
+    result = json.loads(out.read_text())
+    assert result["residual"] == "centres"
+    t = {k: v["overall"] for k, v in result["tables"].items()}
+    assert t["centres"]["precision"] > 0.85 and t["centres"]["recall"] > 0.5
+    assert t["fused"]["recall"] > t["corners"]["recall"] and t["fused"]["tp"] > t["corners"]["tp"]
+    assert t["fused"]["precision"] > 0.8 and t["fused"]["recall"] > 0.8
+    assert result["tables"]["fused"]["labels"]["single"]["e_c"] < 0.1
+    at03, at045, at07 = result["scan"]
+    assert at045["tp"] == t["fused"]["tp"] and at045["fp"] == t["fused"]["fp"]
+    assert at07["tp"] <= at045["tp"] <= at03["tp"] and at07["fp"] <= at045["fp"] <= at03["fp"]
+    # the corners-only UNet has no centre head to fuse
+    assert corner_table.main(["--data", str(fresh), "--residual", "centres"]) == 2
+    assert "needs a corner UNet with the centre head" in capsys.readouterr().err
+
+
+def test_corner_route_scores_every_kept_validation(fresh, tmp_path, capsys):
+    """benchmarks.corner_route on a run folder holding the shipped centre UNet as its one kept
+    validation: the threshold pick, the run's recorded time beside it, JSON and plot; bad input
+    is refused in one line."""
+    import json
+    import shutil
+
+    from benchmarks import corner_route
+
+    run = tmp_path / "run"
+    shutil.copytree(CENTRES / "5000", run / "validations" / "5000" / "5000")
+    (run / "results.json").write_text(json.dumps({"validations": [{"step": 5000, "wall_s": 812.5, "cpu_s": 1200.0}]}))
+    out, png = tmp_path / "r.json", tmp_path / "r.png"
+    assert corner_route.main(["--run", str(run), "--data", str(fresh), "--split", "all", "--thresholds", "0.45,0.7",
+                              "--json", str(out), "--plot", str(png)]) == 0
+    printed = capsys.readouterr().out
+    assert "| 5000 | 812 | 1200 |" in printed
+    r = json.loads(out.read_text())
+    (p,) = r["points"]
+    assert p["step"] == 5000 and p["wall_s"] == 812.5 and [x["threshold"] for x in p["thresholds"]] == [0.45, 0.7]
+    assert p["best"]["threshold"] in (0.45, 0.7) and png.stat().st_size > 1000
+    assert (r["first_met"] is None) == (not p["best"]["met"])
+    # the pick: a row that meets the target wins over a better-balanced one that does not
+    ok = {"threshold": 0.5, "precision": 0.91, "recall": 0.90, "single": [0.04, 0.2, 0.05]}
+    unmet = {"threshold": 0.4, "precision": 0.95, "recall": 0.95, "single": [0.06, 0.2, 0.05]}
+    assert corner_route.pick([unmet, ok])["threshold"] == 0.5 and corner_route.pick([unmet])["met"] is False
+    assert corner_route.main(["--run", str(run), "--thresholds", "1.5"]) == 2
+    assert "--thresholds must be" in capsys.readouterr().err
+    plain = tmp_path / "plain"
+    shutil.copytree(CORNERS / "10000", plain / "10000")
+    assert corner_route.main(["--run", str(plain), "--data", str(fresh)]) == 2
+    assert "without the centre head" in capsys.readouterr().err

@@ -1,0 +1,189 @@
+"""Time to accuracy of the one-network route: the corner UNet with its centre head, fused alone.
+
+    python -m benchmarks.corner_route --run runs/centres-5000 [--data data/synth10k-s0] [--split val]
+                                      [--thresholds 0.3,0.4,0.5,0.6,0.7] [--json OUT] [--plot OUT.png]
+
+A corner UNet trained with ``python -m experiments.train_corners ... --centre-head 1
+--keep-validations`` keeps the inference checkpoint of every validation under
+``RUN/validations/<step>``. For each of them (and the run's last checkpoint) this scores the
+fused detector of ``python -m experiments.corner_table --residual centres --two-corners``
+(``gatejax.corners.fusion``): the corner gates (PnP) where the corners place a gate, the
+centre head's peaks that no corner gate explains elsewhere, counted above each centre
+threshold of ``--thresholds``, scored by ``gatejax.metrics`` at confidence 0.7 against
+GateNet's grid targets of the labels. No GateNet is in the loop. Each row
+gives the run's training wall and CPU time up to that validation (``RUN/results.json``:
+compilation and the validations included), the all-label precision / recall and the
+single-gate errors at the threshold that meets issue 13's target with the largest
+``min(P, R)`` (else the best ``min(P, R)``), and whether the target is met
+(``benchmarks.time_to_accuracy.TARGET``). Choose the threshold on ``--split val``, then score
+``--split test`` at it (``--thresholds T``).
+
+The training times are those the run recorded: they are idle-machine figures only if the
+run had the machine to itself (say so beside them; the load is not recorded by the run).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from benchmarks.time_to_accuracy import TARGET, THRESHOLD
+from gatejax import cli
+
+
+def checkpoints(run: Path) -> list[tuple[int, Path]]:
+    """``(step, path)`` of the kept validations of ``run`` and its last checkpoint, by step."""
+    found = {}
+    vals = run / "validations"
+    for p in sorted(vals.iterdir()) if vals.is_dir() else ():
+        if p.name.isdigit():
+            found[int(p.name)] = p
+    for p in run.iterdir():
+        if p.name.isdigit() and (p / "state").exists():
+            found.setdefault(int(p.name), p)
+    return sorted(found.items())
+
+
+def pick(rows: list[dict], target: dict = TARGET) -> dict:
+    """The threshold's row that meets ``target`` with the largest ``min(P, R)``, else the best ``min(P, R)``."""
+    def met(r):
+        s = r["single"]
+        return (all(v is not None and v == v and v <= target["single"][k] for k, v in zip(("e_c", "e_d", "e_theta"), s))
+                and r["precision"] >= target["all"]["precision"] and r["recall"] >= target["all"]["recall"])
+
+    scored = [{**r, "met": bool(met(r))} for r in rows]
+    key = lambda r: (r["met"], min(r["precision"], r["recall"]))  # noqa: E731
+    return max(scored, key=key)
+
+
+def plot(points: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    t = [p["wall_s"] / 60 for p in points]
+    axes[0].plot(t, [p["best"]["precision"] for p in points], "o-", label="precision")
+    axes[0].plot(t, [p["best"]["recall"] for p in points], "s-", label="recall")
+    axes[0].axhline(0.9, color="grey", ls=":")
+    axes[0].set_xlabel("training wall time (min)")
+    axes[0].set_title("all labels (threshold chosen per point)")
+    axes[0].legend()
+    for k, name, limit in ((0, "E_c (cells)", 0.05), (1, "E_d (m)", 0.25), (2, "E_θ (rad)", 0.08)):
+        axes[1].plot(t, [p["best"]["single"][k] / limit for p in points], "o-", label=f"{name} / {limit:g}")
+    axes[1].axhline(1.0, color="grey", ls=":")
+    axes[1].set_xlabel("training wall time (min)")
+    axes[1].set_title("single gate, relative to the target")
+    axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@cli.guard
+def main(argv=None) -> int:
+    ap = cli.Parser(prog="python -m benchmarks.corner_route", description=__doc__.split("\n\n")[0],
+                    formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+                    epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--run", type=Path, required=True, help="a train_corners run folder (--centre-head 1)")
+    ap.add_argument("--data", type=Path, default=Path("data/synth10k-s0"), help="dataset scored (default data/synth10k-s0)")
+    ap.add_argument("--split", default="val", choices=("train", "val", "test", "all"))
+    ap.add_argument("--thresholds", default="0.3,0.4,0.5,0.6,0.7", metavar="T1,T2,...",
+                    help="centre-peak thresholds for the gates the corners miss (default 0.3,0.4,0.5,0.6,0.7)")
+    ap.add_argument("--json", type=Path, default=None, help="write the points as JSON here")
+    ap.add_argument("--plot", type=Path, default=None, help="draw P / R and the single-gate errors against time here")
+    args = ap.parse_args(argv)
+    try:
+        ts = [float(v) for v in args.thresholds.split(",") if v.strip()]
+    except ValueError:
+        raise cli.UsageError(f"--thresholds takes numbers separated by commas, got {args.thresholds!r}") from None
+    if not ts or not all(0.0 < v < 1.0 for v in ts):
+        raise cli.UsageError("--thresholds must be one or more values in (0, 1)")
+    if not args.run.is_dir():
+        raise cli.UsageError(f"--run {args.run} is not a folder")
+    points_at = checkpoints(args.run)
+    if not points_at:
+        raise cli.UsageError(f"{args.run} holds no corner checkpoint (RUN/<step> or RUN/validations/<step>)")
+    import numpy as np
+
+    from gatejax import fisheye, metrics
+    from gatejax import train as T
+    from gatejax.corners import checkpoint as cck
+    from gatejax.corners import driver as cdrv
+    from gatejax.corners import fusion
+    from gatejax.data import splits
+
+    if min(ts) < fusion.CENTRE_FLOOR:
+        raise cli.UsageError(f"--thresholds must be >= {fusion.CENTRE_FLOOR} (the centre peaks decoded)")
+    results = json.loads((args.run / "results.json").read_text()) if (args.run / "results.json").exists() else {}
+    timing = {int(v["step"]): v for v in results.get("validations", [])}
+    _, config, _, _ = cck.load(points_at[-1][1])
+    if not config.centre_head:
+        raise cli.UsageError(f"{args.run} was trained without the centre head (train_corners --centre-head 1)")
+    if not args.data.is_dir():
+        raise cli.UsageError(f"--data {args.data} does not exist")
+    grid, size = tuple(config.train.grid), tuple(config.image_size)
+    data = splits.load_data(args.data, size)
+    idx = data.split(args.split)
+    if len(idx) == 0:
+        raise cli.UsageError(f"the {args.split} split of {args.data} is empty")
+    ds = data.ds
+    camera = ds.camera or fisheye.authors_camera(size)
+    target = np.asarray(T.encode_batch({k: getattr(ds, k)[idx] for k in ("center_px", "distance_m", "yaw_rad", "mask")},
+                                       grid, size))
+    scene = ds.scene[idx]
+    print(f"the one-network route of {args.run} on {args.data} ({args.split}, {len(idx)} images), centre thresholds "
+          f"{ts}; {len(points_at)} checkpoints", flush=True)
+    points = []
+    for step, path in points_at:
+        variables, cconf, _, _ = cck.load(path)
+        outs = cdrv.predict(variables, cconf.arch, ds.images[idx])
+        f = fusion.fuse(cdrv.detect(outs, cconf), camera, grid, size, 2, "centres",
+                        centres=fusion.centre_peaks(outs, cconf.stride, cconf.max_peaks))
+        rows = []
+        for t in ts:
+            m = metrics.evaluate(fusion.combine(f, t)[1], target, scene, THRESHOLD)
+            single, o = m["labels"].get("single", {}), m["overall"]
+            rows.append({"threshold": t, "precision": o["precision"], "recall": o["recall"], "tp": o["tp"],
+                         "fp": o["fp"], "single": [single.get(k, float("nan")) for k in ("e_c", "e_d", "e_theta")]})
+        v = timing.get(step, {})
+        point = {"step": step, "checkpoint": str(path), "wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s"),
+                 "thresholds": rows, "best": pick(rows, TARGET)}
+        points.append(point)
+        b = point["best"]
+        print(f"step {step}: threshold {b['threshold']:g}  P {b['precision']:.3f} R {b['recall']:.3f}  single "
+              f"{b['single'][0]:.3f} / {b['single'][1]:.3f} m / {b['single'][2]:.3f}"
+              + ("  target met" if b["met"] else ""), flush=True)
+    fmt = lambda v, d=0: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
+    print("\n| step | train wall s | CPU s | centre threshold | all P | all R | single E_c | E_d (m) | E_θ | target |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    for p in points:
+        b = p["best"]
+        print(f"| {p['step']} | {fmt(p['wall_s'])} | {fmt(p['cpu_s'])} | {b['threshold']:g} | {b['precision']:.3f} | "
+              f"{b['recall']:.3f} | {b['single'][0]:.3f} | {b['single'][1]:.3f} | {b['single'][2]:.3f} | "
+              f"{'met' if b['met'] else 'not met'} |")
+    first = next((p for p in points if p["best"]["met"]), None)
+    print("\n" + (f"target first met at step {first['step']} ({fmt(first['wall_s'])} s of training, threshold "
+                  f"{first['best']['threshold']:g})" if first else "target not met at any kept validation"))
+    if args.json:
+        from gatejax.checkpoint import clean_json
+        from gatejax.machine import describe
+
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(clean_json({
+            "run": str(args.run), "data": str(args.data), "split": args.split, "target": TARGET, "thresholds": ts,
+            "machine": describe(), "points": points,
+            "first_met": None if first is None else {"step": first["step"], "wall_s": first["wall_s"],
+                                                     "threshold": first["best"]["threshold"]}}), indent=1) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot(points, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
