@@ -137,27 +137,20 @@ def test_config_and_arch_carry_the_centre_head():
 
 
 def drawn_batch(n, size, seed=0):
-    """Bright square frames on a dark noisy ground: corner labels and GateNet's (centre, distance, yaw)."""
-    rng = np.random.default_rng(seed)
-    w, h = size
-    images = rng.integers(0, 40, (n, h, w, 3)).astype(np.uint8)
-    corners = np.zeros((n, 1, 4, 2), np.float32)
-    for i in range(n):
-        side = rng.uniform(14, 22)
-        x0, y0 = rng.uniform(4, w - side - 5), rng.uniform(4, h - side - 5)
-        ix0, iy0, ix1, iy1 = (int(round(v)) for v in (x0, y0, x0 + side, y0 + side))
-        images[i, iy0 - 3:iy1 + 4, ix0 - 3:ix1 + 4] = 230
-        images[i, iy0:iy1 + 1, ix0:ix1 + 1] = rng.integers(0, 40, (iy1 - iy0 + 1, ix1 - ix0 + 1, 3))
-        corners[i, 0] = [[ix0, iy0], [ix1, iy0], [ix1, iy1], [ix0, iy1]]
+    """test_corners' drawn gates with GateNet's labels: centre, a distance from the side, a yaw."""
+    from tests.test_corners import drawn_batch as corner_batch
+
+    out = corner_batch(n, size, seed)
+    corners = out["corners_px"]
     side = corners[:, :, 1, 0] - corners[:, :, 0, 0]
-    return {"images": images, "corners_px": corners, "corner_visible": np.ones((n, 1, 4), bool),
-            "mask": np.ones((n, 1), bool), "center_px": corners.mean(2),
-            "distance_m": (30.0 / side).astype(np.float32), "yaw_rad": np.full((n, 1), 0.2, np.float32)}
+    return {**out, "center_px": corners.mean(2), "distance_m": (30.0 / side).astype(np.float32),
+            "yaw_rad": np.full((n, 1), 0.2, np.float32)}
 
 
 def test_tiny_overfit_learns_the_centres_with_the_corners():
-    """Four drawn gates, 60 Adam steps with the centre head: both losses fall by more than 5x
-    and the centres decode within 2 px of the labels, their distances within 15 %."""
+    """Four drawn gates, 60 Adam steps with the centre head: the centre, regression and corner
+    heatmap losses each fall by more than 5x, and the centres decode within 2 px of the
+    labels, their distances within 15 %."""
     size = (48, 40)
     cfg = CT.CornerConfig(depth=2, width=8, stride=2, image_size=size, sigma_px=1.5, paf_width_px=2.0, centre_head=1,
                           centre_sigma_px=2.0,
