@@ -19,7 +19,9 @@ single-gate errors at the threshold that meets issue 13's target with the larges
 ``--split test`` at it (``--thresholds T``).
 
 The training times are those the run recorded: they are idle-machine figures only if the
-run had the machine to itself (say so beside them; the load is not recorded by the run).
+run had the machine to itself. Runs since the load was recorded (``results.json``'s
+``segments``: each training process's steps, load average at its start and end, and the
+share of the machine's CPU time the hypervisor stole meanwhile) have it printed beside the table.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import json
 import sys
 from pathlib import Path
 
-from benchmarks.time_to_accuracy import TARGET, THRESHOLD
+from benchmarks.time_to_accuracy import TARGET, THRESHOLD, target_met
 from gatejax import cli
 
 
@@ -45,16 +47,15 @@ def checkpoints(run: Path) -> list[tuple[int, Path]]:
     return sorted(found.items())
 
 
-def pick(rows: list[dict], target: dict = TARGET) -> dict:
-    """The threshold's row that meets ``target`` with the largest ``min(P, R)``, else the best ``min(P, R)``."""
+def pick(rows: list[dict]) -> dict:
+    """The threshold's row that meets :data:`TARGET` (``time_to_accuracy.target_met``) with the
+    largest ``min(P, R)``, else the one with the best ``min(P, R)``; with ``"met"`` added."""
     def met(r):
-        s = r["single"]
-        return (all(v is not None and v == v and v <= target["single"][k] for k, v in zip(("e_c", "e_d", "e_theta"), s))
-                and r["precision"] >= target["all"]["precision"] and r["recall"] >= target["all"]["recall"])
+        single = dict(zip(("e_c", "e_d", "e_theta"), r["single"]))
+        return target_met({"labels": {"single": single}, "precision": r["precision"], "recall": r["recall"]})
 
     scored = [{**r, "met": bool(met(r))} for r in rows]
-    key = lambda r: (r["met"], min(r["precision"], r["recall"]))  # noqa: E731
-    return max(scored, key=key)
+    return max(scored, key=lambda r: (r["met"], min(r["precision"], r["recall"])))
 
 
 def plot(points: list[dict], path: Path) -> None:
@@ -150,7 +151,7 @@ def main(argv=None) -> int:
                          "fp": o["fp"], "single": [single.get(k, float("nan")) for k in ("e_c", "e_d", "e_theta")]})
         v = timing.get(step, {})
         point = {"step": step, "checkpoint": str(path), "wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s"),
-                 "thresholds": rows, "best": pick(rows, TARGET)}
+                 "thresholds": rows, "best": pick(rows)}
         points.append(point)
         b = point["best"]
         print(f"step {step}: threshold {b['threshold']:g}  P {b['precision']:.3f} R {b['recall']:.3f}  single "
@@ -164,6 +165,13 @@ def main(argv=None) -> int:
         print(f"| {p['step']} | {fmt(p['wall_s'])} | {fmt(p['cpu_s'])} | {b['threshold']:g} | {b['precision']:.3f} | "
               f"{b['recall']:.3f} | {b['single'][0]:.3f} | {b['single'][1]:.3f} | {b['single'][2]:.3f} | "
               f"{'met' if b['met'] else 'not met'} |")
+    segments = results.get("segments", [])
+    for g in segments:
+        steal = g.get("steal_share")
+        print(f"training process, steps {g.get('from_step')}-{g.get('to_step')}: load {g.get('load_start', 0):.2f} -> "
+              f"{g.get('load_end', 0):.2f}, CPU steal " + ("n/a" if steal is None else f"{100 * steal:.1f} %"))
+    if not segments:
+        print("(the run recorded no load or steal: trained before gatejax.corners.driver wrote them)")
     first = next((p for p in points if p["best"]["met"]), None)
     print("\n" + (f"target first met at step {first['step']} ({fmt(first['wall_s'])} s of training, threshold "
                   f"{first['best']['threshold']:g})" if first else "target not met at any kept validation"))
@@ -174,7 +182,7 @@ def main(argv=None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(clean_json({
             "run": str(args.run), "data": str(args.data), "split": args.split, "target": TARGET, "thresholds": ts,
-            "machine": describe(), "points": points,
+            "machine": describe(), "segments": segments, "points": points,
             "first_met": None if first is None else {"step": first["step"], "wall_s": first["wall_s"],
                                                      "threshold": first["best"]["threshold"]}}), indent=1) + "\n")
         print(f"wrote {args.json}")

@@ -128,13 +128,10 @@ def main(argv=None) -> int:
     corner_pred, has, counts = f.corner_pred, f.has, f.counts
     if args.two_corners:
         print(f"two-corner gates placed with {'the centre head' if args.residual == 'centres' else 'GateNet'}'s yaw: "
-              f"{counts['two_corner_yaw_from_residual']} of {counts['two_corner_gates']}")
+              f"{counts['two_corner_yaw_from_residual']} of {counts['with'][2][0]}")
     centre_pred = f.centre_pred
 
-    def combine(t):
-        return fusion.combine(f, t)
-
-    hybrid, fused = combine(net_t)
+    hybrid, fused = fusion.combine(f, net_t)
     scene = ds.scene[idx]
 
     # the same cells
@@ -182,7 +179,7 @@ def main(argv=None) -> int:
               "single gate E_c / E_d / E_θ):\n")
         print("| threshold | all P | all R | single E_c | E_d (m) | E_θ |\n|---:|---:|---:|---:|---:|---:|")
         for t in scan:
-            tf = metrics.evaluate(combine(t)[1], target, scene, args.threshold)
+            tf = metrics.evaluate(fusion.combine(f, t)[1], target, scene, args.threshold)
             s, o = tf["labels"].get("single", {}), tf["overall"]
             scanned.append({"gatenet_threshold": t, "precision": o["precision"], "recall": o["recall"],
                             "tp": o["tp"], "fp": o["fp"],
@@ -198,8 +195,7 @@ def main(argv=None) -> int:
     fp_next = int((net_fp & near).sum())
     print(f"\nGateNet's false positives: {int(net_fp.sum())}, next to a gate cell: {fp_next}")
     print(f"(corner gates with {need} or more corners: {counts['corner_gates']}, solved: {counts['solved']}"
-          + "".join(f"; with {c}: {counts[('three' if c == 3 else 'two') + '_corner_gates']}, solved {v}"
-                    for c, v in counts["solved_with"].items()) + ")")
+          + "".join(f"; with {c}: {n}, solved {ok}" for c, (n, ok) in counts["with"].items() if c >= need) + ")")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(checkpoint.clean_json(
@@ -207,8 +203,8 @@ def main(argv=None) -> int:
              "threshold": args.threshold, "gatenet_threshold": net_t, "same_cells": same, "tables": tables,
              "corner_gates": counts["corner_gates"], "pnp_ok": counts["solved"],
              "three_corners": bool(args.three_corners), "two_corners": bool(args.two_corners),
-             "residual": args.residual, "three_corner_gates": counts["three_corner_gates"],
-             "two_corner_gates": counts["two_corner_gates"],
+             "residual": args.residual, "three_corner_gates": counts["with"][3][0],
+             "two_corner_gates": counts["with"][2][0],
              "gatenet_fp": int(net_fp.sum()), "gatenet_fp_next_to_gate": fp_next, "scan": scanned}),
             indent=1) + "\n")
         print(f"wrote {args.json}")

@@ -155,12 +155,15 @@ def test_corner_route_scores_every_kept_validation(fresh, tmp_path, capsys):
 
     run = tmp_path / "run"
     shutil.copytree(CENTRES / "5000", run / "validations" / "5000" / "5000")
-    (run / "results.json").write_text(json.dumps({"validations": [{"step": 5000, "wall_s": 812.5, "cpu_s": 1200.0}]}))
+    (run / "results.json").write_text(json.dumps({
+        "validations": [{"step": 5000, "wall_s": 812.5, "cpu_s": 1200.0}],
+        "segments": [{"from_step": 0, "to_step": 5000, "load_start": 1.5, "load_end": 2.25, "steal_share": 0.1}]}))
     out, png = tmp_path / "r.json", tmp_path / "r.png"
     assert corner_route.main(["--run", str(run), "--data", str(fresh), "--split", "all", "--thresholds", "0.45,0.7",
                               "--json", str(out), "--plot", str(png)]) == 0
     printed = capsys.readouterr().out
     assert "| 5000 | 812 | 1200 |" in printed
+    assert "steps 0-5000: load 1.50 -> 2.25, CPU steal 10.0 %" in printed
     r = json.loads(out.read_text())
     (p,) = r["points"]
     assert p["step"] == 5000 and p["wall_s"] == 812.5 and [x["threshold"] for x in p["thresholds"]] == [0.45, 0.7]

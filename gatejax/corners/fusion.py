@@ -119,10 +119,9 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
         left = [~cg.explained_points(c.xy_px, c.distance_m, cg.box_quads(q["box_px"][ks]), q["distance_m"][ks])
                 if ks else np.ones(len(c.score), bool) for c, ks in zip(centres, per_image)]
         source = centre_grid(left)
-    counts = {"corner_gates": len(whole), "solved": int(q["ok"].sum()),
-              "three_corner_gates": int((q["corners"] == 3).sum()), "two_corner_gates": int((q["corners"] == 2).sum()),
-              "two_corner_yaw_from_residual": yaw_placed,
-              "solved_with": {c: int(q["ok"][q["corners"] == c].sum()) for c in (3, 2) if c >= min_corners}}
+    counts = {"corner_gates": len(whole), "solved": int(q["ok"].sum()), "two_corner_yaw_from_residual": yaw_placed,
+              # gates with exactly 3 / 2 corners: (found, solved)
+              "with": {c: (int((q["corners"] == c).sum()), int(q["ok"][q["corners"] == c].sum())) for c in (3, 2)}}
     return Fusion(corner_pred, has, source, gone, residual == "centres", centre_pred, counts)
 
 

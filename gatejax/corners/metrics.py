@@ -111,14 +111,11 @@ def centre_cells(centres_xy_px: list[np.ndarray], center_px: np.ndarray, mask: n
     gate (``center_px (N, G, 2)``, ``mask (N, G)``) its cell, both by the encoder's rule (a
     centre outside the image in the nearest border cell). Returns ``centre_precision``,
     ``centre_recall`` (NaN with nothing to count) and ``centre_tp`` / ``fp`` / ``fn``."""
-    rows, cols = grid
-    cw, ch = image_size[0] / cols, image_size[1] / rows
+    from gatejax.encoding import gate_cells  # the encoder's own cell rule
 
     def cells(xy):
-        xy = np.asarray(xy, np.float64).reshape(-1, 2)
-        c = np.clip(np.floor(xy[:, 0] / cw), 0, cols - 1).astype(int)
-        r = np.clip(np.floor(xy[:, 1] / ch), 0, rows - 1).astype(int)
-        return set(zip(r.tolist(), c.tolist()))
+        r, c, _, _ = gate_cells(np.asarray(xy, np.float32).reshape(-1, 2), tuple(grid), tuple(image_size))
+        return set(zip(np.asarray(r).tolist(), np.asarray(c).tolist()))
 
     tp = fp = fn = 0
     for pred, c, m in zip(centres_xy_px, np.asarray(center_px), np.asarray(mask, bool)):
