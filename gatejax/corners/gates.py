@@ -43,11 +43,44 @@ GATE_FRAME_CORNERS = (GATE_INNER_M / 2) * np.array(
     [[0.0, 1.0, 1.0], [0.0, -1.0, 1.0], [0.0, -1.0, -1.0], [0.0, 1.0, -1.0]])
 
 
-def _solve(camera: fisheye.Camera, corners_px: jax.Array) -> pnp.PnPResult:
+# the solvers' batch sizes: a few gates, or chunks of many, so that each compiles twice at most
+_SMALL, _CHUNK = 8, 64
+
+
+def _bucket(n: int) -> int:
+    """The padded size for ``n`` gates: :data:`_SMALL`, else a multiple of :data:`_CHUNK`."""
+    return _SMALL if n <= _SMALL else -(-int(n) // _CHUNK) * _CHUNK
+
+
+def _pad(x: Any, size: int) -> np.ndarray:
+    """``x`` (numpy) with its first axis padded to ``size`` by repeating its last row (rows are
+    solved independently, so the padding never changes a real row's result; numpy, so that no
+    eager XLA op is compiled per shape)."""
+    x = np.asarray(x)
+    return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)]) if size > x.shape[0] else x
+
+
+def _batched(fn, n: int, *args):
+    """``fn(*args)`` over their first axis of ``n`` rows, padded to :func:`_bucket` and run in
+    chunks of :data:`_CHUNK` (arguments that are not per-row pass as ``(value,)``); numpy out."""
+    size = _bucket(n)
+    step = min(size, _CHUNK)
+    rows = [_pad(a, size) if not isinstance(a, tuple) else a for a in args]
+    parts = [fn(*[a[0] if isinstance(a, tuple) else a[s:s + step] for a in rows]) for s in range(0, size, step)]
+    return jax.tree_util.tree_map(lambda *v: np.concatenate([np.asarray(x) for x in v])[:n], *parts)
+
+
+def _solve_one(camera: fisheye.Camera, corners_px: jax.Array) -> pnp.PnPResult:
     world = jnp.asarray(GATE_FRAME_CORNERS, corners_px.dtype)[None]
-    seen = jnp.ones((1, 4), bool)
-    # one program for the whole batch of gates (callers pass every gate of a split at once)
-    return jax.jit(jax.vmap(lambda c: pnp.solve(camera, c[None], world, seen)))(corners_px)
+    return pnp.solve(camera, corners_px[None], world, jnp.ones((1, 4), bool))
+
+
+_solve_batch = jax.jit(jax.vmap(_solve_one, in_axes=(None, 0)))
+
+
+def _solve(camera: fisheye.Camera, corners_px: jax.Array) -> pnp.PnPResult:
+    # two programs (a few gates, a chunk of many), the camera an argument: shared by every call
+    return _batched(_solve_batch, corners_px.shape[0], (camera,), corners_px)
 
 
 # Gates stand upright and the drone flies nearly level: the renderer draws its pitch from
@@ -69,6 +102,64 @@ def _upright_rotation(theta: jax.Array, to_optical: jax.Array) -> jax.Array:
     return to_optical @ fisheye.rotation_matrix(z, theta[1], theta[2]).T @ fisheye.rotation_matrix(theta[0], z, z)
 
 
+def _upright_one(camera: fisheye.Camera, body: jax.Array, px: jax.Array, seen: jax.Array, prior: jax.Array,
+                 sigma: jax.Array):
+    """One gate of :func:`_solve_upright` (``body`` the mount's optical -> body rotation)."""
+    dtype = px.dtype
+    world = jnp.asarray(GATE_FRAME_CORNERS, dtype)
+    to_optical = body.T
+    chord = jnp.linalg.norm(world[:, None] - world[None], axis=-1)
+    tol = 1e-10 if jnp.finfo(dtype).bits > 32 else 1e-5
+    w = seen.astype(dtype)
+    n = jnp.sum(w)
+    rays, ray_ok = fisheye.pixel_rays(camera, px)
+    pair = w[:, None] * w[None] * (1.0 - jnp.eye(4, dtype=dtype))
+    half_angle = jnp.sqrt(jnp.maximum((1.0 - jnp.clip(rays @ rays.T, -1.0, 1.0)) / 2.0, 1e-12))
+    depth = jnp.sum(pair * chord / (2.0 * half_angle)) / jnp.maximum(jnp.sum(pair), 1.0)
+    mean_ray = body @ jnp.sum(rays * w[:, None], 0)
+    bearing = jnp.arctan2(mean_ray[1], mean_ray[0])
+    given = sigma > 0
+    facing = jnp.where(n <= 2, 1.0 / jnp.where(given, sigma, FACING_SIGMA_RAD), 0.0).astype(dtype)
+
+    def res(theta):
+        cam = world @ _upright_rotation(theta, to_optical).T + theta[3:]
+        r = ((fisheye.project(camera, cam) - px) * w[:, None]).reshape(-1)
+        centre = body @ theta[3:]
+        turn = theta[0] - jnp.arctan2(centre[1], centre[0])
+        turn = turn - 2 * jnp.pi * jnp.round(turn / (2 * jnp.pi))
+        off = theta[0] - prior
+        turn = jnp.where(given, off - jnp.pi * jnp.round(off / jnp.pi), turn)  # labels' yaw: modulo pi
+        return jnp.concatenate([r, theta[1:3] / TILT_SIGMA_RAD, (facing * turn)[None]])
+
+    def run(offset):
+        level = jnp.zeros(6, dtype).at[0].set(bearing + offset)  # the yaw, level, at the origin
+        rot = _upright_rotation(level, to_optical)
+        t0 = jnp.sum((depth * rays - world @ rot.T) * w[:, None], 0) / jnp.maximum(n, 1.0)
+        theta0 = level.at[3:].set(t0)
+        theta, cost, converged, _ = pnp.levenberg_marquardt(res, theta0, pnp.MAX_ITERATIONS, tol, 1.0 + depth)
+        return theta, jnp.where(converged & (theta[5] > 0), cost, jnp.inf)
+
+    thetas, costs = jax.vmap(run)(jnp.asarray(_YAW_STARTS, dtype))
+    best = jnp.argmin(costs)
+    theta = thetas[best]
+    rot, t = _upright_rotation(theta, to_optical), theta[3:]
+    upright = jnp.isfinite(costs[best]) & (jnp.max(jnp.abs(theta[1:3])) < MAX_TILT_RAD)
+    # three corners: the exact fit nearest the upright pose, if it stays upright
+    pose, _, converged, _ = pnp.refine(camera, px, world, w, pnp.CameraPose(rot, t))
+    tilt = jnp.arccos(jnp.clip((body @ pose.rotation[:, 2])[2], -1.0, 1.0))
+    polish = (n >= 3) & converged & (tilt < MAX_TILT_RAD) & jnp.all(jnp.isfinite(pose.rotation)) \
+        & (pose.translation[2] > 0)
+    rot = jnp.where(polish, pose.rotation, rot)
+    t = jnp.where(polish, pose.translation, t)
+    err = jnp.linalg.norm(fisheye.project(camera, world @ rot.T + t) - px, axis=-1)
+    rms = jnp.sqrt(jnp.sum(w * err * err) / jnp.maximum(n, 1.0))
+    ok = upright & (n >= 2) & jnp.all(jnp.where(seen, ray_ok, True)) & (t[2] > 0) & jnp.isfinite(rms)
+    return rot, t, ok, rms
+
+
+_upright_batch = jax.jit(jax.vmap(_upright_one, in_axes=(None, None, 0, 0, 0, 0)))
+
+
 def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.Array,
                    mount: fisheye.Mount | None = None, yaw_prior: jax.Array | None = None,
                    yaw_sigma: jax.Array | None = None):
@@ -88,63 +179,11 @@ def _solve_upright(camera: fisheye.Camera, corners_px: jax.Array, present: jax.A
     translation, ok, rms_px)``; ``rms_px`` over the seen corners.
     """
     dtype = corners_px.dtype
-    world = jnp.asarray(GATE_FRAME_CORNERS, dtype)
     body = fisheye.mount_rotation(mount, dtype)  # optical -> body
-    to_optical = body.T
-    chord = jnp.linalg.norm(world[:, None] - world[None], axis=-1)
-    tol = 1e-10 if jnp.finfo(dtype).bits > 32 else 1e-5
-
-    def one(px, seen, prior, sigma):
-        w = seen.astype(dtype)
-        n = jnp.sum(w)
-        rays, ray_ok = fisheye.pixel_rays(camera, px)
-        pair = w[:, None] * w[None] * (1.0 - jnp.eye(4, dtype=dtype))
-        half_angle = jnp.sqrt(jnp.maximum((1.0 - jnp.clip(rays @ rays.T, -1.0, 1.0)) / 2.0, 1e-12))
-        depth = jnp.sum(pair * chord / (2.0 * half_angle)) / jnp.maximum(jnp.sum(pair), 1.0)
-        mean_ray = body @ jnp.sum(rays * w[:, None], 0)
-        bearing = jnp.arctan2(mean_ray[1], mean_ray[0])
-        given = sigma > 0
-        facing = jnp.where(n <= 2, 1.0 / jnp.where(given, sigma, FACING_SIGMA_RAD), 0.0).astype(dtype)
-
-        def res(theta):
-            cam = world @ _upright_rotation(theta, to_optical).T + theta[3:]
-            r = ((fisheye.project(camera, cam) - px) * w[:, None]).reshape(-1)
-            centre = body @ theta[3:]
-            turn = theta[0] - jnp.arctan2(centre[1], centre[0])
-            turn = turn - 2 * jnp.pi * jnp.round(turn / (2 * jnp.pi))
-            off = theta[0] - prior
-            turn = jnp.where(given, off - jnp.pi * jnp.round(off / jnp.pi), turn)  # labels' yaw: modulo pi
-            return jnp.concatenate([r, theta[1:3] / TILT_SIGMA_RAD, (facing * turn)[None]])
-
-        def run(offset):
-            level = jnp.zeros(6, dtype).at[0].set(bearing + offset)  # the yaw, level, at the origin
-            rot = _upright_rotation(level, to_optical)
-            t0 = jnp.sum((depth * rays - world @ rot.T) * w[:, None], 0) / jnp.maximum(n, 1.0)
-            theta0 = level.at[3:].set(t0)
-            theta, cost, converged, _ = pnp.levenberg_marquardt(res, theta0, pnp.MAX_ITERATIONS, tol, 1.0 + depth)
-            return theta, jnp.where(converged & (theta[5] > 0), cost, jnp.inf)
-
-        thetas, costs = jax.vmap(run)(jnp.asarray(_YAW_STARTS, dtype))
-        best = jnp.argmin(costs)
-        theta = thetas[best]
-        rot, t = _upright_rotation(theta, to_optical), theta[3:]
-        upright = jnp.isfinite(costs[best]) & (jnp.max(jnp.abs(theta[1:3])) < MAX_TILT_RAD)
-        # three corners: the exact fit nearest the upright pose, if it stays upright
-        pose, _, converged, _ = pnp.refine(camera, px, world, w, pnp.CameraPose(rot, t))
-        tilt = jnp.arccos(jnp.clip((body @ pose.rotation[:, 2])[2], -1.0, 1.0))
-        polish = (n >= 3) & converged & (tilt < MAX_TILT_RAD) & jnp.all(jnp.isfinite(pose.rotation)) \
-            & (pose.translation[2] > 0)
-        rot = jnp.where(polish, pose.rotation, rot)
-        t = jnp.where(polish, pose.translation, t)
-        err = jnp.linalg.norm(fisheye.project(camera, world @ rot.T + t) - px, axis=-1)
-        rms = jnp.sqrt(jnp.sum(w * err * err) / jnp.maximum(n, 1.0))
-        ok = upright & (n >= 2) & jnp.all(jnp.where(seen, ray_ok, True)) & (t[2] > 0) & jnp.isfinite(rms)
-        return rot, t, ok, rms
-
     n = corners_px.shape[0]
-    prior = jnp.zeros(n, dtype) if yaw_prior is None else jnp.asarray(yaw_prior, dtype)
-    sigma = jnp.zeros(n, dtype) if yaw_sigma is None else jnp.asarray(yaw_sigma, dtype)
-    return jax.jit(jax.vmap(one))(corners_px, present, prior, sigma)
+    prior = np.zeros(n, dtype) if yaw_prior is None else np.asarray(yaw_prior, dtype)
+    sigma = np.zeros(n, dtype) if yaw_sigma is None else np.asarray(yaw_sigma, dtype)
+    return tuple(_batched(_upright_batch, n, (camera,), (body,), corners_px, present, prior, sigma))
 
 
 def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | None = None,
@@ -173,6 +212,17 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
     seen = np.ones(corners.shape[:2], bool) if present is None else np.asarray(present, bool)
     if seen.shape != corners.shape[:2]:
         raise ValueError(f"present must be (n, 4) like corners_px, got {seen.shape}")
+    n = len(corners)
+    size = _bucket(n)
+    if 0 < n < size:  # padded with gates of no corner (never solved), so every shape is a bucket's
+        def pad(v):
+            v = np.asarray(v, np.float64)
+            return v if v.ndim == 0 else np.concatenate([v, np.repeat(v[-1:], size - n, axis=0)])
+
+        q = quantities(camera, pad(corners), mount, np.concatenate([seen, np.zeros((size - n, 4), bool)]),
+                       min_corners, None if yaw_prior is None else pad(yaw_prior),
+                       None if yaw_sigma is None else pad(yaw_sigma))
+        return {k: v[:n] for k, v in q.items()}
     if len(corners) == 0:
         z = np.zeros(0)
         return {"ok": z.astype(bool), "center_px": np.zeros((0, 2)), "distance_m": z, "yaw_rad": z, "rms_px": z,
@@ -185,7 +235,7 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
     rms = np.zeros(len(corners))
     full, few = count == 4, (count >= min_corners) & (count < 4)
     if full.any():
-        r = _solve(camera, jnp.asarray(corners[full], dtype))
+        r = _solve(camera, np.asarray(corners[full], dtype))
         rot[full], t[full] = np.asarray(r.pose.rotation, np.float64), np.asarray(r.pose.translation, np.float64)
         ok[full] = np.asarray(r.status) == pnp.Status.OK
         rms[full] = np.asarray(r.rms_px, np.float64)
@@ -193,7 +243,7 @@ def quantities(camera: fisheye.Camera, corners_px: Any, mount: fisheye.Mount | N
         px = np.where(seen[few][..., None], corners[few], 0.0)
         pri = None if yaw_prior is None else np.broadcast_to(np.asarray(yaw_prior, np.float64), count.shape)[few]
         sig = None if yaw_sigma is None else np.broadcast_to(np.asarray(yaw_sigma, np.float64), count.shape)[few]
-        r3, t3, ok3, rms3 = _solve_upright(camera, jnp.asarray(px, dtype), jnp.asarray(seen[few]), mount, pri, sig)
+        r3, t3, ok3, rms3 = _solve_upright(camera, np.asarray(px, dtype), seen[few], mount, pri, sig)
         rot[few], t[few], ok[few] = np.asarray(r3, np.float64), np.asarray(t3, np.float64), np.asarray(ok3)
         rms[few] = np.where(ok[few], np.asarray(rms3, np.float64), 0.0)
     rot = np.where(ok[:, None, None], rot, np.eye(3))
