@@ -126,7 +126,7 @@ def main(argv=None) -> int:
     if not args.data.is_dir():
         raise cli.UsageError(f"--data {args.data} does not exist")
     grid, size = tuple(config.train.grid), tuple(config.image_size)
-    data = splits.load_data(args.data, size)
+    data = splits.load_data(args.data, size, need_train=False)
     idx = data.split(args.split)
     if len(idx) == 0:
         raise cli.UsageError(f"the {args.split} split of {args.data} is empty")

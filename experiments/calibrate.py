@@ -3,7 +3,7 @@
     python -m experiments.calibrate --study intrinsics  --out runs/calibrate
     python -m experiments.calibrate --study mount       --out runs/calibrate
     python -m experiments.calibrate --study sensitivity --out runs/calibrate
-    python -m experiments.calibrate --study pipeline    --out runs/calibrate [--checkpoint CKPT]
+    python -m experiments.calibrate --study pipeline    --out runs/calibrate [--model NAME_OR_PATH]
     python -m experiments.calibrate --study all         --out runs/calibrate
 
 Each study prints its table and writes ``<study>.json`` and ``<study>_*.png`` into --out.
@@ -14,7 +14,7 @@ mount: intrinsics and the camera mount (Eq. 7 pitch and offset) jointly from a f
 sensitivity: d(back-projected world gate position)/d(calibration) over the image and
   distance; world error of a 1% intrinsic error and a 1-degree mount-pitch error.
 pipeline: a perturbed calibration fed through detections and the EKF gate map (oracle
-  detections, or a trained GateNet with --checkpoint; a checkpoint without a camera falls
+  detections, or a trained detector of any family with --model (--checkpoint); a checkpoint without a camera falls
   back to the authors' calibration scaled to its input size, and says so). With
   --checkpoint the filter uses the network's fitted noise (CKPT/detector_noise.json, from
   experiments.fit_detector_noise; --detector-noise oracle for the oracle's R), and the study
@@ -91,22 +91,24 @@ def pipeline_detector(args):
     if args.checkpoint is None:
         print("pipeline camera: the authors' calibration at 160x120 (oracle detections)")
         return tr.oracle_detector(fisheye.authors_camera((160, 120)), 1.0)
-    net = inference.load(args.checkpoint)
-    w, h = net.config.image_size
+    from gatejax import detectors
+
+    net = detectors.load(args.checkpoint)
+    w, h = net.image_size
+    print(net.describe())
     print(f"note: {net.camera_note}" if net.camera_note else f"pipeline camera: the checkpoint's, {w}x{h}")
     from gatejax import detector_noise as dn
     from gatejax.calibration_studies.pipeline import RATE_HZ
 
     # a bad noise file raises NoiseFileError, a user error (cli.user_errors): one line, exit 2
-    noise, name, warning = dn.for_checkpoint(args.checkpoint, net, args.detector_noise, None, RATE_HZ)
+    noise, name, warning = dn.for_checkpoint(net.path, net, args.detector_noise, None, RATE_HZ)
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"pipeline measurement noise: {name}")
-    radius, crowding = dn.crowding_for_checkpoint(args.checkpoint, args.detector_noise, args.no_crowding)
+    radius, crowding = dn.crowding_for_checkpoint(net.path, args.detector_noise, args.no_crowding)
     print(f"pipeline crowded detections: {crowding}")
-    return tr.network_detector(net.variables, net.config, net.camera,
-                               progress=lambda it: progress_bar(args.quiet)(it, desc="render+GateNet"),
-                               noise=noise, crowd_radius_px=radius)
+    return tr.model_detector(net, progress=lambda it: progress_bar(args.quiet)(it, desc=f"render+{net.family}"),
+                             noise=noise, crowd_radius_px=radius)
 
 
 # ------------------------------------------------------------------------------ plots
@@ -236,8 +238,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="flight frames (mount study, default 200)")
     ap.add_argument("--repeats", type=int, default=Config.repeats,
                     help="timing repeats (default 5)")
-    ap.add_argument("--checkpoint", type=Path, default=None,
-                    help="pipeline: a trained GateNet checkpoint (default: oracle detections)")
+    ap.add_argument("--model", "--checkpoint", dest="checkpoint", default=None, metavar="NAME_OR_PATH",
+                    help="pipeline: a trained detector of any family, by shipped name or path (default: oracle "
+                         "detections)")
     ap.add_argument("--detector-noise", default=None, metavar="FILE|oracle",
                     help="pipeline with --checkpoint: the filter's measurement noise, a file of "
                          "experiments.fit_detector_noise (default CKPT/detector_noise.json) or 'oracle'")

@@ -107,7 +107,7 @@ def main(argv=None) -> int:
                              "peaks decoded)")
     if tuple(cconf.image_size) != tuple(config.image_size):
         raise cli.UsageError(f"the corner detector's input {cconf.image_size} differs from GateNet's {config.image_size}")
-    data = splits.load_data(root, config.image_size)
+    data = splits.load_data(root, config.image_size, need_train=False)
     idx = data.split(args.split)
     if len(idx) == 0:
         raise cli.UsageError(f"the {args.split} split of {root} is empty")

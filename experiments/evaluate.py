@@ -1,15 +1,23 @@
-"""Evaluate a checkpoint: Table I of the paper (E_c, E_d, E_theta per scene), detection, fps.
+"""Evaluate a detector: Table I of the paper (E_c, E_d, E_theta per scene), detection, fps.
 
-    python -m experiments.evaluate --checkpoint checkpoints/NAME [--data DIR] [--split test]
-        [--threshold 0.7] [--by-distance] [--json OUT.json] [--markdown OUT.md]
+    python -m experiments.evaluate --model NAME_OR_PATH [--data DIR] [--split test]
+        [--threshold T] [--by-distance] [--json OUT.json] [--markdown OUT.md]
 
-``--checkpoint`` is a run folder (its ``best`` checkpoint), a ``best``/``latest`` or step
-folder, or an inference checkpoint. Without ``--data`` the dataset the run was trained on
-is used; when it no longer exists that is an error (never a silent switch to other data).
-Errors are Eq. 2 scored on ground-truth gate cells; detections are cells with confidence
-above the threshold (``gatejax.metrics``; ``gatejax.driver.assess``, as the sweep scores).
-Throughput is frames per second at batch 1 on this machine, counting resize (nearest, from
-the stored image size), normalisation, inference and decoding, as Table I's fps.
+``--model`` (also ``--checkpoint``) is any detector (``gatejax.detectors``): a shipped
+model's name (``python -m experiments.predict --list``), a run folder (its ``best``
+checkpoint), a ``best``/``latest`` or step folder, or an inference checkpoint, of any
+family. Without ``--data`` the dataset the model was trained on is used; when it no longer
+exists that is an error (never a silent switch to other data). Only the split scored is
+needed (a dataset with just a test split is fine). Errors are Eq. 2 scored on ground-truth
+gate cells; detections are cells with confidence above the threshold (the model's own by
+default; ``gatejax.metrics``, as the sweep scores). Throughput is frames per second at
+batch 1 on this machine, counting resize (nearest, from the stored image size),
+normalisation, inference and decoding (for the corner families also the grouping and PnP),
+as Table I's fps. The Eq. 1 loss is reported for GateNet only.
+
+The report goes to ``--json`` (and ``--markdown``, default the JSON path with ``.md``);
+by default into a run folder's own folder, and for a shipped model into
+``runs/eval/<name>-<split>.json`` (a shipped model's folder is never written).
 """
 
 from __future__ import annotations
@@ -21,41 +29,81 @@ from pathlib import Path
 from gatejax import cli
 
 
+def default_json(det, split: str) -> Path:
+    """Where the report goes without ``--json``: beside a run's checkpoint, never into a shipped model."""
+    from gatejax import detectors
+
+    if detectors.is_shipped(det.path):
+        return Path("runs") / "eval" / f"{Path(det.name).name}-{split}.json"
+    ckpt = det.path
+    own = (ckpt / "best").is_dir() or (ckpt / "latest").is_dir() or any(
+        p.name.isdigit() and p.is_dir() for p in ckpt.iterdir())  # a run folder or an inference checkpoint
+    return (ckpt if own else ckpt.parent) / f"eval-{split}.json"
+
+
+def detector_fps(det, frames, repeats: int) -> dict:
+    """Frames per second of ``det.detect`` one frame at a time (after a warm-up of five)."""
+    import time
+
+    for frame in frames[:5]:
+        det.detect(frame)
+    t0 = time.perf_counter()
+    for i in range(repeats):
+        det.detect(frames[i % len(frames)])
+    dt = time.perf_counter() - t0
+    return {"fps": repeats / dt, "frames": repeats, "batch": 1,
+            "source_size": [int(frames[0].shape[1]), int(frames[0].shape[0])], "input_size": list(det.image_size)}
+
+
 @cli.guard
 def main(argv=None) -> int:
-    ap = cli.Parser(prog="python -m experiments.evaluate", description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, required=True, help="run folder, best/latest folder or step folder")
-    ap.add_argument("--data", type=Path, default=None, help="dataset folder (default: the one the run was trained on)")
+    ap = cli.Parser(prog="python -m experiments.evaluate", description=__doc__.splitlines()[0],
+                    formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+                    epilog=__doc__.split("\n\n", 1)[1])
+    cli.add_model_argument(ap)
+    ap.add_argument("--data", type=Path, default=None, help="dataset folder (default: the one the model was trained on)")
     ap.add_argument("--split", default="test", choices=("train", "val", "test", "all"))
-    ap.add_argument("--threshold", type=float, default=0.7, help="detection confidence threshold (default 0.7)")
-    ap.add_argument("--json", type=Path, default=None, help="JSON output (default CKPT_RUN/eval-SPLIT.json)")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="detection confidence threshold (default: the model's own, e.g. 0.7 for GateNet)")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="JSON output (default: RUN/eval-SPLIT.json; runs/eval/NAME-SPLIT.json for a shipped model)")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown output (default: the JSON path with .md)")
     ap.add_argument("--by-distance", action="store_true",
                     help="also print the errors per gate cell in bins of the true distance, with the yaw's "
                          "regression slope and sign flips (gatejax.metrics.by_distance)")
     ap.add_argument("--fps-frames", type=int, default=200, help="frames timed for the throughput (default 200)")
     args = ap.parse_args(argv)
-    if not 0.0 < args.threshold < 1.0:
+    if args.threshold is not None and not 0.0 < args.threshold < 1.0:
         raise cli.UsageError(f"--threshold must be in (0, 1), got {args.threshold}")
     if args.fps_frames < 1:
         raise cli.UsageError(f"--fps-frames must be >= 1, got {args.fps_frames}")
+    for f in (args.json, args.markdown):
+        if f is not None and f.is_dir():
+            raise cli.UsageError(f"{f} is a folder; give the file to write")
 
-    from gatejax import checkpoint, driver, model
+    import numpy as np
+
+    from gatejax import checkpoint, detectors, driver, metrics
+    from gatejax import train as T
+    from gatejax.data import splits
     from gatejax.inference import source_frames, throughput
     from gatejax.tables import format_tables
-    from gatejax.data import splits
 
-    state, config, meta = driver.load_for_eval(args.checkpoint)
+    det = detectors.load(args.model, args.threshold)
+    meta = det.meta
+    for f in (args.json, args.markdown):
+        if f is not None and detectors.is_shipped(f):
+            raise cli.UsageError(f"{f} is inside a shipped model's folder (checkpoints/); write elsewhere")
     data_root = args.data
     if data_root is None:
         saved = meta.get("data")
         if not saved:
-            raise cli.UsageError(f"{args.checkpoint} records no dataset; pass --data DIR")
+            raise cli.UsageError(f"{args.model} records no dataset; pass --data DIR")
         data_root = Path(saved)
         if not data_root.exists():
-            raise cli.UsageError(f"the dataset {data_root} that {args.checkpoint} was trained on does not exist "
+            raise cli.UsageError(f"the dataset {data_root} that {args.model} was trained on does not exist "
                                  "(here); pass --data DIR to evaluate on another copy")
-    data = splits.load_data(data_root, config.image_size)
+    data = splits.load_data(data_root, det.image_size, need_train=False)
     if args.data is None and meta.get("data_fingerprint") not in (None, data.fingerprint):
         print(f"warning: {data_root} changed since training (fingerprint {meta['data_fingerprint']} then, "
               f"{data.fingerprint} now)", file=sys.stderr)
@@ -63,30 +111,42 @@ def main(argv=None) -> int:
     if len(indices) == 0:
         raise cli.UsageError(f"the {args.split} split of {data_root} is empty")
 
-    result_tables, pred, target = driver.assess(state, data, indices, args.threshold, config.lambdas)
-    fps = throughput(state.variables, config, source_frames(data, indices), args.threshold, args.fps_frames)
+    frames = source_frames(data, indices)
+    if det.family == "gatenet":  # the training driver's own scoring, with the Eq. 1 loss
+        state = driver.inference_state(det.variables, det.config)
+        result_tables, pred, target = driver.assess(state, data, indices, det.threshold, det.config.lambdas)
+        fps = throughput(det.variables, det.config, frames, det.threshold, args.fps_frames)
+        loss = result_tables["loss"]
+    else:
+        pred = det.predict(data.ds.images[indices])
+        target = np.asarray(T.encode_batch(T.select(data.arrays, indices), det.grid, det.image_size))
+        result_tables = metrics.evaluate(pred, target, data.ds.scene[indices], det.threshold)
+        fps = detector_fps(det, frames, args.fps_frames)
+        loss = None
+    config = det.config.to_dict()
     result = {
-        "checkpoint": str(args.checkpoint), "step": int(state.step), "epoch": meta.get("epoch"),
+        "model": det.name, "family": det.family, "method": f"{det.family} ({Path(det.name).name})",
+        "checkpoint": str(det.path), "step": int(det.step), "epoch": meta.get("epoch"),
         "data": str(data_root), "data_fingerprint": data.fingerprint, "split": args.split,
-        "threshold": args.threshold, "params": model.count_params(state.params), "fps": fps,
-        "loss": result_tables["loss"], "overall": result_tables["overall"], "labels": result_tables["labels"],
-        "config": config.to_dict(),
+        "threshold": det.threshold, "params": det.params, "fps": fps,
+        "loss": loss, "overall": result_tables["overall"], "labels": result_tables["labels"],
+        "config": config, "settings": det.settings,
     }
+    if det.family == "gatenet":
+        result["method"] = "GateNet (gatejax)"
+    print(det.describe())
     print(format_tables(result, markdown=False))
     if args.by_distance:
         from gatejax.metrics import by_distance
         from gatejax.tables import format_by_distance
 
-        result["by_distance"] = by_distance(pred, target, threshold=args.threshold)
+        result["by_distance"] = by_distance(pred, target, threshold=det.threshold)
         print("\nErrors per gate cell by true distance (not Eq. 2: every gate cell counts once)")
         print(format_by_distance(result["by_distance"], markdown=False))
-    ckpt = args.checkpoint
-    own = (ckpt / "best").is_dir() or (ckpt / "latest").is_dir() or any(
-        p.name.isdigit() and p.is_dir() for p in ckpt.iterdir())  # a run folder or an inference checkpoint
-    run_dir = ckpt if own else ckpt.parent
-    json_path = args.json or run_dir / f"eval-{args.split}.json"
+    json_path = args.json or default_json(det, args.split)
     md_path = args.markdown or json_path.with_suffix(".md")
     json_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(checkpoint.clean_json(result), indent=1) + "\n")
     md_path.write_text(format_tables(result, markdown=True) + (
         "\nErrors per gate cell by true distance\n\n" + format_by_distance(result["by_distance"], markdown=True) + "\n"

@@ -1,6 +1,6 @@
 """Fit the EKF measurement noise of a trained GateNet to its own errors.
 
-    python -m experiments.fit_detector_noise --checkpoint CKPT [--data DIR] [--split val]
+    python -m experiments.fit_detector_noise --model NAME_OR_PATH [--data DIR] [--split val]
         [--estimator rms|robust] [--threshold T] [--out FILE]
 
 Runs the network on labelled images it was not trained on (default: the validation split
@@ -11,7 +11,7 @@ measured distance, the standard deviation of each raw output channel (centre x a
 pixels, distance, yaw; ``gatejax.detector_noise``). It prints the table (with the bias
 and the back-projected 3-D position error of each bin) and writes it to
 ``CKPT/detector_noise.json`` (``--out`` for another file), where ``experiments.track
---checkpoint CKPT`` and ``experiments.calibrate --study pipeline --checkpoint CKPT`` find
+--model NAME_OR_PATH`` and ``experiments.calibrate --study pipeline --checkpoint CKPT`` find
 it: the filter then uses R = diag(std^2) of the measured distance (camera model), carried
 through the back-projection's Jacobian for the world model.
 
@@ -51,8 +51,7 @@ def parse_args(argv=None):
     ap = cli.Parser(prog="python -m experiments.fit_detector_noise", description=__doc__.split("\n\n")[0],
                     formatter_class=argparse.RawDescriptionHelpFormatter,
                     epilog="\n\n".join(__doc__.split("\n\n")[2:]))
-    ap.add_argument("--checkpoint", type=Path, required=True,
-                    help="run folder, best/latest or step folder, or inference checkpoint")
+    cli.add_model_argument(ap)
     ap.add_argument("--data", type=Path, default=None,
                     help="labelled dataset (default: the one the checkpoint was trained on)")
     ap.add_argument("--split", default="val", choices=("val", "train"),
@@ -96,8 +95,6 @@ def parse_args(argv=None):
             ap.error(f"--edges: expected comma-separated numbers such as 0,2,5,inf, got {args.edges!r}")
         if len(args.edges) < 2 or any(b <= a for a, b in zip(args.edges, args.edges[1:])) or args.edges[0] < 0:
             ap.error(f"--edges must be at least two increasing values >= 0, got {args.edges}")
-    if not args.checkpoint.exists():
-        ap.error(f"checkpoint {args.checkpoint} does not exist")
     return args
 
 
@@ -108,24 +105,30 @@ def main(argv=None) -> int:
 
     import jax.numpy as jnp
 
-    from gatejax import checkpoint, detector_noise as dn, driver, ekf, inference
+    from gatejax import checkpoint, detector_noise as dn, detectors, driver, ekf
+    from gatejax import train as T
     from gatejax.data import splits
 
-    net = inference.load(args.checkpoint)
-    state, config, meta = driver.load_for_eval(args.checkpoint)
+    net = detectors.load(args.model)
+    meta = net.meta
+    if args.out is None and detectors.is_shipped(net.path):
+        raise cli.UsageError(f"{net.name} is a shipped model, whose folder is not written: pass --out FILE, then "
+                             "--detector-noise FILE to experiments.track / calibrate")
+    if args.out is not None and detectors.is_shipped(args.out):
+        raise cli.UsageError(f"--out {args.out} is inside a shipped model's folder (checkpoints/); write elsewhere")
     data_root = args.data
     if data_root is None:
         if not meta.get("data"):
-            raise cli.UsageError(f"{args.checkpoint} records no dataset; pass --data DIR")
+            raise cli.UsageError(f"{args.model} records no dataset; pass --data DIR")
         data_root = Path(meta["data"])
         if not data_root.exists():
-            raise cli.UsageError(f"the dataset {data_root} that {args.checkpoint} was trained on does not "
+            raise cli.UsageError(f"the dataset {data_root} that {args.model} was trained on does not "
                                  "exist (here); pass --data DIR")
-    threshold = float(config.threshold if args.threshold is None else args.threshold)
+    threshold = float(net.threshold if args.threshold is None else args.threshold)
     if net.camera_note:
         print(f"note: {net.camera_note}")
     t0 = time.time()
-    data = splits.load_data(data_root, config.image_size)
+    data = splits.load_data(data_root, net.image_size, need_train=False)
     indices = data.split(args.split)
     if len(indices) == 0:
         raise cli.UsageError(f"the {args.split} split of {data_root} is empty")
@@ -133,8 +136,12 @@ def main(argv=None) -> int:
             and args.split == "train"):
         print("warning: fitting on the split the network was trained on underestimates its errors",
               file=sys.stderr)
-    pred, target, _ = driver.predict(state, data, indices)
-    found = dn.matched_errors(pred, target, threshold, tuple(config.image_size), net.camera,
+    if net.family == "gatenet":  # the training driver's batches, as the network was validated
+        pred, target, _ = driver.predict(driver.inference_state(net.variables, net.config), data, indices)
+    else:
+        pred = net.predict(data.ds.images[indices], threshold)
+        target = np.asarray(T.encode_batch(T.select(data.arrays, indices), net.grid, net.image_size))
+    found = dn.matched_errors(pred, target, threshold, tuple(net.image_size), net.camera,
                               np.asarray(data.arrays["center_px"])[indices], np.asarray(data.arrays["mask"])[indices])
     edges = dn.DEFAULT_EDGES_M if args.edges is None else args.edges
     try:
@@ -143,8 +150,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         raise cli.UsageError(f"{data_root} {args.split} split: {e}") from None
     provenance = {
-        "checkpoint": str(args.checkpoint), "step": int(net.step), "grid": list(config.grid),
-        "image_size": list(config.image_size), "data": str(data_root), "data_fingerprint": data.fingerprint,
+        "checkpoint": str(args.model), "family": net.family, "step": int(net.step), "grid": list(net.grid),
+        "image_size": list(net.image_size), "data": str(data_root), "data_fingerprint": data.fingerprint,
         "split": args.split, "images": found["images"], "threshold": threshold, "estimator": args.estimator,
         "gate_cells": found["gate_cells"], "matched": found["matched"],
         "false_positive_cells": found["false_positive_cells"],
@@ -160,9 +167,9 @@ def main(argv=None) -> int:
         raise cli.UsageError(f"{data_root} {args.split} split: {e}") from None
     content["correlation"] = (None if args.flight_laps == 0 else
                               flight_correlation(args, net, dn.to_noise(bins), threshold))
-    out = args.out or dn.default_path(args.checkpoint)
+    out = args.out or dn.default_path(net.path)
 
-    print(f"fit_detector_noise: {args.checkpoint} (step {net.step}) on {data_root} {args.split} "
+    print(f"fit_detector_noise: {args.model} (step {net.step}) on {data_root} {args.split} "
           f"({found['images']} images, {time.time() - t0:.0f} s), threshold {threshold:g}, "
           f"estimator {args.estimator}")
     print(f"gate cells {found['gate_cells']}, detected {found['matched']} "
@@ -220,7 +227,7 @@ def flight_correlation(args, net, noise, threshold: float) -> dict:
 
     rate, speed = 50.0, 2.0
     flight = fl.fly(dn.calibration_track(args.flight_seed), args.flight_laps, speed, rate)
-    detector = tr.network_detector(net.variables, net.config, net.camera, threshold)
+    detector = tr.model_detector(net, threshold)
     poses = flight.poses()
     key = jnp.array([0, args.flight_seed], jnp.uint32)  # the render seed is the key's last word
     pred = np.asarray(detector.predict(key, jnp.asarray(flight.gates_true), poses))

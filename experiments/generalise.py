@@ -1,6 +1,6 @@
 """How a trained GateNet generalises: a fresh rendering seed and harder photometric settings.
 
-    python -m experiments.generalise --checkpoint CKPT [--seed 7] [--samples 1500]
+    python -m experiments.generalise --model NAME_OR_PATH [--seed 7] [--samples 1500]
         [--settings default,dark,blur,noise,hard] [--reference DIR] [--json OUT]
 
 Renders (once; cached under ``--cache``) ``--samples`` images of rendering seed ``--seed``
@@ -46,7 +46,7 @@ def parse_args(argv=None):
     ap = cli.Parser(prog="python -m experiments.generalise", description=__doc__.split("\n\n")[0],
                     formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
                     epilog="\n\n".join(__doc__.split("\n\n")[2:]))
-    ap.add_argument("--checkpoint", type=Path, required=True, help="run folder, step folder or inference checkpoint")
+    cli.add_model_argument(ap)
     ap.add_argument("--seed", type=int, default=7, help="rendering seed of the fresh images (default 7)")
     ap.add_argument("--samples", type=int, default=1500, help="images per setting (default 1500)")
     ap.add_argument("--settings", default=",".join(SETTINGS),
@@ -57,7 +57,8 @@ def parse_args(argv=None):
     ap.add_argument("--reference", type=Path, default=None,
                     help="also score this dataset (e.g. data/synth10k-s0), as the first column")
     ap.add_argument("--reference-split", default="test", choices=("train", "val", "test", "all"))
-    ap.add_argument("--threshold", type=float, default=0.7, help="detection confidence threshold (default 0.7)")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="detection confidence threshold (default: the model's own, 0.7 for GateNet)")
     ap.add_argument("--json", type=Path, default=None, help="write the numbers here as JSON")
     args = ap.parse_args(argv)
     names = [s.strip() for s in args.settings.split(",") if s.strip()]
@@ -67,10 +68,8 @@ def parse_args(argv=None):
     args.settings = ["default"] + [s for s in dict.fromkeys(names) if s != "default"]
     if not 10 <= args.samples <= 20000:
         ap.error(f"--samples must be in [10, 20000], got {args.samples}")
-    if not 0 < args.threshold < 1:
+    if args.threshold is not None and not 0 < args.threshold < 1:
         ap.error(f"--threshold must be in (0, 1), got {args.threshold}")
-    if not args.checkpoint.exists():
-        ap.error(f"checkpoint {args.checkpoint} does not exist")
     if args.reference is not None and not args.reference.exists():
         ap.error(f"--reference {args.reference} does not exist")
     return args
@@ -94,15 +93,26 @@ def rendered(args, name: str, size) -> Path:
     return root
 
 
-def score(state, config, root: Path, split: str, threshold: float) -> dict:
-    from gatejax import driver
+def score(det, root: Path, split: str, threshold: float) -> dict:
+    """Table I of detector ``det`` on ``split`` of ``root`` (GateNet through the training
+    driver's scoring, the other families through their grid)."""
+    import numpy as np
+
+    from gatejax import driver, metrics
+    from gatejax import train as T
     from gatejax.data import splits
 
-    data = splits.load_data(root, config.image_size)
+    data = splits.load_data(root, det.image_size, need_train=False)
     indices = data.split(split)
     if len(indices) == 0:
         raise cli.UsageError(f"the {split} split of {root} is empty")
-    result, _, _ = driver.assess(state, data, indices, threshold, config.lambdas)
+    if det.family == "gatenet":
+        result, _, _ = driver.assess(driver.inference_state(det.variables, det.config), data, indices, threshold,
+                                     det.config.lambdas)
+    else:
+        pred = det.predict(data.ds.images[indices], threshold)
+        target = np.asarray(T.encode_batch(T.select(data.arrays, indices), det.grid, det.image_size))
+        result = metrics.evaluate(pred, target, data.ds.scene[indices], threshold)
     return {"data": str(root), "split": split, "images": int(len(indices)), "overall": result["overall"],
             "labels": result["labels"]}
 
@@ -134,17 +144,18 @@ def table(columns: dict[str, dict], key: str, title: str, fmt: str) -> str:
 @cli.guard
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from gatejax import checkpoint, driver
+    from gatejax import checkpoint, detectors
 
-    state, config, _ = driver.load_for_eval(args.checkpoint)
+    det = detectors.load(args.model, args.threshold)
+    args.threshold = det.threshold
     columns: dict[str, dict] = {}
     if args.reference is not None:
-        columns["reference"] = score(state, config, args.reference, args.reference_split, args.threshold)
+        columns["reference"] = score(det, args.reference, args.reference_split, args.threshold)
     for name in args.settings:
-        root = rendered(args, name, config.image_size)
-        columns[name] = score(state, config, root, "all", args.threshold)
+        root = rendered(args, name, det.image_size)
+        columns[name] = score(det, root, "all", args.threshold)
         columns[name]["photometric"] = SETTINGS[name]
-    print(f"\ngeneralise: {args.checkpoint} (step {int(state.step)}), threshold {args.threshold:g}; "
+    print(f"\ngeneralise: {args.model} ({det.family}, step {int(det.step)}), threshold {args.threshold:g}; "
           f"settings on {args.samples} images of rendering seed {args.seed} (all of each set, the same "
           "scenes), change from default in brackets"
           + (f"; reference = {args.reference} {args.reference_split} split "
@@ -157,7 +168,7 @@ def main(argv=None) -> int:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(checkpoint.clean_json(
-            {"checkpoint": str(args.checkpoint), "step": int(state.step), "seed": args.seed,
+            {"checkpoint": str(args.model), "family": det.family, "step": int(det.step), "seed": args.seed,
              "samples": args.samples, "threshold": args.threshold, "columns": columns}), indent=1) + "\n")
         print(f"\nwrote {args.json}")
     return 0

@@ -92,7 +92,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="std (m) of the map error of the map-error ablation (yaw: 1 deg per 5 cm)")
     p.add_argument("--seed", type=int, default=0, help="of the noise, the drops and the map error")
     p.add_argument("--out", type=Path, default=Path("results/localise"), help="output folder")
-    p.add_argument("--corners-checkpoint", type=Path, default=None,
+    p.add_argument("--corners-checkpoint", "--model", dest="corners_checkpoint", default=None,
                    help="a corner-detector checkpoint (experiments.train_corners): also localise from its "
                         "corners on rendered frames (associated as --association says)")
     p.add_argument("--association", choices=("oracle", "predicted"), default="oracle",
@@ -245,7 +245,14 @@ def load_detector(args):
     """``(variables, config, step)`` of ``--corners-checkpoint``; UsageError for another input size."""
     from gatejax.corners import checkpoint as cck
 
-    variables, config, step, _ = cck.load(args.corners_checkpoint)
+    from gatejax import detectors
+
+    path = detectors.resolve(args.corners_checkpoint)
+    if detectors.family_of(path) == "gatenet":
+        raise cli.UsageError(f"{args.corners_checkpoint} is a GateNet model, which experiments.localise cannot serve "
+                             "(PnP needs a gate's corners): pass a corner model (corners-unet-synth10k, "
+                             "corners-centres-synth10k); GateNet maps gates with experiments.track")
+    variables, config, step, _ = cck.load(path)
     if tuple(config.image_size) != tuple(args.size):
         raise cli.UsageError(f"--corners-checkpoint {args.corners_checkpoint} takes {config.image_size[0]}x"
                              f"{config.image_size[1]} images, not --size {args.size[0]}x{args.size[1]}")

@@ -4,8 +4,9 @@ The track (``gatejax.flight.default_track``): 4 gates about 4.5 m apart at heigh
 1.4-2.1 m, flown in a loop at 2 m/s with camera frames at 50 Hz. The filters are seeded
 from a coarse map (the true gates plus ``--map-noise`` Gaussian error).
 
-Detections come either from a trained GateNet checkpoint (``--checkpoint``: every frame is
-rendered with ``gatejax.data.synthetic.ViewRenderer``, ~25 ms a frame) or, with
+Detections come either from a trained detector of any family (``--model NAME_OR_PATH``,
+also spelled ``--model``, ``gatejax.detectors``: every frame is rendered with
+``gatejax.data.synthetic.ViewRenderer``, ~25 ms a frame, and run through it) or, with
 ``--oracle-noise SIGMA``, from the ground truth plus noise (``SIGMA`` times a Table-I-like
 error: 1 px centre, 2 % distance, 0.03 rad yaw; 5 % misses; gates seen more than 75 deg
 edge-on are not detected), encoded into the network's output grid so both go through
@@ -41,7 +42,7 @@ re-learnt (``--table2 --trials 2 --laps 1``: 39/40 trials succeed without it, 16
 0.997). Use it on a static track with a detector that makes outliers.
 
 Measurement noise. The filter's default R (``gatejax.ekf.default_noise``: 2 px, 0.1 m, 0.08
-rad) is the oracle's. With ``--checkpoint`` the filter uses the noise fitted to that
+rad) is the oracle's. With ``--model`` the filter uses the noise fitted to that
 network's own errors, ``CKPT/detector_noise.json`` (``python -m experiments.fit_detector_noise
 --checkpoint CKPT``: per-channel stds against the measured distance on the validation split
 of its training data, and each channel's error correlation time on a calibration flight
@@ -52,13 +53,13 @@ script stops and says how to make it; ``--detector-noise oracle`` uses the oracl
 Crowded detections. A grid network reports one gate per cell, and where two gates meet in
 the image (on this track: the next gate seen through or beside the one ahead) its output
 blends them, with errors several times the usual and the same frame after frame. With
-``--checkpoint`` the filter fuses no detection that has two or more gates of the predicted
+``--model`` the filter fuses no detection that has two or more gates of the predicted
 map within the crowding radius of the noise file (fitted on the validation split by
 ``experiments.fit_detector_noise``; ``gatejax.ekf.crowded_detections``); the summary counts
 them. ``--no-crowding`` fuses them as before; a noise file without a radius, the oracle's
 R and oracle detections have none.
 
-With ``--checkpoint``, the frames are rendered through, and the detections back-projected
+With ``--model``, the frames are rendered through, and the detections back-projected
 with, the camera saved in the checkpoint; a checkpoint without one falls back to the
 authors' calibration scaled to the network input, and the script says so. The simulation,
 detectors, filter runs and scores are ``gatejax.flight`` / ``gatejax.track`` functions;
@@ -69,7 +70,7 @@ Examples::
     python -m experiments.track --oracle-noise 1.0
     python -m experiments.track --oracle-noise 1.0 --table2
     python -m experiments.track --oracle-noise 1.0 --outlier-prob 0.2 --innovation-gate 0.997
-    python -m experiments.track --checkpoint checkpoints/gatenet --laps 2
+    python -m experiments.track --model gatenet-3x4-synth40k --laps 2
 """
 
 from __future__ import annotations
@@ -114,12 +115,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         description="Gate mapping (per-gate EKF) on a simulated flight through a 4-gate track.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--checkpoint", type=Path, default=None,
-                     help="trained GateNet checkpoint (frames are rendered and run through it)")
+    src.add_argument("--model", "--checkpoint", dest="checkpoint", default=None, metavar="NAME_OR_PATH",
+                     help="a trained detector of any family, by shipped name (python -m experiments.predict "
+                          "--list) or path: frames are rendered and run through it")
     src.add_argument("--oracle-noise", type=float, default=None, metavar="SIGMA",
                      help="use ground truth plus SIGMA x (1 px, 2%% distance, 0.03 rad) noise "
                           "instead of a network (no rendering)")
-    p.add_argument("--model", choices=("world", "camera"), default="world",
+    p.add_argument("--measurement", choices=("world", "camera"), default="world",
                    help="EKF measurement model: back-projected world pose (linear) or raw "
                         "network output [cx, cy, d, yaw] (h = world->pixels, H = jacfwd(h))")
     p.add_argument("--innovation-gate", type=gate_prob, default=INNOVATION_GATE_DEFAULT,
@@ -159,16 +161,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="Table II: judge the estimate when the drone is this far before the gate")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.checkpoint in ("world", "camera"):
+        p.error(f"--model names the detector; the EKF measurement model is --measurement {args.checkpoint}")
     if args.checkpoint is None and args.oracle_noise is None:
-        p.error("no detector: pass --checkpoint PATH (a trained GateNet) or --oracle-noise SIGMA")
+        p.error("no detector: pass --model NAME_OR_PATH (a trained detector) or --oracle-noise SIGMA")
     if args.oracle_noise is not None and not (0 <= args.oracle_noise <= 20):
         p.error(f"--oracle-noise must be in [0, 20], got {args.oracle_noise}")
     if not 0 <= args.outlier_prob <= 1:
         p.error(f"--outlier-prob must be in [0, 1], got {args.outlier_prob}")
     if args.outlier_prob > 0 and args.checkpoint is not None:
         p.error("--outlier-prob is for oracle detections (--oracle-noise), not a checkpoint")
-    if args.checkpoint is not None and not args.checkpoint.exists():
-        p.error(f"checkpoint {args.checkpoint} does not exist")
     if args.no_crowding and args.checkpoint is None:
         p.error("--no-crowding is for a checkpoint's detections (--checkpoint); oracle detections have no "
                 "crowding rule")
@@ -213,17 +215,19 @@ def make_detector(args):
                                   noise=tr.OracleNoise(outlier_prob=args.outlier_prob))
     from gatejax import detector_noise as dn
 
-    net = inference.load(args.checkpoint)
-    w, h = net.config.image_size
+    from gatejax import detectors
+
+    net = detectors.load(args.checkpoint)
+    w, h = net.image_size
+    print(net.describe())
     print(f"note: {net.camera_note}" if net.camera_note else f"camera: the checkpoint's, {w}x{h}")
-    noise, args.noise_name = network_noise(args.checkpoint, net, args.detector_noise, args.threshold,
+    noise, args.noise_name = network_noise(net.path, net, args.detector_noise, args.threshold,
                                            None if args.no_noise_correlation else args.rate)
     print(f"measurement noise: {args.noise_name}")
-    crowd_radius, crowd_name = dn.crowding_for_checkpoint(args.checkpoint, args.detector_noise, args.no_crowding)
+    crowd_radius, crowd_name = dn.crowding_for_checkpoint(net.path, args.detector_noise, args.no_crowding)
     print(f"crowded detections: {crowd_name}")
-    return tr.network_detector(net.variables, net.config, net.camera, args.threshold,
-                               progress=progress_bar(args, "render+GateNet"), noise=noise,
-                               crowd_radius_px=crowd_radius)
+    return tr.model_detector(net, args.threshold, progress=progress_bar(args, f"render+{net.family}"), noise=noise,
+                             crowd_radius_px=crowd_radius)
 
 
 def network_noise(checkpoint: Path, net, choice: str | None, threshold: float | None,
@@ -245,7 +249,7 @@ def main_flight(args, detector):
     flight = fl.fly(gates, args.laps, args.speed, args.rate)
     cmap = fl.coarse_map(rng, gates, args.map_noise_std, args.map_yaw_std)
     t0 = time.time()
-    out, gates_true = tr.run_flights([flight], [cmap], detector, rate_hz=args.rate, model=args.model,
+    out, gates_true = tr.run_flights([flight], [cmap], detector, rate_hz=args.rate, model=args.measurement,
                                      position_std_m=args.map_noise_std, yaw_std_rad=args.map_yaw_std,
                                      seed=args.seed, innovation_gate_prob=args.innovation_gate)
     one = jax.tree_util.tree_map(lambda a: a[0], out)  # the only flight
@@ -281,7 +285,7 @@ def plots(args, flight, gates, cmap, out):
     ax[1].set_ylabel("yaw error (deg)")
     ax[1].set_xlabel("time (s); dotted: gate passed")
     ax[0].legend(ncol=5, fontsize=8)
-    ax[0].set_title(f"map error per gate ({args.model} model, {source_name(args)})")
+    ax[0].set_title(f"map error per gate ({args.measurement} model, {source_name(args)})")
     fig.tight_layout()
     fig.savefig(args.out / "map_error.png", dpi=120)
     plt.close(fig)
@@ -362,7 +366,7 @@ def gate_name(args):
 
 def source_name(args):
     if args.checkpoint is not None:
-        return f"GateNet {args.checkpoint}"
+        return f"detector {args.checkpoint}"
     return f"oracle sigma={args.oracle_noise:g}"
 
 
@@ -384,7 +388,7 @@ def table2_markdown(results, args) -> str:
     lines.append("")
     lines.append(f"Success: within {args.tol_m:g} m and {args.tol_deg:g} deg of the moved gate "
                  f"{args.check_before_m:g} m before reaching it; {source_name(args)}, "
-                 f"{args.model} model, outlier gate {gate_name(args)}, {args.trials} trials per cell, "
+                 f"{args.measurement} model, outlier gate {gate_name(args)}, {args.trials} trials per cell, "
                  f"seed {args.seed}.")
     return "\n".join(lines) + "\n"
 
@@ -396,7 +400,7 @@ def table2(args, detector) -> dict:
                                   rate_hz=args.rate, position_std_m=args.map_noise_std,
                                   yaw_std_rad=args.map_yaw_std)
     out, gates_true = tr.run_flights([t.flight for t in trials], [t.coarse_map for t in trials], detector,
-                                     rate_hz=args.rate, model=args.model, position_std_m=args.map_noise_std,
+                                     rate_hz=args.rate, model=args.measurement, position_std_m=args.map_noise_std,
                                      yaw_std_rad=args.map_yaw_std, seed=args.seed + 1,
                                      innovation_gate_prob=args.innovation_gate,
                                      progress=progress_bar(args, "Table II flights"))
@@ -412,7 +416,7 @@ def main(argv=None) -> int:
     args.map_yaw_std = 0.15
     args.innovation_chi2 = (None if args.innovation_gate is None else  # the threshold on d2
                             float(ekf.default_config(args.rate, args.innovation_gate).innovation_gate_chi2))
-    print(f"experiments.track: {source_name(args)}, model={args.model}, laps={args.laps}, "
+    print(f"experiments.track: {source_name(args)}, measurement={args.measurement}, laps={args.laps}, "
           f"speed={args.speed} m/s, rate={args.rate} Hz, map noise={args.map_noise} m, "
           f"outlier gate {gate_name(args)}, outliers={args.outlier_prob:g}, seed={args.seed}, "
           f"out={args.out}", flush=True)

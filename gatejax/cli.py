@@ -56,8 +56,10 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from gatejax.checkpoint import CheckpointError
     from gatejax.data.audr import DatasetError
     from gatejax.detector_noise import NoiseFileError
+    from gatejax.detectors.base import InputError
 
-    types: list[type[BaseException]] = [UsageError, CheckpointError, DatasetError, NoiseFileError, FileNotFoundError,
+    types: list[type[BaseException]] = [UsageError, CheckpointError, DatasetError, NoiseFileError, InputError,
+                                         FileNotFoundError,
                                          NotADirectoryError, IsADirectoryError, PermissionError]
     try:
         from gatejax.export import ExportError
@@ -105,6 +107,23 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # noqa: D401 - argparse API
         print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
         sys.exit(2)
+
+
+def add_model_argument(ap: argparse.ArgumentParser, required: bool = True, default: str | None = None,
+                       families: str = "any family") -> None:
+    """``--model NAME_OR_PATH`` (also spelled ``--checkpoint``): a shipped model's name
+    (``python -m experiments.predict --list``) or a checkpoint path, read by
+    :func:`gatejax.detectors.load`."""
+    ap.add_argument("--model", "--checkpoint", dest="model", required=required and default is None, default=default,
+                    metavar="NAME_OR_PATH",
+                    help=f"detector: a shipped model's name (python -m experiments.predict --list) or a checkpoint "
+                         f"path ({families})" + (f"; default {default}" if default else ""))
+
+
+def refuse_family(det, command: str, can: str) -> None:
+    """Raise the one-line :class:`UsageError` for a detector ``command`` cannot serve, naming the
+    model, its family and the command (``can``) that can."""
+    raise UsageError(f"{det.name} is a {det.family} model, which {command} cannot serve; {can}")
 
 
 # ----------------------------------------------------------------------------- TrainConfig flags

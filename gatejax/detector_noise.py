@@ -463,8 +463,11 @@ def for_checkpoint(checkpoint: str | Path, net, choice: str | None = None, thres
             f"{checkpoint} has no fitted detector noise ({path}); fit it with python -m "
             f"experiments.fit_detector_noise --checkpoint {checkpoint} (on validation data), "
             f"or pass --detector-noise oracle for the oracle's R")
-    noise, content = load(path, net.step, net.config.grid, net.config.image_size, rate_hz)
-    used = float(net.config.threshold if threshold is None else threshold)
+    grid = getattr(net, "grid", None) or net.config.grid  # a gatejax.detectors.Detector, or inference.load's
+    size = getattr(net, "image_size", None) or net.config.image_size
+    own = getattr(net, "threshold", None) or net.config.threshold
+    noise, content = load(path, net.step, grid, size, rate_hz)
+    used = float(own if threshold is None else threshold)
     warning = None
     if abs(used - float(content.get("threshold", used))) > 1e-9:
         warning = f"{path} was fitted at threshold {content['threshold']:g}; decoding at {used:g}"

@@ -16,7 +16,7 @@ def format_tables(result: dict, markdown: bool) -> str:
     """Table I's layout (method, #, fps, then E_c E_d E_theta per scene) and a detection table."""
     labels = list(result["labels"])
     title = [LABEL_TITLES.get(l, l) for l in labels]
-    row = ["GateNet (gatejax)", f"{result['params'] / 1000:.1f}K", f"{result['fps']['fps']:.0f}"]
+    row = [result.get("method", "GateNet (gatejax)"), f"{result['params'] / 1000:.1f}K", f"{result['fps']['fps']:.0f}"]
     for l in labels:
         g = result["labels"][l]
         row += [_f(g["e_c"]), _f(g["e_d"]), _f(g["e_theta"])]

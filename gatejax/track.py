@@ -6,7 +6,8 @@ The flight and the track are in :mod:`gatejax.flight`; the filter in :mod:`gatej
   :func:`oracle_detector` (the "network" that knows the truth: labels plus Table-I-like
   noise, encoded into the output grid with ``gatejax.encoding.encode``) or
   :func:`network_detector` (every frame rendered by ``gatejax.data.synthetic.ViewRenderer``
-  and run through a trained GateNet). Both decode with ``gatejax.encoding.decode``, so they
+  and run through a trained GateNet; :func:`model_detector` the same for a detector of any
+  family, ``gatejax.detectors``). All decode with ``gatejax.encoding.decode``, so they
   take the same path into the filter.
 * :func:`run_flights` -- detect and filter F flights as one batched (``vmap``) EKF run.
 * :func:`map_errors`, :func:`next_gate_errors`, :func:`flight_summary` -- how good the map is,
@@ -228,6 +229,35 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
         return jnp.asarray(np.concatenate(preds))
 
     return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera), noise,
+                    float(crowd_radius_px))
+
+
+def model_detector(det, threshold: float | None = None, progress: Callable[..., Iterable] = _no_progress,
+                   batch: int = 64, noise: Any = None, crowd_radius_px: float = 0.0) -> Detector:
+    """Any trained detector (``gatejax.detectors.Detector``, of any family) on rendered frames,
+    as :func:`network_detector` runs GateNet: the frames rendered through the detector's camera,
+    its grid (``Detector.predict``) decoded at ``threshold`` (default: the detector's)."""
+    from gatejax.data.synthetic import ViewRenderer
+
+    camera = det.camera
+    threshold = float(det.threshold if threshold is None else threshold)
+    renderer = ViewRenderer(camera)
+
+    def predict(key, gates_true, poses):
+        seed = int(key[-1])
+        pos = np.asarray(poses.position_m)
+        ypr = np.stack([np.asarray(poses.yaw_rad), np.asarray(poses.pitch_rad), np.asarray(poses.roll_rad)], -1)
+        gates_true = np.asarray(gates_true)
+        preds, frames = [], []
+        for t in progress(range(len(pos))):
+            frames.append(renderer.render(pos[t], ypr[t], [(g[:3], g[3]) for g in gates_true[t]],
+                                          seed=seed, frame=t))
+            if len(frames) == batch or t == len(pos) - 1:
+                preds.append(det.predict(np.stack(frames), threshold))
+                frames = []
+        return jnp.asarray(np.concatenate(preds))
+
+    return Detector(camera, tuple(det.grid), threshold, predict, make_decoder(threshold, camera), noise,
                     float(crowd_radius_px))
 
 

@@ -138,7 +138,7 @@ def run(cfg: Config, detector: tr.Detector, progress: Progress = no_progress) ->
                            *[float(np.mean([r[i] for r in draw_rows])) for i in range(1, 6)]])
         table_rows.append([f"{post} posterior (worst draw)",
                            *max(draw_rows, key=lambda r: r[1])[1:]])
-    source = (f"GateNet checkpoint {cfg.checkpoint}" if network else
+    source = (f"detector {cfg.checkpoint}" if network else
               "oracle detections (truth + 1 px / 2% / 0.03 rad noise, 5% misses; no trained "
               "checkpoint used)")
     text = format_table(

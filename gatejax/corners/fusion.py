@@ -11,7 +11,8 @@ from a *residual* source:
   its pose projects them, GateNet's distance within 50 %);
 * ``"centres"``: the corner UNet's own centre head (:func:`~gatejax.corners.decode.centres`),
   its peaks that no corner gate explains (:func:`~gatejax.corners.gates.explained_points`),
-  gridded: the fused detector is then one network.
+  gridded: the fused detector is then one network;
+* ``"none"``: the corner gates alone (a UNet without the centre head, on its own).
 
 A two-corner gate (``min_corners=2``) turns about its post: its yaw is taken from the
 residual source where the gate's first pose explains a detection (GateNet's cell or a centre
@@ -34,7 +35,7 @@ from gatejax.corners import gates as cg
 CENTRE_FLOOR = 0.1  # the centre peaks decoded (then counted above a threshold >= this): fixed, so that a
 # result at one threshold does not depend on which others were asked for (the two-corner yaw uses peaks > 0.3)
 GATENET_YAW_SIGMA_RAD = 0.35  # the prior on a two-corner gate's yaw from the residual's (chosen on val: 0.2 and 0.35 alike)
-RESIDUALS = ("gatenet", "centres")
+RESIDUALS = ("gatenet", "centres", "none")
 
 
 class Fusion(NamedTuple):
@@ -47,6 +48,7 @@ class Fusion(NamedTuple):
     binary: bool  # the source's confidence becomes 1 above the threshold (centres)
     centre_pred: np.ndarray | None  # every centre peak gridded (the centre head alone), if the UNet has one
     counts: dict  # corner gates with >= min_corners corners, solved, with 3 / 2 corners, two-corner yaws from the source
+    placed: list | None = None  # per image, the solved corner gates: (center_px (k, 2), corners_px (k, 4, 2), present (k, 4))
 
 
 def centre_peaks(outputs: np.ndarray, stride: int, max_peaks: int = 12) -> list:
@@ -81,7 +83,7 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
     if min_corners == 2 and len(whole):
         yaw, has_yaw = np.zeros(len(whole)), np.zeros(len(whole), bool)
         for k, (j, _, p) in enumerate(whole):
-            if q["ok"][k] and p.sum() == 2:
+            if q["ok"][k] and p.sum() == 2 and residual != "none":
                 if residual == "centres":
                     c = centres[j]
                     y, f = cg.centre_yaw(c.xy_px, c.distance_m, c.yaw_rad, c.score, q["box_px"][k:k + 1],
@@ -115,6 +117,8 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
                 gone[j] = cg.explained(net_pred[j], cg.box_quads(q["box_px"][ks]), q["distance_m"][ks],
                                        image_size) & ~has[j]
         source = net_pred
+    elif residual == "none":
+        source = np.zeros_like(corner_pred)
     else:  # the centre peaks no corner gate explains (in its box, at a similar distance)
         left = [~cg.explained_points(c.xy_px, c.distance_m, cg.box_quads(q["box_px"][ks]), q["distance_m"][ks])
                 if ks else np.ones(len(c.score), bool) for c, ks in zip(centres, per_image)]
@@ -122,7 +126,9 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
     counts = {"corner_gates": len(whole), "solved": int(q["ok"].sum()), "two_corner_yaw_from_residual": yaw_placed,
               # gates with exactly 3 / 2 corners: (found, solved)
               "with": {c: (int((q["corners"] == c).sum()), int(q["ok"][q["corners"] == c].sum())) for c in (3, 2)}}
-    return Fusion(corner_pred, has, source, gone, residual == "centres", centre_pred, counts)
+    placed = [(q["center_px"][ks].reshape(-1, 2), quads[ks].reshape(-1, 4, 2), seen[ks].reshape(-1, 4))
+              for ks in per_image]
+    return Fusion(corner_pred, has, source, gone, residual != "gatenet", centre_pred, counts, placed)
 
 
 def combine(f: Fusion, threshold: float) -> tuple[np.ndarray, np.ndarray]:

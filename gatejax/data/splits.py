@@ -71,26 +71,31 @@ def check_splits(splits: dict[str, np.ndarray], n: int, where: str) -> None:
 
 
 def load_data(root: str | Path, image_size: tuple[int, int], seed: int = 0,
-              interpolation: str = "nearest") -> Data:
+              interpolation: str = "nearest", need_train: bool = True) -> Data:
     """Read a dataset folder at ``image_size`` (W, H); carve a validation split if it has none.
 
     The authors' format has only train and test indices; then the last 10% of a
     permutation (seeded by ``seed``) of the training indices becomes the validation split.
     The carve is a property of the data, not of a run: every script uses the default seed,
     so runs of any training seed, the sweep and ``experiments.evaluate`` see the same splits.
+    A folder without a training index file trains on the samples no other split lists.
+    ``need_train=False`` (the commands that only read a dataset) accepts an empty training
+    split, e.g. a folder of evaluation data with only ``test-indices.npy``.
 
     Raises:
       DatasetError: a missing folder or bad files (from :func:`gatejax.data.audr.read_dataset`),
-        indices out of range, repeated or shared by two splits, or an empty training split.
+        indices out of range, repeated or shared by two splits, or (with ``need_train``) an
+        empty training split.
     """
     if not Path(root).exists():
         raise audr.DatasetError(f"dataset {root} does not exist")
     ds = audr.read_dataset(root, size=tuple(image_size), interpolation=interpolation)
-    train = np.asarray(ds.splits.get("train", np.arange(len(ds))), np.int64)
     val = np.asarray(ds.splits.get("val", np.zeros(0, np.int64)), np.int64)
     test = np.asarray(ds.splits.get("test", np.zeros(0, np.int64)), np.int64)
+    rest = np.setdiff1d(np.arange(len(ds)), np.concatenate([val, test])) if len(ds) else np.zeros(0, np.int64)
+    train = np.asarray(ds.splits.get("train", rest), np.int64)
     check_splits({"train": train, "val": val, "test": test}, len(ds), str(root))
-    if train.size == 0:
+    if train.size == 0 and need_train:
         raise audr.DatasetError(f"{root}: the training split is empty")
     if val.size == 0 and train.size >= 10:
         perm = np.random.default_rng(seed).permutation(train)
