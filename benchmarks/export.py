@@ -1,11 +1,13 @@
 """Inference latency of the exported ONNX graph in onnxruntime against JAX ``jit``, in one run.
 
-    python -m benchmarks.export [--json OUT] [--grid 3x4] [--repeats 300] [--checkpoint CKPT] [--unoptimized]
+    python -m benchmarks.export [--json OUT] [--grid 3x4] [--repeats 300] [--model NAME_OR_PATH] [--unoptimized]
 
-Four variants at batch 1 and 32: JAX ``jit(model.apply_eval)``, JAX ``jit`` of the
+GateNet: four variants at batch 1 and 32: JAX ``jit(model.apply_eval)``, JAX ``jit`` of the
 BatchNorm-folded function, onnxruntime (CPU provider, default graph optimisations) on the
-plain and on the folded export. Each call starts from a host float32 NHWC array and ends
-with the host ``(B, R, C, 5)`` array (JAX: ``np.asarray`` of the result, which waits for it).
+plain and on the folded export. A corner UNet (``--model`` of that family, e.g.
+``corners-centres-synth10k``): JAX ``jit(gatejax.corners.model.apply_eval)`` and onnxruntime
+on its export (:mod:`gatejax.corners.onnx`). Each call starts from a host float32 NHWC
+array and ends with the host output array (JAX: ``np.asarray`` of the result, which waits for it).
 Calls are interleaved in rounds (every variant runs a few calls per round) so that load from
 other processes hits all variants alike. The table shows, per variant, the median and the
 minimum over all calls, each with its ratio to plain JAX ``jit`` (< 1: faster than JAX). On
@@ -21,7 +23,6 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -54,6 +55,20 @@ def _variants(variables, config, threads, unoptimized):
     return out
 
 
+def _corner_variants(variables, config, threads, unoptimized):
+    from gatejax.corners import model as M
+    from gatejax.corners import onnx as co
+
+    jax_plain = jax.jit(functools.partial(M.apply_eval, arch=config.arch))
+    m = co.convert(variables, config)
+    run = lambda opt=True: functools.partial(  # noqa: E731
+        lambda s, x: s.run(None, {gx.INPUT_NAME: x})[0], ox.session(m, threads=threads, optimize=opt))
+    out = {"jax": lambda x: np.asarray(jax_plain(variables, x)), "onnxruntime": run()}
+    if unoptimized:
+        out["onnxruntime_noopt"] = run(False)
+    return out
+
+
 def measure(variants, x, repeats, per_round=2, warmup=5):
     """Median seconds per call of every variant on input ``x``, interleaved in rounds."""
     outs = {}
@@ -82,8 +97,9 @@ def main(argv=None) -> int:
     ap = Parser(prog="python -m benchmarks.export", description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=str, default=None, help="write the results here")
     ap.add_argument("--grid", type=parse_grid, default=(3, 4), help="grid RxC (default 3x4; ignored with --checkpoint)")
-    ap.add_argument("--checkpoint", type=Path, default=None, help="export this checkpoint (default: random weights; "
-                    "latency does not depend on the weights' values)")
+    ap.add_argument("--model", "--checkpoint", dest="model", default=None, metavar="NAME_OR_PATH",
+                    help="export this shipped model or checkpoint, GateNet or corner UNet (default: a GateNet of "
+                         "random weights; latency does not depend on the weights' values)")
     ap.add_argument("--batches", type=positive_ints, default=[1, 32], help="batch sizes (default 1,32)")
     ap.add_argument("--repeats", type=int, default=300, help="timed calls per variant and batch at batch 1 "
                     "(scaled down for larger batches, at least 40)")
@@ -94,15 +110,27 @@ def main(argv=None) -> int:
     if args.repeats < 1 or (args.threads is not None and args.threads < 1):
         ap.error("--repeats and --threads must be >= 1")
 
-    if args.checkpoint:
-        net = inference.load(args.checkpoint)
-        variables, config = net.variables, net.config
+    corners = None
+    if args.model:
+        from gatejax.checkpoint import CheckpointError, resolve
+        from gatejax.corners import checkpoint as cck
+
+        path = resolve(args.model)
+        try:
+            cck.read_meta(path)
+        except CheckpointError:  # not a corner checkpoint: GateNet's
+            net = inference.load(path)
+            variables, config = net.variables, net.config
+        else:
+            variables, config, _, _ = cck.load(path)
+            corners = config
     else:
         config = TrainConfig(grid=args.grid)
         variables = jax.jit(model.init_variables, static_argnums=(1, 2))(
             jax.random.PRNGKey(0), config.grid, config.image_size)
     load_start = list(os.getloadavg())
-    variants = _variants(variables, config, args.threads, args.unoptimized)
+    make = _corner_variants if corners is not None else _variants
+    variants = make(variables, config, args.threads, args.unoptimized)
     w, h = config.image_size
     rng = np.random.default_rng(0)
     results = {}
@@ -114,8 +142,14 @@ def main(argv=None) -> int:
 
     machine = {**describe(), "load_average_at_start": load_start, "onnxruntime": ort.__version__, "onnxruntime_threads": args.threads or "default",
                "load_average_at_end": list(os.getloadavg())}
-    rows, cols = config.grid
-    print(f"GateNet {rows}x{cols} at {w}x{h}; {machine['cpu']}, {machine['cores']} cores, "
+    if corners is not None:
+        from gatejax.corners import onnx as co
+
+        what, shape = co.describe(corners.centre_head), {"family": co.FAMILY, "model": args.model}
+    else:
+        rows, cols = config.grid
+        what, shape = f"GateNet {rows}x{cols}", {"grid": [rows, cols]}
+    print(f"{what} at {w}x{h}; {machine['cpu']}, {machine['cores']} cores, "
           f"load {machine['load_average_at_end'][0]:.1f}")
     print(f"{'batch':>5} {'variant':>24} {'median ms':>10} {'/ jax':>6} {'min ms':>8} {'/ jax':>6} {'p10':>8} {'p90':>8}")
     for b, res in results.items():
@@ -126,7 +160,7 @@ def main(argv=None) -> int:
                   f"{r['min_ratio_vs_jax']:>6.2f} {r['p10_ms']:>8.3f} {r['p90_ms']:>8.3f}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"benchmark": "export", "grid": [rows, cols], "image_size": [w, h],
+            json.dump({"benchmark": "export", **shape, "image_size": [w, h],
                        "machine": machine, "results": results}, f, indent=2)
             f.write("\n")
     return 0

@@ -1,22 +1,38 @@
-"""Export GateNet's inference function to ONNX and verify it with onnxruntime.
+"""Export a detector's network to ONNX and verify it with onnxruntime against JAX.
 
-    python -m experiments.export_onnx --checkpoint CKPT --out model.onnx [--fold-bn] [--verify 1000]
+    python -m experiments.export_onnx --model NAME_OR_PATH --out model.onnx [--fold-bn] [--verify 1000]
     python -m experiments.export_onnx --grid 2x2 --init-steps 30 --out m.onnx --verify 1000
 
-The graph and its fixes are described in :mod:`gatejax.onnx_export`: input ``images``
-float32 ``(batch, H, W, 3)`` NHWC in ``[0, 1]``, output ``predictions`` ``(batch, R, C, 5)``,
-opset 13, dynamic batch, ``gatejax.*`` metadata (grid, input size, camera, lambdas, training
-config). ``--verify N`` compares onnxruntime with ``jax.jit(model.apply_eval)`` on N
-synthetic test images (dataset seed 1, never used for training). Exit code 0 when the
-graph is clean (and, with ``--verify``, within 1e-5 of JAX with identical detections), 1
-when a check fails, 2 on a bad input.
+``--model`` (alias ``--checkpoint``) is a shipped model's name (``gatenet-3x4-synth40k``,
+``corners-unet-synth10k``, ``corners-centres-synth10k``: found from any working directory)
+or a checkpoint path; the family comes from the checkpoint's metadata:
+
+* GateNet (:mod:`gatejax.onnx_export`): output ``predictions`` ``(batch, R, C, 5)``, decoded
+  with :func:`gatejax.encoding.decode`; ``--fold-bn`` folds BatchNorm into the convolutions,
+  ``--grid`` checks the checkpoint's grid;
+* the corner UNet, with or without its centre head (:mod:`gatejax.corners.onnx`): output
+  ``maps`` ``(batch, h, w, 12 | 16)``, the raw heatmaps and fields; their decoding (peaks,
+  PAF grouping, PnP, centre peaks) stays in Python and is described in the graph's
+  ``gatejax.decoding`` metadata. ``--fold-bn`` and ``--grid`` are refused.
+
+Both graphs take ``images`` float32 ``(batch, H, W, 3)`` NHWC in ``[0, 1]`` (resize and /255
+outside), opset 13, dynamic batch, ``gatejax.*`` metadata (family, input, output channels,
+camera, config). ``--verify N`` (default 1000) compares onnxruntime with JAX's eval apply on
+N synthetic test images (dataset seed 1, never used for training; rendered into a temporary
+folder): the maximum absolute difference, bounded (GateNet 1e-5, the corner maps 5e-5:
+``gatejax.corners.onnx.ATOL``), and the decoded detections (GateNet's cells; the corner gates
+with their PnP pose, and the centre peaks), identical.
+Nothing is written but ``--out`` and ``--report``. Exit code 0 when the graph is clean and
+the checks pass, 1 when a check fails, 2 on a bad input.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +46,17 @@ from gatejax.cli import UsageError, Parser, guard, parse_grid
 from gatejax.train import TrainConfig
 
 
+def _rendered(n: int, seed: int, size) -> np.ndarray:
+    """The uint8 images of ``n`` synthetic scenes of ``seed``, rendered into a temporary folder
+    (the images of ``default_dataset(n, seed, size)``: each scene draws from its own generator)."""
+    from gatejax.data import audr, synthetic
+
+    with tempfile.TemporaryDirectory(prefix="gatejax-export-") as tmp:
+        root = Path(tmp) / "synthetic"
+        synthetic.generate_dataset(root, samples=n, seed=seed, size=tuple(size), progress=False)
+        return audr.read_dataset(root, size=tuple(size), cache=False).images[:n]
+
+
 def briefly_trained(config: TrainConfig, steps: int, train_samples: int = 320, seed: int = 0):
     """Variables after ``steps`` Adam steps on a small synthetic training set (seed ``seed``).
 
@@ -37,13 +64,14 @@ def briefly_trained(config: TrainConfig, steps: int, train_samples: int = 320, s
     BatchNorm statistics and outputs are not the initial ones.
     """
     from gatejax import train
-    from gatejax.data import audr
-    from gatejax.data.cache import default_dataset
+    from gatejax.data import audr, synthetic
 
     state = train.create_train_state(jax.random.PRNGKey(config.seed), config, max(steps, 1))
     if steps:
-        ds = audr.read_dataset(default_dataset(train_samples, seed, config.image_size, progress=False),
-                               size=config.image_size)
+        with tempfile.TemporaryDirectory(prefix="gatejax-export-") as tmp:
+            root = Path(tmp) / "synthetic"
+            synthetic.generate_dataset(root, samples=train_samples, seed=seed, size=config.image_size, progress=False)
+            ds = audr.read_dataset(root, size=config.image_size, cache=False)
         arrays = {k: getattr(ds, k) for k in ("images", "center_px", "distance_m", "yaw_rad", "mask")}
         rng = np.random.default_rng(seed)
         for _ in range(steps):
@@ -54,10 +82,7 @@ def briefly_trained(config: TrainConfig, steps: int, train_samples: int = 320, s
 
 def synthetic_test_images(n: int, size, seed: int = 1) -> np.ndarray:
     """``n`` uint8 synthetic images (a dataset of seed ``seed``, not the training seed 0)."""
-    from gatejax.data import audr
-    from gatejax.data.cache import default_dataset
-
-    return audr.read_dataset(default_dataset(n, seed, tuple(size), progress=False), size=tuple(size)).images[:n]
+    return _rendered(n, seed, size)
 
 
 def read_camera(path: Path, size) -> fisheye.Camera:
@@ -68,21 +93,48 @@ def read_camera(path: Path, size) -> fisheye.Camera:
         raise UsageError(f"camera file {path}: {e}") from None
 
 
+def check_output(path: Path | None, flag: str) -> None:
+    """UsageError unless ``path`` can be written as a file: not a directory, not inside a shipped
+    model's folder, its folder existing or creatable (nothing is created here)."""
+    if path is None:
+        return
+    from gatejax.checkpoint import SHIPPED_DIR
+
+    if path.is_dir():
+        raise UsageError(f"{flag} {path} is a directory; give the file to write")
+    target = path.resolve()
+    if SHIPPED_DIR.is_dir():
+        for shipped in SHIPPED_DIR.iterdir():
+            if shipped.is_dir() and target.is_relative_to(shipped.resolve()):
+                raise UsageError(f"{flag} {path} is inside the shipped model {shipped.name} "
+                                 f"({shipped}); write it elsewhere")
+    parent = target.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"{flag} {path}: cannot create its folder, {parent} is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: cannot create it in {parent} (not writable)")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     ap = Parser(prog="python -m experiments.export_onnx", description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", type=Path, help="training checkpoint to export")
+    src.add_argument("--model", "--checkpoint", dest="model", metavar="NAME_OR_PATH",
+                     help="shipped model name or checkpoint path to export (GateNet or corner UNet, told apart by "
+                          "its metadata)")
     src.add_argument("--init-steps", type=int, metavar="K",
-                     help="no checkpoint: random init + K training steps (for checking the exporter)")
+                     help="no checkpoint: a GateNet from random init + K training steps (for checking the exporter)")
     ap.add_argument("--grid", type=parse_grid, default=None,
-                    help="RxC; with --checkpoint it must match the checkpoint's grid (default: the checkpoint's / 3x4)")
+                    help="GateNet RxC; with --model it must match the checkpoint's grid (default: the checkpoint's "
+                         "/ 3x4)")
     ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
-    ap.add_argument("--fold-bn", action="store_true", help="fold BatchNorm into the convolutions")
+    ap.add_argument("--fold-bn", action="store_true", help="GateNet: fold BatchNorm into the convolutions")
     ap.add_argument("--opset", type=int, default=ox.DEFAULT_OPSET, help=f"ONNX opset (default {ox.DEFAULT_OPSET})")
     ap.add_argument("--camera", type=Path, default=None,
                     help="camera JSON to store (default: the checkpoint's; else the authors' calibration, said so)")
-    ap.add_argument("--verify", type=int, default=0, metavar="N",
-                    help="compare onnxruntime with JAX on N synthetic test images (seed 1)")
+    ap.add_argument("--verify", type=int, default=1000, metavar="N",
+                    help="compare onnxruntime with JAX on N synthetic test images (seed 1; default 1000, 0: skip)")
     ap.add_argument("--report", type=Path, default=None, help="write the verification result as JSON")
     args = ap.parse_args(argv)
     if args.init_steps is not None and args.init_steps < 0:
@@ -94,12 +146,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-@guard
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    if args.checkpoint is not None:
-        net = inference.load(args.checkpoint, args.grid)
-        variables, config, step, camera, note = net
+def corner_meta(path: Path) -> dict[str, Any] | None:
+    """The metadata of a corner checkpoint at ``path``; ``None`` for anything else (GateNet's)."""
+    from gatejax.checkpoint import CheckpointError
+    from gatejax.corners import checkpoint as cck
+
+    try:
+        return cck.read_meta(path)
+    except CheckpointError:
+        return None
+
+
+def export_gatenet(args, path: Path | None) -> tuple[bool, dict[str, Any]]:
+    if path is not None:
+        variables, config, step, camera, note = inference.load(path, args.grid)
     else:
         config = TrainConfig(grid=args.grid or (3, 4))
         variables, step = briefly_trained(config, args.init_steps)
@@ -112,14 +172,14 @@ def main(argv=None) -> int:
     m = ox.save(variables, config, args.out, fold_bn=args.fold_bn, opset=args.opset,
                 camera=fisheye.camera_to_dict(camera), step=step)
     rows, cols = config.grid
-    print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KiB): grid {rows}x{cols}, opset "
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KiB): GateNet grid {rows}x{cols}, opset "
           f"{args.opset}, BatchNorm {'folded' if args.fold_bn else 'kept'}, {len(m.graph.node)} nodes, "
           f"{time.perf_counter() - t0:.1f} s")
     warnings = ox.onnxruntime_warnings(m)
     print(f"onnxruntime warnings: {len(warnings)}" + "".join(f"\n  {w}" for w in warnings))
-    result: dict[str, Any] = {"onnx": str(args.out), "grid": [rows, cols], "fold_bn": args.fold_bn,
-                              "opset": args.opset, "step": step, "camera_note": note,
-                              "onnxruntime_warnings": warnings}
+    result: dict[str, Any] = {"onnx": str(args.out), "family": "gatenet", "model": args.model,
+                              "grid": [rows, cols], "fold_bn": args.fold_bn, "opset": args.opset, "step": step,
+                              "camera_note": note, "onnxruntime_warnings": warnings}
     ok = not warnings
     if args.verify:
         v = result["verify"] = ox.verify(m, variables, config, synthetic_test_images(args.verify, config.image_size))
@@ -128,6 +188,77 @@ def main(argv=None) -> int:
               f"identical: {v['detection_masks_identical']}; min |conf - threshold| = "
               f"{v['min_conf_margin_to_threshold']:.2e}")
         ok = ok and v["within_atol"] and v["detection_masks_identical"]
+    return ok, result
+
+
+def export_corners(args, path: Path, meta: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
+    from gatejax.checkpoint import CheckpointError
+    from gatejax.corners import checkpoint as cck
+    from gatejax.corners import model as M
+    from gatejax.corners import onnx as co
+
+    config = meta.get("config")
+    what = co.describe(config.get("centre_head", 0) if isinstance(config, dict) else 0)
+    for flag, given in (("--fold-bn", args.fold_bn), ("--grid", args.grid is not None)):
+        if given:
+            raise UsageError(f"{flag} is an option of GateNet's export; {args.model} is {what}, whose graph "
+                             f"is exported without it (drop {flag})")
+    variables, config, step, meta = cck.load(path)
+    try:
+        camera, note = inference.camera_or_authors(meta.get("camera"), config.image_size, f"checkpoint {path}")
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path}: bad camera in its metadata: {e}") from None
+    if args.camera is not None:
+        camera, note = read_camera(args.camera, config.image_size), None
+    if note:
+        print(f"note: {note}; that camera goes into the ONNX metadata (--camera FILE stores another)")
+    t0 = time.perf_counter()
+    m = co.save(variables, config, args.out, opset=args.opset, camera=fisheye.camera_to_dict(camera), step=step)
+    h, w = M.output_shape(config.image_size, config.stride)
+    channels = M.channels(config.centre_head)
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KiB): {what}, output maps {h}x{w}x{channels} "
+          f"(stride {config.stride}), opset {args.opset}, {len(m.graph.node)} nodes, {time.perf_counter() - t0:.1f} s")
+    warnings = ox.onnxruntime_warnings(m)
+    print(f"onnxruntime warnings: {len(warnings)}" + "".join(f"\n  {w}" for w in warnings))
+    result: dict[str, Any] = {"onnx": str(args.out), "family": co.FAMILY, "model": args.model,
+                              "centre_head": int(config.centre_head), "output_shape": [h, w, channels],
+                              "opset": args.opset, "step": step, "camera_note": note,
+                              "onnxruntime_warnings": warnings}
+    ok = not warnings
+    if args.verify:
+        images = synthetic_test_images(args.verify, config.image_size)
+        v = result["verify"] = co.verify(m, variables, config, images, camera)
+        p = v["pnp"]
+        print(f"verify on {v['images']} images: max |onnx - jax| = {v['max_abs_diff']:.2e} "
+              f"(<= {co.ATOL:g}: {v['within_atol']}); gates {v['gates_onnx']} vs {v['gates_jax']}, the same in "
+              f"{v['images_gates_identical']} of {v['images']} images (corners within "
+              f"{v['gate_corner_max_abs_diff_px']:.1e} px); PnP solved {p['solved_onnx']} vs {p['solved_jax']}, "
+              f"max diff centre {p['center_px_max_abs_diff']:.1e} px, distance {p['distance_m_max_abs_diff']:.1e} m, "
+              f"yaw {p['yaw_rad_max_abs_diff']:.1e} rad")
+        if "centres" in v:
+            c = v["centres"]
+            print(f"  centre peaks {c['peaks_onnx']} vs {c['peaks_jax']}, the same in {c['images_identical']} of "
+                  f"{v['images']} images (within {c['xy_px_max_abs_diff']:.1e} px, distance "
+                  f"{c['distance_m_max_abs_diff']:.1e} m, yaw {c['yaw_rad_max_abs_diff']:.1e} rad)")
+        ok = ok and v["within_atol"] and v["decoded_identical"]
+    return ok, result
+
+
+@guard
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    check_output(args.out, "--out")
+    check_output(args.report, "--report")
+    path = meta = None
+    if args.model is not None:
+        from gatejax.checkpoint import resolve
+
+        path = resolve(args.model)
+        meta = corner_meta(path)
+    if meta is not None:
+        ok, result = export_corners(args, path, meta)
+    else:
+        ok, result = export_gatenet(args, path)
     if args.report is not None:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(result, indent=2) + "\n")

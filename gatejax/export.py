@@ -11,7 +11,8 @@ pytrees:
 * :func:`apply_folded` -- the inference function on folded parameters (no BatchNorm);
 * :func:`inference_fn` -- ``images -> (B, R, C, 5)`` with the weights closed over, the
   function a converter traces;
-* :func:`metadata` -- the string key/value pairs stored with an exported graph.
+* :func:`input_spec`, :func:`metadata` -- the string key/value pairs stored with an exported
+  graph (the input's description is shared with the corner UNet's, :mod:`gatejax.corners.onnx`).
 
 Interface of the exported function (fixed, documented in the graph's ``doc_string`` too):
 input ``images`` float32 ``(batch, H, W, 3)`` NHWC, RGB, values in ``[0, 1]`` -- resizing to
@@ -37,6 +38,7 @@ INPUT_NAME = "images"
 OUTPUT_NAME = "predictions"
 BATCH_DIM = "batch"
 OUTPUT_CHANNELS = ("confidence", "x_offset", "y_offset", "distance_m", "yaw_rad")
+FAMILY = "gatenet"  # the gatejax.family of GateNet's graph
 
 Folded = dict[str, dict[str, jax.Array]]
 
@@ -160,6 +162,21 @@ def inference_fn(
     return lambda images: model.apply_eval(variables, images, grid)
 
 
+def input_spec(image_size: tuple[int, int]) -> dict[str, Any]:
+    """The ``gatejax.input`` metadata of a graph on ``image_size=(W, H)`` images (every exported
+    family takes the same input)."""
+    width, height = image_size
+    return {
+        "name": INPUT_NAME,
+        "layout": "NHWC",
+        "shape": [BATCH_DIM, int(height), int(width), 3],
+        "dtype": "float32",
+        "channels": "RGB",
+        "range": [0.0, 1.0],
+        "preprocessing_outside_graph": "resize to input_size (nearest), uint8 / 255",
+    }
+
+
 def metadata(
     config: Any,
     camera: Mapping[str, Any] | None = None,
@@ -181,17 +198,10 @@ def metadata(
     rows, cols = config.grid
     width, height = config.image_size
     props = {
+        "gatejax.family": FAMILY,
         "gatejax.grid": [rows, cols],
         "gatejax.input_size": [width, height],
-        "gatejax.input": {
-            "name": INPUT_NAME,
-            "layout": "NHWC",
-            "shape": [BATCH_DIM, height, width, 3],
-            "dtype": "float32",
-            "channels": "RGB",
-            "range": [0.0, 1.0],
-            "preprocessing_outside_graph": "resize to input_size (nearest), uint8 / 255",
-        },
+        "gatejax.input": input_spec(config.image_size),
         "gatejax.output": {
             "name": OUTPUT_NAME,
             "shape": [BATCH_DIM, rows, cols, NUM_CHANNELS],

@@ -10,6 +10,7 @@ The conversion lives in ``gatejax.onnx_export``; the script's errors are tested 
 from __future__ import annotations
 
 import functools
+import json
 
 import jax
 import numpy as np
@@ -131,7 +132,7 @@ def test_dynamic_batch_gives_per_image_results(exported, images):
 def test_metadata_round_trips(exported):
     config, _, models = exported[(6, 8)]
     meta = ex.read_metadata(models[True])
-    assert meta["gatejax.grid"] == [6, 8]
+    assert meta["gatejax.family"] == "gatenet" and meta["gatejax.grid"] == [6, 8]
     assert meta["gatejax.input_size"] == [160, 120]
     assert meta["gatejax.input"]["layout"] == "NHWC" and meta["gatejax.input"]["range"] == [0.0, 1.0]
     assert meta["gatejax.output"]["channels"] == list(gx.OUTPUT_CHANNELS)
@@ -239,7 +240,7 @@ def test_export_cli_says_which_camera_it_stores(tmp_path, capsys):
 
     write_checkpoint(tmp_path / "run", grid=(2, 2))
     out = tmp_path / "m.onnx"
-    assert cli.main(["--checkpoint", str(tmp_path / "run"), "--out", str(out)]) == 0
+    assert cli.main(["--checkpoint", str(tmp_path / "run"), "--out", str(out), "--verify", "0"]) == 0
     stdout = capsys.readouterr().out
     notes = [line for line in stdout.splitlines() if line.startswith("note:")]
     assert len(notes) == 1 and "has no camera: using the authors' calibration scaled to 160x120" in notes[0]
@@ -248,13 +249,36 @@ def test_export_cli_says_which_camera_it_stores(tmp_path, capsys):
     assert meta["gatejax.grid"] == [2, 2]
     camera = fisheye.camera_to_dict(fisheye.authors_camera((320, 240)))  # another size: scaled
     write_checkpoint(tmp_path / "cam", grid=(2, 2), camera=camera)
-    assert cli.main(["--checkpoint", str(tmp_path / "cam"), "--out", str(out), "--fold-bn"]) == 0
+    assert cli.main(["--checkpoint", str(tmp_path / "cam"), "--out", str(out), "--fold-bn", "--verify", "0"]) == 0
     assert "note:" not in capsys.readouterr().out
     stored = ex.read_metadata(onnx.load(str(out)))["gatejax.camera"]
     assert stored["width"] == 160 and stored["fx"] == pytest.approx(camera["fx"] / 2)
 
 
-@pytest.mark.parametrize("case", ["missing", "not-a-checkpoint", "other-grid", "bad-camera-file"])
+def test_export_cli_exports_the_shipped_gatenet_by_name_from_anywhere(tmp_path, capsys, monkeypatch):
+    """``--model NAME`` finds the shipped model from another working directory, writes only
+    ``--out`` and ``--report`` and verifies the graph on rendered images."""
+    from experiments import export_onnx as cli
+    from gatejax import checkpoint, inference
+
+    monkeypatch.chdir(tmp_path)
+    folder = checkpoint.SHIPPED_DIR / "gatenet-3x4-synth40k"
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*"))
+    assert cli.main(["--model", "gatenet-3x4-synth40k", "--out", "m.onnx", "--verify", "24", "--report", "r.json"]) == 0
+    assert "verify on 24 images" in capsys.readouterr().out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["family"] == "gatenet" and report["verify"]["within_atol"]
+    assert report["verify"]["detection_masks_identical"] and report["verify"]["detections_jax"] > 0
+    m = onnx.load("m.onnx")
+    meta = ex.read_metadata(m)
+    net = inference.load(folder)
+    assert meta["gatejax.family"] == "gatenet" and meta["gatejax.step"] == net.step
+    assert TrainConfig.from_dict(meta["gatejax.train_config"]) == net.config
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx", "r.json"]
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*")) == before
+
+
+@pytest.mark.parametrize("case", ["missing", "missing-name", "not-a-checkpoint", "other-grid", "bad-camera-file"])
 def test_export_cli_errors_are_one_line(tmp_path, capsys, case):
     from experiments import export_onnx as cli
 
@@ -264,6 +288,7 @@ def test_export_cli_errors_are_one_line(tmp_path, capsys, case):
         write_checkpoint(tmp_path / "run", grid=(2, 2))
     argv, fragment = {
         "missing": (["--checkpoint", str(tmp_path / "nope")], "does not exist"),
+        "missing-name": (["--model", "no-such-model"], "no-such-model does not exist (nor a shipped model"),
         "not-a-checkpoint": (["--checkpoint", str(tmp_path / "empty")], "no checkpoint under"),
         "other-grid": (["--checkpoint", str(tmp_path / "run"), "--grid", "3x4"], "is for grid 2x2, not the requested 3x4"),
         "bad-camera-file": (["--checkpoint", str(tmp_path / "run"), "--camera", str(tmp_path / "cam.json")],
