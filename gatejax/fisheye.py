@@ -187,14 +187,62 @@ def camera_to_dict(camera: Camera) -> dict:
 _DICT_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "k")
 
 
+def _show(value) -> str:
+    """A value for a one-line message (numpy scalars and arrays as Python's)."""
+    return repr(value.tolist() if isinstance(value, (np.generic, np.ndarray)) else value)
+
+
+def _number(name: str, value) -> float:
+    try:
+        a = np.asarray(value)
+    except Exception:  # noqa: BLE001 - whatever it is, it is not a number
+        a = np.asarray(None)
+    if a.ndim != 0 or a.dtype.kind not in "iuf":
+        raise ValueError(f"camera {name} must be a number, got {_show(value)}")
+    return float(a)
+
+
+def check_intrinsics(fx, fy, cx, cy, k, size) -> None:
+    """ValueError, one line naming the field, for intrinsics no camera file should hold:
+    a size that is not a positive whole number of px, a focal length that is not positive
+    and finite, a principal point outside the image (pixel centres at integers, so the image
+    spans -0.5 .. W - 0.5), distortion coefficients that are not 4 finite numbers."""
+    if len(size) != 2:
+        raise ValueError(f"camera size must be (width, height), got {size!r}")
+    for name, v in zip(("width", "height"), size):
+        x = _number(name, v)
+        if not (math.isfinite(x) and x > 0 and x == int(x)):
+            raise ValueError(f"camera {name} must be a positive whole number of pixels, got {_show(v)}")
+    for name, v in (("fx", fx), ("fy", fy)):
+        x = _number(name, v)
+        if not (math.isfinite(x) and x > 0):
+            raise ValueError(f"camera {name} must be a positive, finite focal length in px, got {_show(v)}")
+    for name, v, extent in (("cx", cx, int(size[0])), ("cy", cy, int(size[1]))):
+        x = _number(name, v)
+        if not -0.5 <= x <= extent - 0.5:  # also refuses NaN
+            side = "wide" if name == "cx" else "high"
+            raise ValueError(f"camera {name} {_show(v)} is outside the image ({extent} px {side}: -0.5 .. "
+                             f"{extent - 0.5})")
+    values = list(k) if isinstance(k, (list, tuple, np.ndarray)) else None
+    if values is None or len(values) != 4:
+        raise ValueError(f"camera k must be the 4 distortion coefficients k1..k4, got {_show(k)}")
+    for i, v in enumerate(values):
+        if not math.isfinite(_number(f"k{i + 1}", v)):
+            raise ValueError(f"camera k{i + 1} must be a finite distortion coefficient, got {_show(v)}")
+
+
 def camera_from_dict(d: dict) -> Camera:
-    """Inverse of :func:`camera_to_dict`; ValueError on missing keys or another model."""
+    """Inverse of :func:`camera_to_dict`; ValueError (one line naming the field) on missing
+    keys, another model or values no lens has (:func:`check_intrinsics`)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"a camera must be a JSON object with keys {list(_DICT_KEYS)}, got {type(d).__name__}")
     missing = [key for key in _DICT_KEYS if key not in d]
     if missing:
         raise ValueError(f"camera dict is missing keys {missing}; needs {list(_DICT_KEYS)}")
     model = d.get("model", "kannala-brandt")
     if model != "kannala-brandt":
         raise ValueError(f"camera model {model!r} is not 'kannala-brandt'")
+    check_intrinsics(d["fx"], d["fy"], d["cx"], d["cy"], d["k"], (d["width"], d["height"]))
     return _make_camera(d["fx"], d["fy"], d["cx"], d["cy"], d["k"],
                         (d["width"], d["height"]))
 
@@ -225,7 +273,9 @@ def camera_from_ros_yaml(text: str) -> Camera:
         raise ValueError(f"camera_matrix.data needs 9 numbers, got {K.size}")
     if D.size != 4:
         raise ValueError(f"equidistant distortion needs 4 coefficients, got {D.size}")
-    return from_k_d(K.reshape(3, 3), D, (info["image_width"], info["image_height"]))
+    K = K.reshape(3, 3)
+    check_intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], D, (info["image_width"], info["image_height"]))
+    return from_k_d(K, D, (info["image_width"], info["image_height"]))
 
 
 # ------------------------------------------------------------------ lens polynomial

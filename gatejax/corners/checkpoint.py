@@ -24,7 +24,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from gatejax.checkpoint import CheckpointError, resolve, restore_tree, save_tree, save_variables
+from gatejax.checkpoint import (CheckpointError, checkpoints, interrupted_writes, resolve, restore_tree, save_tree,
+                               save_variables)
 from gatejax.corners import model as M
 from gatejax.corners import train as CT
 from gatejax.corners.train import CornerConfig
@@ -55,14 +56,18 @@ def save_training(directory: str | Path, state: CT.CornerState, config: CornerCo
 
 
 def _step_dir(path: Path) -> Path:
+    """A step folder as it is; of a folder of steps, its newest complete one
+    (:func:`gatejax.checkpoint.checkpoints`: an interrupted write is passed over)."""
     if not path.exists():
         raise CheckpointError(f"corner checkpoint {path} does not exist")
     if path.name.isdigit() and (path / "state").exists():
         return path
-    steps = sorted(int(p.name) for p in path.iterdir() if p.name.isdigit() and p.is_dir())
-    if not steps:
-        raise CheckpointError(f"no corner checkpoint under {path} (expected {path}/<step>/state)")
-    return path / str(steps[-1])
+    found = checkpoints(path)
+    if not found:
+        left = interrupted_writes(path)
+        raise CheckpointError(f"no corner checkpoint under {path} (expected {path}/<step>/state)"
+                              + (f"; only interrupted writes: {', '.join(left)}" if left else ""))
+    return found[-1]
 
 
 def read_meta(path: str | Path, formats: tuple[str, ...] = (FORMAT, TRAIN_FORMAT)) -> dict[str, Any]:

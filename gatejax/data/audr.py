@@ -406,7 +406,7 @@ def read_dataset(
         try:
             camera = fisheye.camera_from_dict(_load_json(cam_path))
         except (KeyError, TypeError, ValueError) as e:
-            raise DatasetError(f"{cam_path}: not a camera file ({e})") from None
+            raise DatasetError(f"{cam_path}: not a valid camera file: {e}") from None
         other = np.nonzero((src_sizes[:, 0] != camera.size[0]) | (src_sizes[:, 1] != camera.size[1]))[0]
         if other.size:
             i = int(other[0])
