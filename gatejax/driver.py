@@ -23,13 +23,15 @@ every that many steps too; early stopping counts validations without a better va
 loss (``config.patience``).
 
 Resume: the latest checkpoint is written at the end of every epoch (orbax finalises a
-checkpoint by an atomic rename, so a SIGKILL leaves either the previous or the new one). A
-killed run restarts the interrupted epoch from its beginning; since the batch order
-depends only on ``(seed, epoch)``, the augmentation keys only on ``(seed, step)`` and the
-BatchNorm re-estimation batches on ``(seed, step)``, the resumed run recomputes exactly
-what the uninterrupted run computes. A run folder is resumed only by the same config on
-the same data (:class:`~gatejax.checkpoint.CheckpointError` otherwise, naming what
-differs).
+checkpoint by an atomic rename, and the previous one is removed only after that, so a
+SIGKILL leaves either the previous or the new one; the newest complete one is resumed,
+:func:`gatejax.checkpoint.checkpoints`). A killed run restarts the interrupted epoch from
+its beginning; since the batch order depends only on ``(seed, epoch)``, the augmentation
+keys only on ``(seed, step)`` and the BatchNorm re-estimation batches on ``(seed, step)``,
+the resumed run recomputes exactly what the uninterrupted run computes. A run folder is
+resumed only by the same config on the same data
+(:class:`~gatejax.checkpoint.CheckpointError` otherwise, naming what differs), and trained
+into by one process at a time (:class:`~gatejax.checkpoint.RunLock`).
 
 Stacks: configurations that share :data:`gatejax.train.STATIC_FIELDS` (and the length of
 ``lr_boundaries``) can be trained ``sequential``-ly (one after the other, each exactly as
@@ -38,6 +40,7 @@ alone), or in lockstep as one ``vmap`` / ``lax.map`` program (``gatejax.parallel
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -223,9 +226,14 @@ class _Run:
             "train_seconds": 0.0, "cpu_seconds": 0.0, "eval_seconds": 0.0, "history": [], "finished": None,
             "data": str(data.root), "data_fingerprint": data.fingerprint, "camera": camera,
             "camera_source": source, "flip_applied": self.train_config.flip_prob > 0,
+            "conv_backend": T.conv_backend_choice(config.conv_backend)[0],  # what trains here ("auto" resolved)
         }
         latest = self.out / ck.LATEST
-        if latest.is_dir() and any(p.name.isdigit() for p in latest.iterdir()):
+        resumable = ck.checkpoints(latest)  # complete ones: an interrupted write is passed over
+        if not resumable and latest.is_dir() and ck.interrupted_writes(latest):
+            log(f"note: {latest} holds only an interrupted write ({', '.join(ck.interrupted_writes(latest))}); "
+                "starting from step 0")
+        if resumable:
             state, old = ck.restore_checkpoint(latest)
             if old["config"] != self.meta["config"]:
                 raise ck.CheckpointError(f"{self.out} holds a run with another config ({_diff(old['config'], self.meta['config'])}); "
@@ -288,7 +296,8 @@ def train(
       configs: the runs' hyper-parameters. With ``strategy`` ``vmap`` or ``map`` they must
         share :data:`gatejax.train.STATIC_FIELDS` and the length of ``lr_boundaries``.
       data: the dataset and splits (``gatejax.data.splits.load_data``).
-      outs: one run folder per config (see the module docstring).
+      outs: one run folder per config (see the module docstring), each locked while it trains
+        (:class:`gatejax.checkpoint.RunLock`: another process on it is refused, naming this one's pid).
       strategy: ``sequential`` (one run after the other, each exactly as alone), ``vmap`` or
         ``map`` (lockstep, one compiled program for the stack; ``gatejax.parallel``).
       max_seconds: training-time budget per run (epochs incl. validation, counted over
@@ -305,14 +314,13 @@ def train(
         raise ValueError("two runs share an output folder")
     if strategy not in parallel.STRATEGIES:
         raise ValueError(f"strategy must be one of {parallel.STRATEGIES}, got {strategy!r}")
-    if any(c.conv_backend == "onednn" for c in configs):
+    notice = T.conv_backend_notice(c.conv_backend for c in configs)  # "auto" and "onednn": which, and why not oneDNN
+    if notice is not None:
         import warnings
 
         from gatejax import onednn
 
-        ok, reason = onednn.availability()
-        log(f"conv_backend onednn: {reason}" if ok else
-            f"notice: conv_backend onednn is unavailable ({reason}); training with XLA's convolutions")
+        log(notice)
         with warnings.catch_warnings():  # said once above, not again at every trace
             warnings.simplefilter("ignore", onednn.UnavailableWarning)
             return _train_all(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log)
@@ -320,6 +328,13 @@ def train(
 
 
 def _train_all(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log):
+    with contextlib.ExitStack() as locks:  # one process at a time trains into a run folder
+        for out in outs:
+            locks.enter_context(ck.RunLock(out))
+        return _train_locked(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log)
+
+
+def _train_locked(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log):
     if strategy == "sequential" or len(configs) == 1:
         metas = []
         for i, (config, out) in enumerate(zip(configs, outs)):

@@ -6,7 +6,8 @@ Everything here is a pure function of pytrees:
   input size, Adam, learning-rate schedule, L2, default lambdas, augmentation, seed, early
   stopping). Only its :data:`STATIC_FIELDS` (grid, input size, batch size, kernels, conv
   backend, filters) are
-  static under ``jit`` (:class:`Program`); the rest travel in the state as data
+  static under ``jit`` (:class:`Program`, where ``conv_backend="auto"``, the default, is
+  already the backend this machine runs: :func:`resolve_conv_backend`); the rest travel in the state as data
   (:func:`make_hparams`) or stay on the host, so changing a seed, a lambda, the learning
   rate, the epochs or the patience never recompiles the step.
 * :func:`create_train_state` -- params, BatchNorm statistics, Adam state, step, rng, hparams.
@@ -55,7 +56,10 @@ Batch = Mapping[str, jax.Array]
 BATCH_KEYS = ("images", "center_px", "distance_m", "yaw_rad", "mask")
 SCHEDULES = ("piecewise", "cosine")  # index = the schedule code in the hyper-parameters
 KERNELS = ("flax", "fastconv")  # gatejax.model or gatejax.fastconv (same math)
-CONV_BACKENDS = ("xla", "onednn")  # XLA's convolutions or gatejax.onednn's custom calls (same math)
+CONV_BACKENDS = ("xla", "onednn")  # what a train step runs: XLA's convolutions or gatejax.onednn's custom calls (same math)
+# TrainConfig.conv_backend: one of CONV_BACKENDS, or "auto" (oneDNN where it builds and loads here, else XLA;
+# resolve_conv_backend), the default
+CONV_BACKEND_CHOICES = ("auto", *CONV_BACKENDS)
 # Fields that fix the compiled program (shapes, or which functions are traced). Everything
 # else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
 STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters", "skip_pools")
@@ -107,7 +111,7 @@ class TrainConfig:
     contrast: float = 0.0  # (image - mean) * (1 + U(-c, c)) + mean
     saturation: float = 0.0  # grey + (image - grey) * (1 + U(-s, s))
     kernels: str = "flax"  # "flax" (gatejax.model) or "fastconv" (gatejax.fastconv, same math)
-    conv_backend: str = "xla"  # "xla" or "onednn" (gatejax.onednn: the train step's 3x3 convs on CPU; XLA where it cannot be built)
+    conv_backend: str = "auto"  # "auto" (oneDNN where it builds and loads, else XLA), "xla" or "onednn" (gatejax.onednn: the train step's 3x3 convs on CPU)
     seed: int = 0
     init_from: str = ""  # warm start: a checkpoint's variables (the head only if the grid matches); "" = fresh
     patience: int = 10  # early stopping: validations without a better validation loss
@@ -148,8 +152,8 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
         if self.kernels not in KERNELS:
             raise ValueError(f"kernels must be one of {KERNELS}, got {self.kernels!r}")
-        if self.conv_backend not in CONV_BACKENDS:
-            raise ValueError(f"conv_backend must be one of {CONV_BACKENDS}, got {self.conv_backend!r}")
+        if self.conv_backend not in CONV_BACKEND_CHOICES:
+            raise ValueError(f"conv_backend must be one of {CONV_BACKEND_CHOICES}, got {self.conv_backend!r}")
         _finite("learning_rate", self.learning_rate, 0.0, low_open=True)
         _finite("lr_final_fraction", self.lr_final_fraction, 0.0, 1.0)
         _finite("adam_b1", self.adam_b1, 0.0, 1.0, high_open=True)
@@ -182,8 +186,53 @@ class TrainConfig:
 
     @property
     def program(self) -> "Program":
-        return Program(self.grid, self.image_size, self.batch_size, self.kernels, self.conv_backend, self.filters,
-                       self.skip_pools)
+        """The static part, ``conv_backend="auto"`` resolved (:func:`resolve_conv_backend`)."""
+        return Program(self.grid, self.image_size, self.batch_size, self.kernels,
+                       resolve_conv_backend(self.conv_backend), self.filters, self.skip_pools)
+
+
+def conv_backend_choice(conv_backend: str) -> tuple[str, str]:
+    """``(backend, why)``: the backend a train step of ``conv_backend`` runs here and a one-line reason.
+
+    ``"xla"``: ``("xla", "asked for")``. ``"onednn"`` and ``"auto"``: ``("onednn", "oneDNN <version>
+    <runtime> (<where from>)")`` where :func:`gatejax.onednn.availability` says the backend builds
+    and loads, else ``("xla", <why not>)``. The first call in a process builds or loads the library
+    (:mod:`gatejax.onednn.build`: cached on disk, the outcome remembered for the process).
+    """
+    if conv_backend not in CONV_BACKEND_CHOICES:
+        raise ValueError(f"conv_backend must be one of {CONV_BACKEND_CHOICES}, got {conv_backend!r}")
+    if conv_backend == "xla":
+        return "xla", "asked for"
+    from gatejax import onednn
+
+    ok, reason = onednn.availability()
+    return ("onednn" if ok else "xla"), reason
+
+
+def resolve_conv_backend(conv_backend: str) -> str:
+    """The backend a :class:`Program` holds (one of :data:`CONV_BACKENDS`): ``"auto"`` is
+    :func:`conv_backend_choice`'s; ``"xla"`` and ``"onednn"`` stay as asked (a train step traced
+    for an ``"onednn"`` that cannot be built here runs XLA's convolutions, with an
+    :class:`gatejax.onednn.UnavailableWarning`)."""
+    if conv_backend == "auto":
+        return conv_backend_choice(conv_backend)[0]
+    if conv_backend not in CONV_BACKENDS:
+        raise ValueError(f"conv_backend must be one of {CONV_BACKEND_CHOICES}, got {conv_backend!r}")
+    return conv_backend
+
+
+def conv_backend_notice(conv_backends) -> str | None:
+    """The one console line of a training run asked for ``conv_backends`` (an iterable of
+    ``TrainConfig.conv_backend`` values): which convolutions train and, if not oneDNN's, why;
+    ``None`` when every one asked for ``"xla"``."""
+    asked = sorted(set(conv_backends) - {"xla"})
+    if not asked:
+        return None
+    name = "/".join(asked)
+    backend, reason = conv_backend_choice(asked[0])
+    if backend == "onednn":
+        return f"conv_backend {name}: {reason}"
+    return f"notice: conv_backend {name}: oneDNN is unavailable ({reason}); training with XLA's convolutions"
 
 
 # Named recipes: flat TrainConfig options over the defaults (``gatejax.cli.make_config``).
@@ -435,6 +484,7 @@ def to_float01(images: jax.Array) -> jax.Array:
 
 
 def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
+    conv_backend = resolve_conv_backend(conv_backend)
     if conv_backend == "onednn":
         from gatejax import onednn
 
@@ -584,6 +634,10 @@ __all__ = [
     "SCHEDULES",
     "STATIC_FIELDS",
     "CONV_BACKENDS",
+    "CONV_BACKEND_CHOICES",
+    "conv_backend_choice",
+    "conv_backend_notice",
+    "resolve_conv_backend",
     "Program",
     "learning_rate_at",
     "make_hparams",

@@ -1,12 +1,17 @@
 """gatejax.onednn: oneDNN's convolutions as XLA custom calls compute what XLA's convolution does.
 
 Tests marked by the ``backend`` fixture skip, with the reason, where the backend cannot be
-built (no oneDNN, no compiler: CI's fresh environment); the rest run everywhere.
+built (no oneDNN, no compiler, a failed compile), and fail there instead under
+``GATEJAX_REQUIRE_ONEDNN=1`` (``.ci/run``; ``tests/conftest.py``); the rest run everywhere.
 """
 
 import argparse
 import dataclasses
+import os
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -26,11 +31,10 @@ ODD = [(7, 9, 5, 5), (7, 9, 5, 3), (1, 1, 1, 1), (2, 3, 1, 7), (5, 1, 4, 2), (9,
 
 
 @pytest.fixture(scope="module")
-def backend():
-    ok, reason = onednn.availability()
-    if not ok:
-        pytest.skip(f"oneDNN backend unavailable: {reason}")
-    return reason
+def backend(onednn_backend):
+    """The backend's description; skips, or fails under GATEJAX_REQUIRE_ONEDNN, where it cannot be
+    built (tests/conftest.py)."""
+    return onednn_backend
 
 
 def xla_conv(x, w):
@@ -124,7 +128,7 @@ def test_by_size_sends_small_layers_to_xla_with_the_same_values(backend):
     by_size = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu_by_size)
     every = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu)
     assert rel_err(jax.jit(by_size)(v, x), jax.jit(every)(v, x)) <= 1e-5
-    assert rel_err(jax.jit(by_size)(v, x), model.apply_eval(v, x, (3, 4))) <= 1e-5
+    assert rel_err(jax.jit(by_size)(v, x), jax.jit(lambda v, x: model.apply_eval(v, x, (3, 4)))(v, x)) <= 1e-5
     pixels = [120 * 160 // 4 ** i for i in range(6)]  # each layer's output at batch 1
     assert jax.jit(by_size).lower(v, x).as_text().count("custom_call @gatejax_onednn_conv_bias_relu") == \
         sum(p >= oc.MIN_ONEDNN_PIXELS for p in pixels) == 3
@@ -331,12 +335,13 @@ def _batch(n, w=64, h=48):
     }
 
 
-@pytest.mark.parametrize("kernels", T.KERNELS)
-def test_three_train_steps_match_xla(backend, kernels):
+def test_three_train_steps_match_xla(backend):
+    # kernels="flax" (the module's convs swapped); fastconv's step on oneDNN, the same test with
+    # its fused blocks counted, is tests/test_onednn_fused.py's
     batch = _batch(4)
     states, metrics = {}, {}
     for conv_backend in T.CONV_BACKENDS:
-        config = T.TrainConfig(image_size=(64, 48), batch_size=4, kernels=kernels, conv_backend=conv_backend)
+        config = T.TrainConfig(image_size=(64, 48), batch_size=4, kernels="flax", conv_backend=conv_backend)
         state = T.create_train_state(jax.random.PRNGKey(3), config, 10)
         assert state.program.conv_backend == conv_backend
         hlo = jax.jit(T._train_step).lower(state, batch).as_text()
@@ -416,18 +421,26 @@ def test_eval_and_export_paths_never_use_onednn(backend):
 
 
 def test_config_switch_is_static_and_validated():
-    assert T.TrainConfig().conv_backend == "xla"
+    assert T.TrainConfig().conv_backend == "auto" and set(T.CONV_BACKEND_CHOICES) == {"auto", *T.CONV_BACKENDS}
     assert "conv_backend" in T.STATIC_FIELDS
-    a, b = T.TrainConfig(), T.TrainConfig(conv_backend="onednn")
-    assert a.program != b.program and b.program.conv_backend == "onednn"
-    assert T.TrainConfig.from_dict(b.to_dict()) == b
+    a, b = T.TrainConfig(conv_backend="xla"), T.TrainConfig(conv_backend="onednn")
+    assert a.program != b.program and b.program.conv_backend == "onednn" and a.program.conv_backend == "xla"
+    for config in (T.TrainConfig(), a, b):
+        assert T.TrainConfig.from_dict(config.to_dict()) == config
+    # a config saved before "auto" (with "xla", or without the field) still loads, as saved
+    old = {k: v for k, v in a.to_dict().items() if k != "conv_backend"}
+    assert T.TrainConfig.from_dict({**old, "conv_backend": "xla"}) == a
+    assert T.TrainConfig.from_dict(old).conv_backend == "auto"
     with pytest.raises(ValueError, match="conv_backend"):
         T.TrainConfig(conv_backend="mkl")
+    with pytest.raises(ValueError, match="conv_backend"):
+        T.resolve_conv_backend("mkl")
     # the generated command-line flag
     ap = argparse.ArgumentParser()
     cli.add_config_arguments(ap)
     args = ap.parse_args(["--conv-backend", "onednn"])
     assert cli.make_config(None, **cli.config_overrides(args)).conv_backend == "onednn"
+    assert cli.make_config(None, **cli.config_overrides(ap.parse_args([]))).conv_backend == "auto"
     with pytest.raises(cli.UsageError, match="--conv-backend"):
         cli.make_config(None, conv_backend="mkl")
 
@@ -455,6 +468,127 @@ def test_fallback_to_xla_with_a_warning(monkeypatch):
     state = T.create_train_state(jax.random.PRNGKey(0), config, 1)
     with pytest.warns(onednn.UnavailableWarning):
         assert "gatejax_onednn" not in jax.jit(T._train_step).lower(state, _batch(3)).as_text()
+
+
+def test_auto_is_resolved_in_the_program_before_jit(monkeypatch):
+    """``"auto"`` is oneDNN where the backend builds and loads, XLA otherwise, already in the
+    static Program (GateNet's and the corner UNet's), so jit compiles for the backend that runs."""
+    from gatejax.corners import train as CT
+
+    ok, why = onednn.availability()
+    chosen = "onednn" if ok else "xla"
+    assert T.conv_backend_choice("auto") == (chosen, why) and T.conv_backend_choice("xla")[0] == "xla"
+    config = T.TrainConfig(image_size=(64, 48), batch_size=2)
+    assert config.conv_backend == "auto" and config.program.conv_backend == chosen
+    assert config.program == dataclasses.replace(config, conv_backend=chosen).program  # one program for both
+    corner = CT.CornerConfig(depth=2, width=4, image_size=(48, 40), train=T.TrainConfig(batch_size=2))
+    assert corner.train.conv_backend == "auto" and corner.program.conv_backend == chosen
+    state = T.create_train_state(jax.random.PRNGKey(0), config, 1)
+    hlo = jax.jit(T._train_step).lower(state, _batch(2)).as_text()
+    assert ("custom_call @gatejax_onednn_conv" in hlo) == ok
+    line = T.conv_backend_notice(["auto"])
+    assert line.startswith("conv_backend auto: " if ok else "notice: conv_backend auto: ") and why in line
+    assert T.conv_backend_notice(["xla", "xla"]) is None
+
+    # where the backend is unavailable "auto" is XLA with no warning (only "onednn" asked for warns)
+    monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", onednn.UnavailableWarning)
+        assert config.program.conv_backend == "xla" and corner.program.conv_backend == "xla"
+        for kernels in T.KERNELS:
+            assert T._apply_train_fn(kernels, "auto") is T._apply_train_fn(kernels, "xla")
+        state = T.create_train_state(jax.random.PRNGKey(0), config, 1)
+        assert "gatejax_onednn" not in jax.jit(T._train_step).lower(state, _batch(2)).as_text()
+    if jax.default_backend() == "cpu":
+        assert T.conv_backend_choice("auto") == ("xla", "no oneDNN here (test)")
+        line = T.conv_backend_notice(["auto"])
+        assert line.startswith("notice: conv_backend auto: ") and "(no oneDNN here (test))" in line
+        assert "training with XLA's convolutions" in line and "\n" not in line
+
+
+def test_auto_without_a_compiler_is_xla_and_says_why(tmp_path):
+    """A fresh process with no C++ compiler: the default config's program is XLA's, the notice
+    names the missing compiler, nothing is built and nothing warns."""
+    code = ("from gatejax import train as T; c = T.TrainConfig(); "
+            "print(c.program.conv_backend); print(T.conv_backend_notice([c.conv_backend]))")
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"), "GATEJAX_ONEDNN_CACHE": str(tmp_path / "cache")}
+    env.pop("GATEJAX_ONEDNN_ROOT", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    backend, line = out.stdout.splitlines()
+    assert backend == "xla"
+    assert line.startswith("notice: conv_backend auto: ") and "no C++ compiler" in line and "no-such-compiler" in line
+    assert "UnavailableWarning" not in out.stderr and not (tmp_path / "cache").exists()
+
+
+def test_a_failed_compile_is_a_reason_remembered_and_auto_is_xla(backend, monkeypatch, tmp_path):
+    """A compiler that fails: a one-line reason (its first error line), "auto" falls back to XLA,
+    and the same build is not compiled again until ``rebuild=True``."""
+    calls = tmp_path / "calls"
+    cxx = tmp_path / "broken-c++"
+    cxx.write_text('#!/bin/sh\nif [ "$1" = "--version" ]; then echo "broken-c++ 1.0"; exit 0; fi\n'
+                   f'echo compile >> "{calls}"\necho "conv_ffi.cpp:1:1: error: broken on purpose (test)" >&2\nexit 1\n')
+    cxx.chmod(0o755)
+    monkeypatch.setenv("CXX", str(cxx))
+    monkeypatch.setenv("GATEJAX_ONEDNN_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(B.BackendUnavailable, match="compiling csrc/.*failed: conv_ffi.cpp:1:1: error: broken") as e:
+        B.build()
+    assert "\n" not in str(e.value) and calls.read_text().count("compile") == 1
+    assert not list((tmp_path / "cache").glob("*.so")) and len(list((tmp_path / "cache").glob("*.failed"))) == 1
+    monkeypatch.setattr(C, "_state", None)  # a process that has not loaded the backend yet
+    ok, reason = onednn.availability()
+    assert not ok and "error: broken on purpose (test)" in reason and "an earlier build" in reason
+    assert calls.read_text().count("compile") == 1  # remembered, not compiled again
+    assert T.conv_backend_choice("auto") == ("xla", reason) and T.TrainConfig().program.conv_backend == "xla"
+    with pytest.raises(B.BackendUnavailable, match="broken on purpose"):
+        B.build(rebuild=True)
+    assert calls.read_text().count("compile") == 2
+
+
+def test_an_overwritten_wheel_file_is_not_that_wheels(backend, monkeypatch, tmp_path):
+    """The OpenMP and SYCL wheels write the same lib/libdnnl.so.3: a file whose size is not its
+    wheel's RECORD's belongs to another wheel, and the reason says so."""
+    import importlib.metadata as md
+
+    runtime, devel = next((r, d) for r, d in B.WHEELS if B._dist_file(r, "libdnnl.so.3")[0] is not None)
+    real = md.distribution(runtime)
+
+    class Shrunk:  # the runtime wheel as if its RECORD listed another size for its library
+        version = real.version
+
+        @property
+        def files(self):
+            out = []
+            for f in real.files:
+                if str(f).endswith("libdnnl.so.3"):
+                    f = type(f)(str(f))
+                    f.dist, f.size, f.hash = real, 1, None
+                out.append(f)
+            return out
+
+    distribution = md.distribution
+    monkeypatch.setattr(B.md, "distribution", lambda name: Shrunk() if name == runtime else distribution(name))
+    monkeypatch.setattr(B, "WHEELS", ((runtime, devel),))
+    monkeypatch.delenv("GATEJAX_ONEDNN_ROOT", raising=False)
+    path, why = B._dist_file(runtime, "libdnnl.so.3")
+    assert path is None and "overwritten by another oneDNN wheel" in why
+    with pytest.raises(B.BackendUnavailable, match="no intact oneDNN install: .*overwritten") as e:
+        B.find_onednn()
+    assert "\n" not in str(e.value)
+
+
+def test_a_missing_backend_skips_or_fails_as_the_environment_says(onednn_unavailable, monkeypatch):
+    """tests/conftest.py's rule: a skip, a failure where GATEJAX_REQUIRE_ONEDNN is set (CI)."""
+    for value, outcome in ((None, pytest.skip.Exception), ("0", pytest.skip.Exception), ("", pytest.skip.Exception),
+                           ("1", pytest.fail.Exception), ("yes", pytest.fail.Exception)):
+        if value is None:
+            monkeypatch.delenv("GATEJAX_REQUIRE_ONEDNN", raising=False)
+        else:
+            monkeypatch.setenv("GATEJAX_REQUIRE_ONEDNN", value)
+        with pytest.raises(outcome, match="no oneDNN here \\(test\\)") as e:
+            onednn_unavailable("no oneDNN here (test)")
+        assert ("GATEJAX_REQUIRE_ONEDNN is set" in str(e.value)) == (outcome is pytest.fail.Exception)
 
 
 def test_missing_onednn_or_compiler_is_a_one_line_reason(monkeypatch, tmp_path):
@@ -486,19 +620,72 @@ def test_supported_case_detection():
     assert not C.supported(jax.ShapeDtypeStruct((2, 8, 6, 4), jnp.bfloat16), k, (1, 1), "SAME", dimension_numbers=DN)
 
 
-def test_driver_says_the_fallback_in_one_line_and_trains_on_xla(monkeypatch, tmp_path):
-    from gatejax import driver
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
     from gatejax.data import splits, synthetic
 
-    monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
-    root = tmp_path / "d"
+    root = tmp_path_factory.mktemp("onednn") / "d"
     synthetic.generate_dataset(root, samples=24, seed=3, size=(64, 48), workers=1, progress=False)
-    data = splits.load_data(root, (64, 48))
-    config = T.TrainConfig(image_size=(64, 48), batch_size=5, epochs=1, conv_backend="onednn", bn_recalibration_batches=1)
+    return splits.load_data(root, (64, 48))
+
+
+@pytest.mark.parametrize("asked", ["onednn", "auto"])
+def test_driver_says_the_fallback_in_one_line_and_trains_on_xla(asked, tiny_data, monkeypatch, tmp_path):
+    from gatejax import driver
+
+    monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
+    config = T.TrainConfig(image_size=(64, 48), batch_size=5, epochs=1, conv_backend=asked, bn_recalibration_batches=1)
     logs = []
     with warnings.catch_warnings():
         warnings.simplefilter("error", onednn.UnavailableWarning)  # no second notice as a warning
-        meta, = driver.train([config], data, [tmp_path / "r"], progress=False, log=logs.append)
-    notices = [line for line in logs if "conv_backend onednn" in line]
-    assert len(notices) == 1 and "unavailable (no oneDNN here (test))" in notices[0] and "\n" not in notices[0]
+        meta, = driver.train([config], tiny_data, [tmp_path / "r"], progress=False, log=logs.append)
+    notices = [line for line in logs if "conv_backend" in line]
+    assert len(notices) == 1 and f"conv_backend {asked}" in notices[0] and "\n" not in notices[0]
+    assert "unavailable (no oneDNN here (test))" in notices[0] and "XLA's convolutions" in notices[0]
     assert meta["finished"] and np.isfinite(meta["history"][-1]["train"]["loss"])
+    assert meta["conv_backend"] == "xla" and meta["config"]["conv_backend"] == asked  # what ran; what was asked
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("asked", ["onednn", "auto"])
+def test_corner_driver_says_the_fallback_in_one_line_and_records_it(asked, tiny_data, monkeypatch, tmp_path):
+    """The corner driver: one log line (XLA's convolutions and why), no warning at the trace, and
+    the backend that trained in the run's segment (a one-step run of a depth-1 UNet, stopped
+    after its first checkpoint)."""
+    from gatejax.corners import checkpoint as CK
+    from gatejax.corners import driver as CD
+    from gatejax.corners import train as CT
+
+    monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
+    config = CT.CornerConfig(depth=1, width=2, image_size=(64, 48),
+                             train=T.TrainConfig(batch_size=4, conv_backend=asked))
+
+    def stop(step):
+        raise _Stop
+
+    logs = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", onednn.UnavailableWarning)
+        with pytest.raises(_Stop):
+            CD.train(config, tiny_data, tmp_path / "c", 2, eval_images=4, log=logs.append, checkpoint_every=1,
+                     on_step=stop)
+    notices = [line for line in logs if "conv_backend" in line]
+    assert notices == [T.conv_backend_notice([asked])] and "(no oneDNN here (test))" in notices[0]
+    assert f"conv_backend {asked}" in notices[0] and "XLA's convolutions" in notices[0]
+    _, saved, meta = CK.restore_training(tmp_path / "c" / CD.LATEST)
+    assert [g["conv_backend"] for g in meta["segments"]] == ["xla"] and saved.train.conv_backend == asked
+
+
+def test_checkpoints_saved_before_auto_still_load():
+    """The shipped models' configs (GateNet's without the field, the corner UNet's with "xla")."""
+    from gatejax import checkpoint as ck
+    from gatejax.corners import checkpoint as CK
+
+    meta = ck.read_meta(ck.resolve("gatenet-3x4-synth40k"))
+    assert "conv_backend" not in meta["config"] and ck.config_of(meta).conv_backend == "auto"
+    variables, config, step, _ = CK.load("corners-unet-synth10k")
+    assert config.train.conv_backend == "xla" and config.program.conv_backend == "xla" and step > 0
+    assert variables["params"]

@@ -1,6 +1,7 @@
 """gatejax.onednn.fused: whole train blocks through oneDNN compute what fastconv's XLA blocks do.
 
-Every test needs the backend and skips, with the reason, where it cannot be built.
+Every test needs the backend and skips, with the reason, where it cannot be built (fails
+instead under ``GATEJAX_REQUIRE_ONEDNN=1``: ``tests/conftest.py``).
 """
 
 import warnings
@@ -22,11 +23,10 @@ ODD = [(37, 29, 3, 16, True), (29, 37, 5, 7, True), (9, 7, 33, 17, False), (2, 3
 
 
 @pytest.fixture(scope="module")
-def backend():
-    ok, reason = onednn.availability()
-    if not ok:
-        pytest.skip(f"oneDNN backend unavailable: {reason}")
-    return reason
+def backend(onednn_backend):
+    """The backend's description; skips, or fails under GATEJAX_REQUIRE_ONEDNN, where it cannot be
+    built (tests/conftest.py)."""
+    return onednn_backend
 
 
 def rel_err(a, b):

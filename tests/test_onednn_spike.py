@@ -1,9 +1,11 @@
 """The oneDNN spike harness of issue 14 (``benchmarks/onednn_spike.py``): it builds, its
 correctness mode passes, and it agrees with XLA on small shapes. No timing here.
 
-Skips (with the reason) when the ``onednn`` extra or a C++ compiler is missing. The build
-goes to ``.cache/onednn_spike/`` (keyed by source, flags and library), so only the first
-run compiles (~10 s); afterwards the module takes a few seconds.
+Skips (with the reason) when the ``onednn`` extra (the SYCL build, opt-in: not what the
+default install or CI has) or a C++ compiler is missing; a missing compiler fails instead under
+``GATEJAX_REQUIRE_ONEDNN=1`` (``tests/conftest.py``). The build goes to ``.cache/onednn_spike/``
+(keyed by source, flags and library), so only the first run compiles (~10 s); afterwards the
+module takes a few seconds.
 """
 
 from __future__ import annotations
@@ -15,20 +17,16 @@ from gatejax.cli import UsageError
 from tests._checkpoints import assert_clear_error
 
 
-def _available() -> str | None:
+@pytest.fixture(scope="module")
+def harness(onednn_unavailable):
     try:
         spike.find_onednn()
+    except UsageError as e:  # the opt-in SYCL extra: a skip even where the default backend is required
+        pytest.skip(f"oneDNN spike not buildable: {e}")
+    try:
         spike.find_compiler()
     except UsageError as e:
-        return str(e)
-    return None
-
-
-@pytest.fixture(scope="module")
-def harness():
-    missing = _available()
-    if missing is not None:
-        pytest.skip(f"oneDNN spike not buildable: {missing}")
+        onednn_unavailable(f"oneDNN spike not buildable: {e}")
     return spike.build(quiet=True)
 
 

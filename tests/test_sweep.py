@@ -171,7 +171,10 @@ def test_configs_are_sharded_over_two_fake_cpu_devices(tmp_path):
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert len(res["devices"]) == 2
     assert res["shard_rows"] == [2, 2]  # 4 configurations, 2 per device
-    assert res["max_loss_rel_diff"] < 1e-5  # the same training, up to float reassociation
+    # the same training, up to float reassociation (oneDNN's convolutions, the default backend, sum in
+    # another order per shard; Adam amplifies it after the first update): the tolerance of the
+    # strategies' test above
+    assert res["max_loss_rel_diff"] < 2e-4
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,9 @@ Layout of a run folder::
     OUT/validations/<step>/<step>/  with keep_validations: every validation's (a curve's points)
     OUT/config.json                 the CornerConfig of the run
     OUT/results.json                history (loss per logged step, validation metrics), final test metrics, timings
-                                    and, per process that trained it, the load average at its start and end and
-                                    the share of the machine's CPU time the hypervisor stole meanwhile
+                                    and, per process that trained it, the load average at its start and end,
+                                    the share of the machine's CPU time the hypervisor stole meanwhile and the
+                                    convolutions' backend (conv_backend "auto" resolved)
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gatejax import fisheye, machine
-from gatejax.checkpoint import CheckpointError, clean_json
+from gatejax import train as T
+from gatejax.checkpoint import PREVIOUS, CheckpointError, RunLock, checkpoints, clean_json
 from gatejax.corners import checkpoint as ck
 from gatejax.corners import decode as D
 from gatejax.corners import metrics as CM
@@ -155,8 +157,8 @@ def clear(out: str | Path) -> None:
 
     out = Path(out)
     for p in out.iterdir() if out.is_dir() else ():
-        if p.is_dir() and (p.name in (LATEST, "validations") or p.name.isdigit()):
-            shutil.rmtree(p)
+        if p.is_dir() and (p.name in (LATEST, "validations", PREVIOUS) or p.name.split(".")[0].isdigit()):
+            shutil.rmtree(p)  # with what interrupted writes left (<step>.orbax-checkpoint-tmp, .previous)
         elif p.name in ("config.json", "results.json"):
             p.unlink()
 
@@ -170,7 +172,7 @@ def _refuse(out: Path, diff: list[str], what: str, data_path: str | None = None)
 def _resume(out: Path, settings: dict[str, Any]) -> tuple[CT.CornerState | None, dict[str, Any] | None]:
     """The state and metadata to continue from, ``(None, None)`` for a fresh start."""
     latest = out / LATEST
-    if not (latest.is_dir() and any(p.name.isdigit() for p in latest.iterdir())):
+    if not checkpoints(latest):  # complete ones: an interrupted write is passed over
         if (out / "results.json").exists():
             raise ResumeError(f"{out} holds a finished run without a resume checkpoint ({out / LATEST} missing: "
                               "written before resume existed); use another --out, or --force to start over")
@@ -211,7 +213,28 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
     ``LOG_EVERY`` steps); ``on_step(step)`` after every step (tests interrupt there).
     ``keep_validations``: every validation's inference checkpoint also stays, under
     ``OUT/validations/<step>`` (the points of a time-to-accuracy curve; it changes no weight).
+    ``out`` is locked meanwhile (:class:`gatejax.checkpoint.RunLock`): another process training
+    into it is refused with :class:`~gatejax.checkpoint.RunLockedError`, naming this one's pid.
+    One ``log`` line says which convolutions train (``conv_backend`` "auto" or "onednn": oneDNN's,
+    or XLA's and why); the backend that trained is in each of the results' ``segments``.
     """
+    import warnings
+
+    from gatejax.onednn import UnavailableWarning
+
+    # one process at a time trains into a run folder (RunLock); an unavailable oneDNN is said once in the log,
+    # not again at the trace
+    with RunLock(out), warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnavailableWarning)
+        return _train(config, data, out, steps, eval_every, eval_images, log, camera, checkpoint_every, progress,
+                      force, on_step, keep_validations)
+
+
+def _train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every: int = 0,
+           eval_images: int = 200, log: Log = lambda s: None, camera: dict[str, Any] | None = None,
+           checkpoint_every: int = 100, progress: bool = False, force: bool = False,
+           on_step: Callable[[int], None] | None = None, keep_validations: bool = False) -> dict[str, Any]:
+    """:func:`train` (its warnings filtered)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -240,6 +263,10 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
                 "wall_s": 0.0, "cpu_s": 0.0, "finished": False}
     else:
         log(f"resuming {out} at step {int(state.step)} of {steps}")
+    backend = T.conv_backend_choice(config.train.conv_backend)[0]  # "auto" resolved: what trains in this process
+    notice = T.conv_backend_notice([config.train.conv_backend])
+    if notice is not None:
+        log(notice)
     state = committed(state)  # one compile of the train step per run (gatejax.train.committed)
     val = np.asarray(data.val[:eval_images] if len(data.val) else data.train[:eval_images])
     meta["val_samples_assessed"] = len(val)
@@ -247,7 +274,7 @@ def train(config: CT.CornerConfig, data, out: str | Path, steps: int, eval_every
     wall0, cpu_before = meta["wall_s"], meta["cpu_s"]
     # what else the machine did while this process trained (a resumed run has several segments)
     machine0 = machine.cpu_times()
-    segment = {"from_step": int(state.step), "load_start": os.getloadavg()[0]}
+    segment = {"from_step": int(state.step), "load_start": os.getloadavg()[0], "conv_backend": backend}
     meta.setdefault("segments", []).append(segment)
     window: list[dict[str, Any]] = list(meta["window"])  # metrics since the last log entry
     step = step0 = int(state.step)

@@ -8,7 +8,8 @@ augmentations are those of :mod:`gatejax.train`, read from a
 ``adam_*``, ``weight_decay``, ``decoupled_weight_decay``, ``batch_size``, ``flip_prob``,
 ``brightness`` / ``contrast`` / ``saturation``, ``seed``, ``image_size`` and ``conv_backend``
 (``"onednn"``: the train step's 3x3 convs by :func:`gatejax.onednn.conv3x3`, the same math
-as XLA's; eval, checkpoints and the weights never see it); its other
+as XLA's; eval, checkpoints and the weights never see it; ``"auto"``, the default: oneDNN
+where it builds and loads, else XLA, resolved in :class:`Program`); its other
 fields (GateNet's grid, loss, kernels, validation and stopping rule, warm start) do not
 apply, and the number of epochs only converts epoch boundaries into steps. The horizontal flip mirrors the corners
 (``x -> W - 1 - x``) and exchanges left and right (:data:`gatejax.corners.FLIP_PERMUTATION`);
@@ -100,7 +101,8 @@ class CornerConfig:
 
     @property
     def program(self) -> "Program":
-        return Program(self.arch, self.image_size, int(self.train.batch_size), self.train.conv_backend)
+        return Program(self.arch, self.image_size, int(self.train.batch_size),
+                       T.resolve_conv_backend(self.train.conv_backend))
 
     @property
     def loss_weights(self) -> LossWeights:
@@ -131,7 +133,7 @@ class Program(NamedTuple):
     arch: M.Arch
     image_size: tuple[int, int]
     batch_size: int
-    conv_backend: str = "xla"  # "onednn": the train step's 3x3 convs through gatejax.onednn
+    conv_backend: str = "xla"  # "onednn": the train step's 3x3 convs through gatejax.onednn ("auto" resolved)
 
 
 def make_hparams(config: CornerConfig, steps_per_epoch: int, total_steps: int | None = None) -> dict[str, Any]:
@@ -207,7 +209,9 @@ def make_targets(state: CornerState, batch: Mapping[str, jax.Array]) -> dict[str
 
 def _apply_train_fn(conv_backend: str):
     """:func:`gatejax.corners.model.apply_train`, its 3x3 convs by oneDNN for ``"onednn"``
-    where the backend can be built (else XLA's, with an ``UnavailableWarning`` saying why)."""
+    where the backend can be built (else XLA's, with an ``UnavailableWarning`` saying why);
+    ``"auto"`` as :func:`gatejax.train.resolve_conv_backend` resolves it."""
+    conv_backend = T.resolve_conv_backend(conv_backend)
     if conv_backend == "onednn":
         from gatejax import onednn
 

@@ -1,8 +1,10 @@
-"""Optional CPU backend: GateNet's 3x3 convolutions through oneDNN as XLA custom calls (issue 14).
+"""CPU backend: GateNet's 3x3 convolutions through oneDNN as XLA custom calls.
 
-``TrainConfig(conv_backend="onednn")`` trains with them (``gatejax.train``); the library is
-compiled on first use (:mod:`gatejax.onednn.build`) and, when oneDNN or a compiler is missing,
-:func:`availability` says why and training stays on XLA's convolutions. Same math as
+``TrainConfig(conv_backend="auto")``, the default, trains with them where they build and load
+(``"onednn"`` asks for them, ``"xla"`` for XLA's; ``gatejax.train.resolve_conv_backend``); the
+library is compiled on first use (:mod:`gatejax.onednn.build`) and, when oneDNN or a compiler
+is missing or the compile fails, :func:`availability` says why and training stays on XLA's
+convolutions. Same math as
 ``lax.conv_general_dilated`` within float32 round-off (``tests/test_onednn_backend.py``). With
 ``kernels="fastconv"`` the train step's blocks also run BatchNorm, ReLU and pooling in oneDNN
 (:mod:`gatejax.onednn.fused`, ``tests/test_onednn_fused.py``).

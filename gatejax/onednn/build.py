@@ -5,18 +5,25 @@ Where oneDNN comes from, in this order:
 1. ``$GATEJAX_ONEDNN_ROOT``: a prefix with ``include/oneapi/dnnl/dnnl.hpp`` and
    ``lib/libdnnl.so.3`` (any oneDNN 3.x build, e.g. an unpacked wheel or a system install);
 2. the ``onednn-cpu-gomp`` + ``onednn-devel-cpu-gomp`` wheels (oneDNN 3.2, the OpenMP CPU
-   build: one 55 MB library that needs only the system's libgomp);
+   build, in the default dependencies on Linux x86-64: a 39 MB download, 158 MB installed as
+   three copies of one 55 MB library, which needs only the system's libgomp);
 3. the ``onednn`` + ``onednn-devel`` wheels (the ``onednn`` extra of pyproject.toml, oneDNN
    3.13, the SYCL/TBB build with ~2 GB of Intel runtimes). Its CPU engine runs on the OpenCL
    CPU device, whose installed ICD file names a placeholder path, so :func:`prepare_env` points
    ``OCL_ICD_FILENAMES`` at the wheel's ``libintelocl.so`` (unless it is already set).
+
+The two wheel pairs write the same ``lib/libdnnl.so.3`` and ``include/oneapi/dnnl/`` into the
+environment; a file another wheel overwrote (its size is not the one its wheel's RECORD lists)
+does not count as that wheel's, so with both installed the pair whose files are intact is used.
 
 The compiler is ``$CXX`` or ``g++``. The library lands in ``$GATEJAX_ONEDNN_CACHE`` or
 ``<repository>/.cache/onednn_ffi/`` (``~/.cache/gatejax/onednn_ffi`` when the package is not in
 a writable checkout), named by a hash of the sources (``csrc/*.cpp``, ``*.h``), the compiler's version, the flags, the
 jaxlib version, the oneDNN library found (path, size, mtime) and its headers' version, so a
 changed source, compiler or oneDNN rebuilds. The compile runs under ``nice`` (about 30 s on one core); concurrent builds
-write to temporary names and rename.
+write to temporary names and rename. A compile that fails leaves ``<name>.failed`` with its
+one-line reason next to where the library would be: later builds of the same key raise it at
+once instead of compiling again (``rebuild=True``, or deleting the file, tries again).
 
 Nothing here prints; failures raise :class:`BackendUnavailable` with a one-line reason.
 """
@@ -39,7 +46,8 @@ SOURCES = (CSRC / "conv_ffi.cpp", CSRC / "block_ffi.cpp", CSRC / "eval_ffi.cpp")
 CXXFLAGS = ("-std=c++17", "-O2", "-fPIC", "-shared")
 # (runtime wheel, headers wheel), preferred first; see the module docstring
 WHEELS = (("onednn-cpu-gomp", "onednn-devel-cpu-gomp"), ("onednn", "onednn-devel"))
-HINT = "pip install onednn-cpu-gomp onednn-devel-cpu-gomp (or the 'onednn' extra), or set GATEJAX_ONEDNN_ROOT"
+HINT = ("pip install onednn-cpu-gomp==2023.2.0 onednn-devel-cpu-gomp==2023.2.0 (Linux x86-64, where the default "
+        "install has them), or set GATEJAX_ONEDNN_ROOT")
 
 
 class BackendUnavailable(RuntimeError):
@@ -50,17 +58,23 @@ class UnavailableWarning(UserWarning):
     """``conv_backend="onednn"`` was asked for but cannot be built here; XLA's convolutions are used."""
 
 
-def _dist_file(dist_name: str, suffix: str) -> Path | None:
+def _dist_file(dist_name: str, suffix: str) -> tuple[Path | None, str]:
+    """``(path, "")`` of the installed file of ``dist_name`` whose name ends with ``suffix``, or
+    ``(None, why)``: ``""`` when the distribution is not installed, else what is wrong with its file
+    (missing, or overwritten by another distribution: not the size its RECORD lists)."""
     try:
         dist = md.distribution(dist_name)
     except md.PackageNotFoundError:
-        return None
+        return None, ""
     for f in dist.files or []:
         if str(f).replace("\\", "/").endswith(suffix):
             p = Path(f.locate()).resolve()
-            if p.exists():
-                return p
-    return None
+            if not p.exists():
+                return None, f"{dist_name}'s {suffix} is missing"
+            if f.size is not None and p.stat().st_size != f.size:
+                return None, f"{dist_name}'s {suffix} was overwritten by another oneDNN wheel"
+            return p, ""
+    return None, f"{dist_name} {dist.version} has no {suffix}"
 
 
 def find_onednn() -> dict:
@@ -73,12 +87,17 @@ def find_onednn() -> dict:
             raise BackendUnavailable(f"GATEJAX_ONEDNN_ROOT={root} has no lib/libdnnl.so.3 and include/oneapi/dnnl/dnnl.hpp")
         return {"source": f"GATEJAX_ONEDNN_ROOT={root}", "version": "unknown", "library": str(lib.resolve()),
                 "lib_dir": str(lib.parent.resolve()), "include_dir": str(inc.resolve())}
+    problems = []
     for runtime, devel in WHEELS:
-        lib = _dist_file(runtime, "libdnnl.so.3")
-        header = _dist_file(devel, "oneapi/dnnl/dnnl.hpp")
+        lib, lib_problem = _dist_file(runtime, "libdnnl.so.3")
+        header, header_problem = _dist_file(devel, "oneapi/dnnl/dnnl.hpp")
         if lib is not None and header is not None:
             return {"source": f"{runtime} {md.version(runtime)} + {devel}", "version": md.version(runtime),
                     "library": str(lib), "lib_dir": str(lib.parent), "include_dir": str(header.parents[2])}
+        problems += [p for p in (lib_problem, header_problem) if p]
+    if problems:
+        raise BackendUnavailable(f"no intact oneDNN install: {'; '.join(problems)} (reinstall one of the oneDNN "
+                                 "wheel pairs, not both)")
     raise BackendUnavailable(f"oneDNN is not installed ({HINT})")
 
 
@@ -141,6 +160,14 @@ def build(rebuild: bool = False) -> dict:
             "built": False}
     if path.exists() and not rebuild:
         return info
+    failed = path.with_name(path.name[:-len(".so")] + ".failed")
+    if failed.exists() and not rebuild:
+        try:
+            reason = failed.read_text().strip()
+        except OSError:
+            reason = ""
+        if reason:
+            raise BackendUnavailable(f"{reason} (an earlier build; delete {failed} to try again)")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=out_dir)
@@ -159,7 +186,14 @@ def build(rebuild: bool = False) -> dict:
         Path(tmp).unlink(missing_ok=True)
         lines = proc.stderr.splitlines()
         first = next((line for line in lines if "error" in line), (lines or ["no output"])[0])
-        raise BackendUnavailable(f"compiling {CSRC.name}/*.cpp failed: {first.strip()}")
+        reason = f"compiling {CSRC.name}/*.cpp failed: {first.strip()}"
+        if proc.returncode > 0:  # the compiler's own verdict (not a signal: killed, out of memory)
+            try:
+                failed.write_text(reason + "\n")
+            except OSError:
+                pass  # not remembered: the next build compiles again
+        raise BackendUnavailable(reason)
+    failed.unlink(missing_ok=True)
     os.replace(tmp, path)
     info.update(built=True, build_s=time.perf_counter() - t0)
     return info

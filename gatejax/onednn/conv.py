@@ -58,7 +58,8 @@ def load() -> dict[str, Any]:
 
     Returns the build info (``path``, ``source`` of oneDNN, ``onednn`` = "<version> <runtime>",
     ``built``: whether this call compiled it). The outcome, success or failure, is remembered for
-    the process.
+    the process. Any other error of the build or the load (a broken environment) is a
+    :class:`~gatejax.onednn.build.BackendUnavailable` too, its type and message the reason.
     """
     global _state
     with _lock:
@@ -67,6 +68,9 @@ def load() -> dict[str, Any]:
                 _state = _load()
             except BackendUnavailable as e:
                 _state = e
+            except Exception as e:  # noqa: BLE001 -- "auto" falls back to XLA, whatever went wrong
+                first = (str(e).splitlines() or [""])[0]
+                _state = BackendUnavailable(f"building or loading the library failed: {type(e).__name__}: {first}")
         if isinstance(_state, BackendUnavailable):
             raise _state
         return _state
