@@ -1,6 +1,9 @@
 """Draw a mosaic of dataset samples per scene label, with the grid, true centres, distance and yaw.
 
-    python -m experiments.show_dataset data/synth --out mosaic.png
+    python -m experiments.show_dataset data/synth --out mosaic.png [--model NAME]
+
+The labels are drawn in green; with ``--model`` (any detector, ``gatejax.detectors``) its
+detections are drawn beside them in red, at the model's threshold.
 """
 
 from __future__ import annotations
@@ -54,6 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--per-label", type=int, default=4, help="samples per scene label (default 4)")
     ap.add_argument("--grid", type=parse_grid, default=(3, 4), help="grid lines to draw, RxC (default 3x4)")
     ap.add_argument("--scale", type=int, default=2, help="enlargement factor (default 2)")
+    ap.add_argument("--model", default=None, metavar="NAME_OR_PATH",
+                    help="also draw this detector's detections (red), by shipped name or checkpoint path")
     args = ap.parse_args(argv)
 
     from gatejax.data import audr
@@ -63,12 +68,28 @@ def main(argv=None) -> int:
     except audr.DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    det = None
+    if args.model is not None:
+        from gatejax import detectors
+
+        try:
+            det = detectors.load(args.model)
+        except detectors.CheckpointError as e:
+            print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+            return 2
+
+    def predicted(i):
+        if det is None:
+            return None
+        return [(g.center_px[0], g.center_px[1], g.distance_m, g.yaw_rad) for g in det.detect(ds.images[i])[0]]
+
     labels = [s for s in dict.fromkeys(ds.scene.tolist())] or [""]
     rows = []
     for lab in sorted(labels):
         idx = np.nonzero(ds.scene == lab)[0][: args.per_label]
         tiles = [
-            draw_sample(ds.images[i], ds.center_px[i], ds.distance_m[i], ds.yaw_rad[i], ds.mask[i], args.grid, args.scale, label=f"{lab or 'unlabelled'} #{i}")
+            draw_sample(ds.images[i], ds.center_px[i], ds.distance_m[i], ds.yaw_rad[i], ds.mask[i], args.grid, args.scale, label=f"{lab or 'unlabelled'} #{i}",
+                        predictions=predicted(i))
             for i in idx
         ]
         while len(tiles) < args.per_label:
@@ -77,7 +98,8 @@ def main(argv=None) -> int:
     mosaic = np.concatenate(rows, axis=0)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(args.out), mosaic)
-    print(f"wrote {args.out} ({len(rows)} labels x {args.per_label} samples)")
+    print(f"wrote {args.out} ({len(rows)} labels x {args.per_label} samples"
+          + (f"; truth green, {det.name} red)" if det is not None else ")"))
     return 0
 
 

@@ -254,7 +254,9 @@ def test_pipeline_says_when_the_checkpoint_has_no_camera(capsys, tmp_path):
     args = calibrate.parse_args(["--study", "pipeline", "--checkpoint", str(tmp_path / "run"),
                                  "--out", str(tmp_path / "o"), "--quiet", "--detector-noise", "oracle"])
     detector = calibrate.pipeline_detector(args)
-    assert capsys.readouterr().out == (f"note: checkpoint {tmp_path / 'run'} has no camera: using the "
+    out = capsys.readouterr().out
+    assert out.startswith(f"{tmp_path / 'run'}: GateNet (grid of gate centres, distance, yaw), ")
+    assert out.split("\n", 1)[1] == (f"note: checkpoint {tmp_path / 'run'} has no camera: using the "
                                        "authors' calibration scaled to 160x120\n"
                                        "pipeline measurement noise: the oracle's (ekf.default_noise), "
                                        "not fitted to this network\n"
@@ -266,7 +268,7 @@ def test_pipeline_says_when_the_checkpoint_has_no_camera(capsys, tmp_path):
     write_checkpoint(tmp_path / "cam", grid=(2, 2), camera=camera)
     args.checkpoint = tmp_path / "cam"
     calibrate.pipeline_detector(args)
-    assert capsys.readouterr().out.splitlines()[0] == "pipeline camera: the checkpoint's, 160x120"
+    assert capsys.readouterr().out.splitlines()[1] == "pipeline camera: the checkpoint's, 160x120"
     args.detector_noise = None  # the default: the fitted file, which this checkpoint lacks
     code = calibrate.main(["--study", "pipeline", "--checkpoint", str(tmp_path / "cam"), "--out",
                            str(tmp_path / "o"), "--quiet"])

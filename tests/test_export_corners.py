@@ -141,7 +141,11 @@ def test_an_odd_input_size_exports_and_matches_onnxruntime():
     np.testing.assert_allclose(co.run_jax(variables, config.arch, np.asarray(x), twin=True), want, atol=1e-6, rtol=0)
     m = co.convert(variables, config)
     assert ox.graph_problems(m, image_size=(54, 38), output_name="maps", output_dims=(19, 27, 16)) == []
-    assert not {n.op_type for n in m.graph.node} & {"Shape", "Expand", "Pad"}
+    assert not {n.op_type for n in m.graph.node} & {"Shape", "Pad"}
+    # static shapes only: an Expand (seen when other tests ran first in the same process) must
+    # broadcast to a constant shape, never to one computed from the input
+    consts = {i.name for i in m.graph.initializer} | {o for n in m.graph.node if n.op_type == "Constant" for o in n.output}
+    assert all(n.input[1] in consts for n in m.graph.node if n.op_type == "Expand")
     np.testing.assert_allclose(ox.run_onnx(ox.session(m), np.asarray(x)), want, atol=co.ATOL, rtol=0)
     with pytest.raises(co.ExportError, match=r"has shape \(4,\) but the corner UNet depth 2, width 8, stride 2 "
                                              r"with the centre head needs \(8,\)"):
