@@ -26,11 +26,10 @@ from gatejax import cli
 METRIC_KEYS = ("e_c", "e_d", "e_theta", "precision", "recall", "false_negative_pct")
 SWEEP_KEYS = ("samples", "seeds", "mode", "recipe", "data", "data_seed", "strategy", "out", "model")
 
-# The default sweep: about 6 minutes on 2 CPU cores (README: 328 s; 10 min before the kept
-# heap). Six configurations (lambda_coord and lambda_ori at 1 / 5 / 20, the 6x8 grid beside
+# The default sweep: about 6 minutes on 2 CPU cores (docs/research/default-sweep.md). Six configurations (lambda_coord and lambda_ori at 1 / 5 / 20, the 6x8 grid beside
 # 3x4) with two seeds each, so that the report can tell differences beyond the seed spread
 # from noise; from scratch on the default recipe, its rate drops fitted to the 4 epochs
-# (README, "The default sweep", has what it shows).
+# (docs/research/default-sweep.md has what it shows).
 DEFAULTS: dict[str, Any] = {
     "samples": 1500, "seeds": [0, 1], "mode": "ablation", "recipe": "gatejax", "data": None, "data_seed": 0,
     "strategy": "auto", "out": None,

@@ -26,7 +26,7 @@ METRIC_KEYS = ("corner_error_mean_px", "corner_error_median_px", "corner_precisi
 
 # The default corner sweep: the heatmap's width (sigma 1.5 / 2 / 3 px) and the peak loss's
 # weight (1 / 10) one at a time, 200 steps of batch 16 on the paper recipe (the smoke test of
-# the README's corner section: 134 s a run on 2 cores), two seeds: 8 runs, about 20 minutes.
+# docs/guide/corners.md: 134 s a run on 2 cores), two seeds: 8 runs, about 20 minutes.
 DEFAULTS: dict[str, Any] = {
     "model": "corners", "samples": 1500, "seeds": [0, 1], "mode": "ablation", "recipe": "paper", "data": None,
     "data_seed": 0, "strategy": "sequential", "out": None,
