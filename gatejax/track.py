@@ -186,6 +186,31 @@ def oracle_detector(camera: fisheye.Camera, sigma: float, grid: tuple[int, int] 
                     make_decoder(threshold, camera))
 
 
+def _rendered(camera: fisheye.Camera, apply: Callable[[np.ndarray], np.ndarray], progress, batch: int):
+    """``predict(key, gates_true, poses) -> (T, R, C, 5)``: every frame of a flight rendered
+    through ``camera`` (``gatejax.data.synthetic.ViewRenderer``; the render seed is the key's
+    last word) and ``apply``-d to uint8 batches of up to ``batch`` frames."""
+    from gatejax.data.synthetic import ViewRenderer
+
+    renderer = ViewRenderer(camera)
+
+    def predict(key, gates_true, poses):
+        seed = int(key[-1])
+        pos = np.asarray(poses.position_m)
+        ypr = np.stack([np.asarray(poses.yaw_rad), np.asarray(poses.pitch_rad), np.asarray(poses.roll_rad)], -1)
+        gates_true = np.asarray(gates_true)
+        preds, frames = [], []
+        for t in progress(range(len(pos))):
+            frames.append(renderer.render(pos[t], ypr[t], [(g[:3], g[3]) for g in gates_true[t]],
+                                          seed=seed, frame=t))
+            if len(frames) == batch or t == len(pos) - 1:
+                preds.append(apply(np.stack(frames)))
+                frames = []
+        return jnp.asarray(np.concatenate(preds))
+
+    return predict
+
+
 def network_detector(variables, config, camera: fisheye.Camera, threshold: float | None = None,
                      progress: Callable[..., Iterable] = _no_progress, batch: int = 128,
                      noise: Any = None, crowd_radius_px: float = 0.0) -> Detector:
@@ -205,29 +230,12 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
     The render seed of a flight is the last word of its key: the room is the same along a
     flight, the sensor noise changes per frame. ~25 ms per 160x120 frame on one CPU core.
     """
-    from gatejax.data.synthetic import ViewRenderer
-
     grid = tuple(config.grid)
     if tuple(camera.size) != tuple(config.image_size):
         raise ValueError(f"camera size {camera.size} is not the network input {tuple(config.image_size)}")
     threshold = float(config.threshold if threshold is None else threshold)
-    renderer = ViewRenderer(camera)
     apply = functools.partial(_apply_eval_uint8, grid=grid)
-
-    def predict(key, gates_true, poses):
-        seed = int(key[-1])
-        pos = np.asarray(poses.position_m)
-        ypr = np.stack([np.asarray(poses.yaw_rad), np.asarray(poses.pitch_rad), np.asarray(poses.roll_rad)], -1)
-        gates_true = np.asarray(gates_true)
-        preds, frames = [], []
-        for t in progress(range(len(pos))):
-            frames.append(renderer.render(pos[t], ypr[t], [(g[:3], g[3]) for g in gates_true[t]],
-                                          seed=seed, frame=t))
-            if len(frames) == batch or t == len(pos) - 1:
-                preds.append(np.asarray(apply(variables, jnp.asarray(np.stack(frames)))))
-                frames = []
-        return jnp.asarray(np.concatenate(preds))
-
+    predict = _rendered(camera, lambda frames: np.asarray(apply(variables, jnp.asarray(frames))), progress, batch)
     return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera), noise,
                     float(crowd_radius_px))
 
@@ -237,26 +245,9 @@ def model_detector(det, threshold: float | None = None, progress: Callable[..., 
     """Any trained detector (``gatejax.detectors.Detector``, of any family) on rendered frames,
     as :func:`network_detector` runs GateNet: the frames rendered through the detector's camera,
     its grid (``Detector.predict``) decoded at ``threshold`` (default: the detector's)."""
-    from gatejax.data.synthetic import ViewRenderer
-
     camera = det.camera
     threshold = float(det.threshold if threshold is None else threshold)
-    renderer = ViewRenderer(camera)
-
-    def predict(key, gates_true, poses):
-        seed = int(key[-1])
-        pos = np.asarray(poses.position_m)
-        ypr = np.stack([np.asarray(poses.yaw_rad), np.asarray(poses.pitch_rad), np.asarray(poses.roll_rad)], -1)
-        gates_true = np.asarray(gates_true)
-        preds, frames = [], []
-        for t in progress(range(len(pos))):
-            frames.append(renderer.render(pos[t], ypr[t], [(g[:3], g[3]) for g in gates_true[t]],
-                                          seed=seed, frame=t))
-            if len(frames) == batch or t == len(pos) - 1:
-                preds.append(det.predict(np.stack(frames), threshold))
-                frames = []
-        return jnp.asarray(np.concatenate(preds))
-
+    predict = _rendered(camera, lambda frames: det.predict(frames, threshold), progress, batch)
     return Detector(camera, tuple(det.grid), threshold, predict, make_decoder(threshold, camera), noise,
                     float(crowd_radius_px))
 
