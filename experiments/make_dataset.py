@@ -3,13 +3,17 @@
     python -m experiments.make_dataset --out data/synth --samples 10000 --seed 0 --size 160x120
     python -m experiments.make_dataset --kind flights --out data/flights --flights 30 --split random
     python -m experiments.make_dataset --kind flights --out data/flights-fw --flights 30 --split flight
+    python -m experiments.make_dataset --kind flights --resplit data/flights --split flight --out data/flights-fw
 
 ``--kind scenes`` (the default): every image an independent scene, six balanced scene
 labels (``gatejax.data.synthetic``). ``--kind flights``: an AU-DR-like set, the frames of
 ``--flights`` flights through ``--tracks`` random gate tracks, each track in its own hall
 (``gatejax.data.flights``), every ``--every``-th frame of the 50 Hz flight; frames that show
 no gate are left out. ``--split random`` splits the frames 60/10/30 at random as AU-DR
-is; ``flight`` holds out whole flights, ``track`` whole tracks (hall and gate layout). Both
+is; ``flight`` holds out whole flights, ``track`` whole tracks (hall and gate layout);
+``--resplit SRC`` writes a rendered flight set under another split without rendering again
+(the same samples, ``images/`` a link to SRC's, the split a render with that ``--split``
+and seed would give). Both
 kinds write the same record fields and a scene label per image, so ``experiments.train
 --data DIR`` trains on either.
 """
@@ -47,6 +51,8 @@ def main(argv=None) -> int:
     fl.add_argument("--tracks", type=int, default=None, help="gate tracks, each in its own hall (default flights / 3)")
     fl.add_argument("--every", type=int, default=10, help="keep every N-th frame of the 50 Hz flights (default 10)")
     fl.add_argument("--laps", type=int, default=1, help="laps per flight (default 1)")
+    fl.add_argument("--resplit", type=Path, default=None, metavar="SRC",
+                    help="re-split the flight set SRC into --out (no rendering; --seed defaults to SRC's)")
     fl.add_argument("--split", choices=("random", "flight", "track"), default="random",
                     help="random 60/10/30 over frames (AU-DR's), or whole flights / tracks held out (default random)")
     ph = ap.add_argument_group("harder photometric settings, scenes only "
@@ -68,6 +74,10 @@ def main(argv=None) -> int:
         ap.error(f"{args.out} exists and is not a folder")
     if args.out.exists() and any(args.out.iterdir()) and not args.force:
         ap.error(f"{args.out} exists and is not empty (use --force to overwrite)")
+    if args.resplit is not None:
+        if args.kind != "flights":
+            ap.error("--resplit needs --kind flights")
+        return _resplit(ap, args, argv)
     if args.kind == "flights":
         return _flights(ap, args)
 
@@ -100,6 +110,21 @@ def main(argv=None) -> int:
     workers = args.workers or min(os.cpu_count() or 1, args.samples)
     print(f"wrote {args.samples} samples to {args.out} in {dt:.1f} s "
           f"({args.samples / dt:.0f} img/s, {workers} workers)")
+    return 0
+
+
+def _resplit(ap: argparse.ArgumentParser, args, argv) -> int:
+    from gatejax.data import flights
+
+    given = argv if argv is not None else sys.argv[1:]
+    seed = args.seed if any(a == "--seed" or a.startswith("--seed=") for a in given) else None
+    if not (args.resplit / flights.FLIGHTS_FILE).is_file():
+        ap.error(f"--resplit {args.resplit}: no {flights.FLIGHTS_FILE} there (a set from --kind flights)")
+    if args.out.resolve() == args.resplit.resolve():
+        ap.error("--out must differ from --resplit")
+    summary = flights.resplit(args.resplit, args.out, args.split, seed)
+    splits = " / ".join(f"{k} {v}" for k, v in summary["splits"].items())
+    print(f"wrote {summary['samples']} samples of {args.resplit} to {args.out} (images linked), split {args.split}: {splits}")
     return 0
 
 

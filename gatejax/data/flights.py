@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -343,3 +344,47 @@ def generate_flight_dataset(out_dir, flights: int, seed: int, tracks: int | None
     return {"frames_planned": len(jobs), "samples": len(samples), "flights": flights, "tracks": tracks,
             "splits": {k: int(len(v)) for k, v in splits.items()},
             "scenes": {s: n for s in SCENES if (n := sum(r["scene"] == s for r in samples))}}
+
+
+def resplit(src_dir, out_dir, split: str, seed: int | None = None) -> dict[str, Any]:
+    """The flight set in ``src_dir`` under another split, written to ``out_dir`` without
+    rendering again: the same samples (``annotations.json``, ``camera.json``), ``images/`` a
+    symbolic link to the source's, new split indices (:data:`SPLITS`; :func:`group_split` or
+    :func:`gatejax.data.audr.split_indices` with ``seed``, by default the source's seed, so
+    the result equals a render with ``--split split``) and a ``flights.json`` saying so.
+
+    Returns ``{"samples", "splits": {name: count}}``."""
+    from gatejax.data import audr
+
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    src, root = Path(src_dir).resolve(), Path(out_dir)
+    meta_path = src / FLIGHTS_FILE
+    if not meta_path.is_file():
+        raise ValueError(f"{src} has no {FLIGHTS_FILE}: not a flight set (make_dataset --kind flights)")
+    meta = json.loads(meta_path.read_text())
+    doc = json.loads((src / audr.ANNOTATIONS).read_text())
+    samples = doc["annotations"]
+    seed = int(meta["seed"]) if seed is None else int(seed)
+    if split == "random":
+        splits = audr.split_indices(len(samples), seed)
+    else:
+        flight_track = [f["track"] for f in meta["flights"]]
+        groups = [r["flight"] if split == "flight" else flight_track[r["flight"]] for r in samples]
+        splits = group_split(np.asarray(groups), seed)
+    root.mkdir(parents=True, exist_ok=True)
+    link = root / audr.IMAGES
+    if link.is_symlink() or link.exists():
+        if not (link.is_symlink() and link.resolve() == (src / audr.IMAGES).resolve()):
+            raise ValueError(f"{link} exists and is not a link to {src / audr.IMAGES}")
+    else:
+        link.symlink_to(src / audr.IMAGES, target_is_directory=True)
+    audr.write_index(root, samples, splits)
+    if (src / audr.CAMERA).is_file():
+        shutil.copyfile(src / audr.CAMERA, root / audr.CAMERA)
+    where = {int(i): name for name, idx in splits.items() for i in idx}
+    meta = {**meta, "split": split, "seed": seed, "resplit_from": str(src)}
+    for k, f in enumerate(meta["flights"]):
+        f["splits"] = sorted({where[j] for j, r in enumerate(samples) if r["flight"] == k})
+    (root / FLIGHTS_FILE).write_text(json.dumps(meta, indent=1) + "\n")
+    return {"samples": len(samples), "splits": {k: int(len(v)) for k, v in splits.items()}}
