@@ -301,13 +301,16 @@ def test_scripts_end_to_end(seq_dir, tmp_path, capsys):
     assert "done: 3 steps" in capsys.readouterr().out
     assert train_egomotion.main(args) == 0  # finished: returned as it is
     out = tmp_path / "eval"
-    assert evaluate_egomotion.main(["--checkpoint", str(run), "--out", str(out), "--data", str(seq_dir)]) == 0
+    assert evaluate_egomotion.main(["--checkpoint", str(run), "--out", str(out), "--data", str(seq_dir),
+                                    "--anchors", "none"]) == 0
     printed = capsys.readouterr().out
     assert "t_rel_m" in printed and "ms_per_pose" in printed
     m = json.loads((out / "metrics.json").read_text())
     assert m["poses"] == FRAMES - 5
     assert set(m["ms_per_pose_parts"]) == {"resize", "canny", "stack", "network"}
     assert m["ms_per_pose"] == pytest.approx(sum(m["ms_per_pose_parts"].values()))
+    assert m["ms_per_pose"] == pytest.approx(m["ms_canny"] + m["ms_resize"] + m["ms_stack"] + m["ms_network"])
+    assert "the paper: 12.8 ms" in printed and m["anchors"] == {} and len(m["comparison"]) == 3
     for name in ("trajectory.png", "segment_errors.png"):
         assert (out / name).stat().st_size > 1000
     _, est, _ = tum.read_poses(out / "estimate.txt")

@@ -11,7 +11,14 @@ the last two frames of a stack of 6 grey frames and a stack of their Canny edges
 * :mod:`~gatejax.egomotion.metrics` -- t_rel (relative translation error over segments)
   and the RMSE of the integrated trajectory;
 * :mod:`~gatejax.egomotion.driver` -- the training loop (checkpoints, resume, TensorBoard)
-  and the timed frame-by-frame evaluation (an edge module).
+  and the timed frame-by-frame evaluation (an edge module);
+* :mod:`~gatejax.egomotion.anchors` -- monocular VO (features, essential matrix,
+  recoverPose, the scale from the truth) and PnP on gate corners, on the same frames;
+* :mod:`~gatejax.egomotion.fusion` -- the network's motion as the process model of a
+  filter over PnP's poses;
+* :mod:`~gatejax.egomotion.sweep` -- the paper's ablation (grey only, the Canny grid) as a
+  sweep of step-limited runs (an edge module); :mod:`~gatejax.egomotion.report` -- the
+  paper's numbers and the tables beside them.
 
 Frames on disk and the TUM pose file: :mod:`gatejax.data.tum`.
 """

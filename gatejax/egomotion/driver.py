@@ -18,7 +18,8 @@ killed and started again with the same settings (config, steps, data) continues 
 (:class:`gatejax.training.storage.RunLock`).
 
 :func:`evaluate` runs the pipeline frame by frame as a camera would feed it (resize, Canny,
-the two stacks, the network at batch 1), timing each part, and integrates the predicted
+the two stacks, the network at batch 1), timing each part of each frame (medians over the
+frames: one slow frame, a compile or another process, does not move them), and integrates the predicted
 translations with the true orientations (Eq. 2) for :mod:`gatejax.egomotion.metrics`.
 """
 
@@ -374,16 +375,18 @@ def evaluate(variables: dict[str, Any], config: ET.EgoConfig, seq: S.Sequence,
     constant-motion anchor.
 
     Returns ``t_rel_m``, ``rmse_m``, ``rmse_unaligned_m``, ``length_m``, ``segments``
-    (:func:`gatejax.egomotion.metrics.summary`), ``loss_m`` (Eq. 3 over the sequence),
-    ``ms_per_pose`` and ``ms_per_pose_parts`` (``resize``, ``canny``: per frame;
-    ``stack``: the two stacks from the last 6 frames; ``network``: host to device, the
-    network at batch 1, back), ``poses``, and the arrays ``estimate_m`` / ``truth_m``
-    (frames ``STACK - 2 .. T - 1``), ``predicted_m`` / ``target_m`` (``p^c`` of frames
-    ``STACK - 1 .. T - 1``) and ``segment_errors_m`` (per length). ``constant``: the same
-    metrics for one translation ``constant_m (3,)`` predicted for every frame (the training
-    targets' mean, :func:`train` records it as ``target_mean_m``; None: this sequence's own
-    mean), integrated with the same true orientations, which alone give the trajectory its
-    shape: what the network adds is the speed.
+    (:func:`gatejax.egomotion.metrics.summary`), ``loss_m`` (Eq. 3 over the sequence), the
+    time per pose broken down, each part the median over the frames (:func:`pose_times`):
+    ``ms_resize``, ``ms_canny`` (per frame), ``ms_stack`` (the two stacks from the last 6
+    frames), ``ms_network`` (host to device, the network at batch 1, back), ``ms_per_pose``
+    (their sum; the same four in ``ms_per_pose_parts``), ``ms_per_pose_median`` and
+    ``ms_per_pose_mean`` (of each pose's own total); ``poses``, and the arrays
+    ``estimate_m`` / ``truth_m`` (frames ``STACK - 2 .. T - 1``), ``predicted_m`` /
+    ``target_m`` (``p^c`` of frames ``STACK - 1 .. T - 1``) and ``segment_errors_m`` (per
+    length). ``constant``: the same metrics for one translation ``constant_m (3,)``
+    predicted for every frame (the training targets' mean, :func:`train` records it as
+    ``target_mean_m``; None: this sequence's own mean), integrated with the same true
+    orientations, which alone give the trajectory its shape: what the network adds is the speed.
     """
     arch, size = config.arch, config.input_size
     if seq.frames is None or len(seq.frames) < S.STACK + 1:
@@ -391,7 +394,7 @@ def evaluate(variables: dict[str, Any], config: ET.EgoConfig, seq: S.Sequence,
     zeros = jnp.zeros(M.input_shape(arch), jnp.uint8)
     ET.predict(variables, zeros, zeros, arch).block_until_ready()  # compile outside the clock
     grey_buf, edge_buf = collections.deque(maxlen=S.STACK), collections.deque(maxlen=S.STACK)
-    clock = {"resize": 0.0, "canny": 0.0, "stack": 0.0, "network": 0.0}
+    clock = {"resize": [], "canny": [], "stack": [], "network": []}
     preds = []
     for k, frame in enumerate(seq.frames):
         t0 = time.perf_counter()
@@ -399,8 +402,8 @@ def evaluate(variables: dict[str, Any], config: ET.EgoConfig, seq: S.Sequence,
         t1 = time.perf_counter()
         edges = S.canny(small, config.canny_low, config.canny_high)
         t2 = time.perf_counter()
-        clock["resize"] += t1 - t0
-        clock["canny"] += t2 - t1
+        clock["resize"].append(t1 - t0)
+        clock["canny"].append(t2 - t1)
         grey_buf.append(small)
         edge_buf.append(edges)
         if k < S.STACK - 1:
@@ -410,11 +413,9 @@ def evaluate(variables: dict[str, Any], config: ET.EgoConfig, seq: S.Sequence,
         t3 = time.perf_counter()
         preds.append(np.asarray(ET.predict(variables, jnp.asarray(g), jnp.asarray(e), arch))[0])
         t4 = time.perf_counter()
-        clock["stack"] += t3 - t2
-        clock["network"] += t4 - t3
-    frames, poses = len(seq.frames), len(preds)
-    parts = {"resize": 1e3 * clock["resize"] / frames, "canny": 1e3 * clock["canny"] / frames,
-             "stack": 1e3 * clock["stack"] / poses, "network": 1e3 * clock["network"] / poses}
+        clock["stack"].append(t3 - t2)
+        clock["network"].append(t4 - t3)
+    times = pose_times(clock)
     predicted = np.asarray(preds, np.float64)
     target = seq.relative_translations()[S.STACK - 2:]
     first = S.STACK - 2
@@ -430,8 +431,25 @@ def evaluate(variables: dict[str, Any], config: ET.EgoConfig, seq: S.Sequence,
                           "loss_m": float(np.mean(np.linalg.norm(constant_m - target, axis=1))),
                           "translation_m": constant_m.tolist(),
                           "source": "the evaluation sequence's mean" if own else "the training targets' mean"}
-    result.update(loss_m=float(np.mean(np.linalg.norm(predicted - target, axis=1))), poses=poses,
-                  ms_per_pose=float(sum(parts.values())), ms_per_pose_parts=parts,
+    result.update(loss_m=float(np.mean(np.linalg.norm(predicted - target, axis=1))), poses=len(preds), **times,
                   estimate_m=estimate, truth_m=truth, predicted_m=predicted, target_m=target,
                   segment_errors_m=[seg["errors_m"] for seg in per_length])
     return result
+
+
+PARTS = ("canny", "resize", "stack", "network")
+
+
+def pose_times(clock: dict[str, list[float]]) -> dict[str, Any]:
+    """The time per pose of the seconds ``clock[part]`` of every frame (``resize``,
+    ``canny``: every frame, the first ``STACK - 1`` included; ``stack``, ``network``: every
+    pose): ``ms_<part>``, the median over its frames; ``ms_per_pose``, their sum (also as
+    ``ms_per_pose_parts``); ``ms_per_pose_median`` and ``ms_per_pose_mean``, of each pose's
+    own total (its frame's resize and Canny, its stacks, its network)."""
+    ms = {k: 1e3 * np.asarray(clock[k], np.float64) for k in PARTS}
+    parts = {k: float(np.median(ms[k])) for k in PARTS}
+    poses = len(ms["network"])
+    total = ms["network"] + ms["stack"] + ms["resize"][-poses:] + ms["canny"][-poses:]
+    return {**{f"ms_{k}": v for k, v in parts.items()}, "ms_per_pose": float(sum(parts.values())),
+            "ms_per_pose_parts": parts, "ms_per_pose_median": float(np.median(total)),
+            "ms_per_pose_mean": float(np.mean(total))}

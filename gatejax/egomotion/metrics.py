@@ -18,6 +18,12 @@ translations with the true orientations):
   the tool's alignment for visual-inertial odometry (``posyaw``: the rotation about z and
   the translation minimising the squared error, :func:`align_position_yaw`); also
   without alignment (the integration starts at the true pose).
+
+An estimate that has no position at some frames (an absolute localiser with no gate in
+view) passes ``valid (T,)``: a segment starts and ends at valid frames (its length still
+measured along the whole true trajectory, the lengths still fractions of the whole
+length), and the RMSE is over the valid frames; with every frame valid the numbers are
+those without the mask.
 """
 
 from __future__ import annotations
@@ -42,16 +48,28 @@ def segment_lengths(true_m: np.ndarray, fractions=FRACTIONS) -> list[float]:
     return [float(d) for d in (math.floor(f * total) for f in fractions) if d > 0]
 
 
+def _valid(valid, n: int) -> np.ndarray:
+    if valid is None:
+        return np.ones(n, bool)
+    valid = np.asarray(valid, bool)
+    if valid.shape != (n,):
+        raise ValueError(f"valid must be ({n},), got {valid.shape}")
+    return valid
+
+
 def relative_errors(est_m: np.ndarray, true_m: np.ndarray, length_m: float,
-                    tolerance: float = MAX_LENGTH_DIFFERENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(start, end, error_m)`` of every segment of ``length_m`` (module docstring)."""
+                    tolerance: float = MAX_LENGTH_DIFFERENCE,
+                    valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(start, end, error_m)`` of every segment of ``length_m`` (module docstring); with
+    ``valid (T,)`` bool, only between valid frames."""
     est, true = np.asarray(est_m, np.float64), np.asarray(true_m, np.float64)
     if est.shape != true.shape or est.ndim != 2 or est.shape[1] != 3:
         raise ValueError(f"expected two (T, 3) trajectories, got {est.shape} and {true.shape}")
+    ok = _valid(valid, len(true))
     dist = travelled_m(true)
     starts, ends = [], []
-    for i in range(len(dist)):
-        gap = np.abs(dist[i:] - (dist[i] + length_m))
+    for i in np.flatnonzero(ok):
+        gap = np.where(ok[i:], np.abs(dist[i:] - (dist[i] + length_m)), np.inf)
         j = i + int(np.argmin(gap))
         if gap[j - i] < tolerance * length_m:
             starts.append(i)
@@ -61,12 +79,14 @@ def relative_errors(est_m: np.ndarray, true_m: np.ndarray, length_m: float,
     return s, e, err
 
 
-def t_rel(est_m: np.ndarray, true_m: np.ndarray, fractions=FRACTIONS) -> tuple[float, list[dict]]:
+def t_rel(est_m: np.ndarray, true_m: np.ndarray, fractions=FRACTIONS,
+          valid: np.ndarray | None = None) -> tuple[float, list[dict]]:
     """``(t_rel_m, per_length)``: the mean segment error over every length, and per length
-    ``{"length_m", "mean_m", "median_m", "count", "errors_m"}``."""
+    ``{"length_m", "mean_m", "median_m", "count", "errors_m"}``; ``valid``: the frames with an
+    estimate (module docstring)."""
     per_length, every = [], []
     for d in segment_lengths(true_m, fractions):
-        _, _, err = relative_errors(est_m, true_m, d)
+        _, _, err = relative_errors(est_m, true_m, d, valid=valid)
         every.append(err)
         per_length.append({"length_m": d, "mean_m": float(err.mean()) if len(err) else float("nan"),
                            "median_m": float(np.median(err)) if len(err) else float("nan"),
@@ -87,19 +107,28 @@ def align_position_yaw(est_m: np.ndarray, true_m: np.ndarray) -> tuple[np.ndarra
     return R, true.mean(0) - R @ est.mean(0)
 
 
-def rmse(est_m: np.ndarray, true_m: np.ndarray, align: bool = True) -> float:
-    """Root mean square of the position error (m), after :func:`align_position_yaw` with ``align``."""
+def rmse(est_m: np.ndarray, true_m: np.ndarray, align: bool = True, valid: np.ndarray | None = None) -> float:
+    """Root mean square of the position error (m), after :func:`align_position_yaw` with
+    ``align``; over the ``valid`` frames only when given."""
     est, true = np.asarray(est_m, np.float64), np.asarray(true_m, np.float64)
+    if valid is not None:
+        ok = _valid(valid, len(true))
+        est, true = est[ok], true[ok]
     if align:
         R, t = align_position_yaw(est, true)
         est = est @ R.T + t
     return float(np.sqrt(np.mean(np.sum((est - true) ** 2, axis=1))))
 
 
-def summary(est_m: np.ndarray, true_m: np.ndarray) -> dict:
+def summary(est_m: np.ndarray, true_m: np.ndarray, valid: np.ndarray | None = None) -> dict:
     """``t_rel_m``, ``rmse_m`` (aligned), ``rmse_unaligned_m``, ``length_m`` and the per-length
-    ``segments`` (without the errors' arrays)."""
-    value, per_length = t_rel(est_m, true_m)
-    return {"t_rel_m": value, "rmse_m": rmse(est_m, true_m), "rmse_unaligned_m": rmse(est_m, true_m, align=False),
-            "length_m": float(travelled_m(true_m)[-1]),
-            "segments": [{k: v for k, v in seg.items() if k != "errors_m"} for seg in per_length]}
+    ``segments`` (without the errors' arrays); with ``valid``, also ``frames`` and
+    ``frames_valid`` (the coverage)."""
+    value, per_length = t_rel(est_m, true_m, valid=valid)
+    out = {"t_rel_m": value, "rmse_m": rmse(est_m, true_m, valid=valid),
+           "rmse_unaligned_m": rmse(est_m, true_m, align=False, valid=valid),
+           "length_m": float(travelled_m(true_m)[-1]),
+           "segments": [{k: v for k, v in seg.items() if k != "errors_m"} for seg in per_length]}
+    if valid is not None:
+        out.update(frames=int(len(true_m)), frames_valid=int(np.count_nonzero(valid)))
+    return out
