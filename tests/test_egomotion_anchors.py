@@ -246,7 +246,13 @@ def test_fuse_motion_equals_filterpys_kalman_filter():
         ref.append(kf.x.copy())
     np.testing.assert_allclose(got["position_m"], np.asarray(ref), atol=1e-9)
     assert got["rejected"][50] and not got["used"][50] and not got["used"][20:40].any()
+    assert got["resets"] == []
     # the fused track beats the network alone (whose drift PnP takes out)
     err = np.linalg.norm(got["position_m"] - truth, axis=1)
     err_net = np.linalg.norm(S.integrate(truth[0], rotation, relative) - truth, axis=1)
     assert err.mean() < err_net.mean()
+    # a network that drifts off (twice the speed) in a gap: the gate refuses PnP, then restarts at it
+    biased = F.fuse_motion(truth[0], rotation, 2 * relative, pnp, cov, np.arange(n + 1) >= 30, config)
+    first = biased["resets"][0]
+    assert biased["rejected"][30:first + 1].all() and first == 30 + config.reset_after - 1
+    np.testing.assert_array_equal(biased["position_m"][first], pnp[first])

@@ -9,6 +9,9 @@ translation as the motion between frames instead::
              P_i = P_{i-1} + R(q_{i-1}) Q R(q_{i-1})^T,  Q = motion_std_m^2 I
     update   with PnP's position z_i and its covariance C_i (+ measurement_floor_m^2 I) where
              PnP found a pose and its squared Mahalanobis distance is within gate_chi2
+    reset    to PnP's position and covariance after reset_after PnP poses in a row were
+             refused by the gate (the network drifted off through a gap without a gate: the
+             gate alone would refuse every pose after it)
 
 The orientations are the truth's, as Eq. 2 integrates with them (a drone's attitude
 estimate from its IMU in practice); PnP's covariance is its Gauss-Newton one
@@ -31,6 +34,7 @@ class MotionFilterConfig:
     gate_chi2: float = CHI2_3_999
     measurement_floor_m: float = 1e-3  # added std, so noise-free PnP does not freeze the filter
     start_std_m: float = 0.05
+    reset_after: int = 5  # consecutive poses refused by the gate before the filter restarts at PnP's
 
 
 def fuse_motion(start_m: np.ndarray, rotation: np.ndarray, relative_m: np.ndarray, pnp_m: np.ndarray,
@@ -46,7 +50,8 @@ def fuse_motion(start_m: np.ndarray, rotation: np.ndarray, relative_m: np.ndarra
         its covariance and whether it found a pose, for frames 0..N.
     Returns:
       ``position_m (N + 1, 3)``, ``covariance_m2 (N + 1, 3, 3)``, ``used`` / ``rejected``
-      ``(N + 1,)`` (PnP fused / refused by the gate).
+      ``(N + 1,)`` (PnP fused / refused by the gate), ``resets`` (the frames where the filter
+      restarted at PnP's pose).
     """
     rotation, relative_m = np.asarray(rotation, np.float64), np.asarray(relative_m, np.float64)
     n = len(relative_m)
@@ -56,15 +61,24 @@ def fuse_motion(start_m: np.ndarray, rotation: np.ndarray, relative_m: np.ndarra
     floor = config.measurement_floor_m ** 2 * np.eye(3)
     pos, cov = np.zeros((n + 1, 3)), np.zeros((n + 1, 3, 3))
     used, rejected = np.zeros(n + 1, bool), np.zeros(n + 1, bool)
+    resets, refused = [], 0
 
     def update(i, x, P):
+        nonlocal refused
         if not pnp_ok[i]:
             return x, P
-        S = P + np.asarray(pnp_cov_m2[i], np.float64) + floor
+        C = np.asarray(pnp_cov_m2[i], np.float64) + floor
+        S = P + C
         y = np.asarray(pnp_m[i], np.float64) - x
         if y @ np.linalg.solve(S, y) > config.gate_chi2:
             rejected[i] = True
-            return x, P
+            refused += 1
+            if refused < config.reset_after:
+                return x, P
+            resets.append(i)
+            refused = 0
+            return np.asarray(pnp_m[i], np.float64).copy(), C
+        refused = 0
         used[i] = True
         K = np.linalg.solve(S, P).T  # P S^-1 (P and S symmetric)
         ikh = np.eye(3) - K
@@ -78,7 +92,7 @@ def fuse_motion(start_m: np.ndarray, rotation: np.ndarray, relative_m: np.ndarra
         P = P + R @ Q @ R.T
         x, P = update(i, x, P)
         pos[i], cov[i] = x, 0.5 * (P + P.T)
-    return {"position_m": pos, "covariance_m2": cov, "used": used, "rejected": rejected}
+    return {"position_m": pos, "covariance_m2": cov, "used": used, "rejected": rejected, "resets": resets}
 
 
 def position_errors(est_m: np.ndarray, truth_m: np.ndarray, mask: np.ndarray | None = None) -> dict[str, Any]:
@@ -115,7 +129,7 @@ def motion_anchor(predicted_m: np.ndarray, position_m: np.ndarray, rotation: np.
     gap = ~track.ok[first:]
     out: dict[str, Any] = {"config": dict(vars(config)), "frames": int(len(truth)),
                            "frames_without_pnp": int(gap.sum()), "pnp_used": int(fused["used"].sum()),
-                           "pnp_rejected": int(fused["rejected"].sum())}
+                           "pnp_rejected": int(fused["rejected"].sum()), "resets": len(fused["resets"])}
     for name, est in estimates.items():
         m = {k: v for k, v in EM.summary(est, truth).items() if k != "segments"}
         out[name] = {**m, "every_frame": position_errors(est, truth),
