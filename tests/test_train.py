@@ -28,13 +28,16 @@ def fake_arrays(n, size=SIZE, gates=3, seed=0):
 
 CONFIG = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.5, seed=0)
 OVERFIT = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.0, lr_boundaries=(), lr_multipliers=())
+# a constant rate as OVERFIT's for the first 1000 epochs, in CONFIG's program (two boundaries as
+# the default's: the schedule's arrays have the same shapes, so its train step is compiled once)
+OVERFIT_STEP = T.TrainConfig(image_size=SIZE, batch_size=8, flip_prob=0.0, lr_boundaries=(1000, 2000))
 
 
 def run_steps(config, batches, seed):
     state = T.create_train_state(jax.random.PRNGKey(seed), config, steps_per_epoch=len(batches))
     losses = []
     for batch in batches:
-        state, m = T.train_step(state, batch, config.lambdas)
+        state, m = T.train_step(state, batch)  # the loss weights: the state's (config.lambdas)
         losses.append(float(m["loss"]))
     return state, losses
 
@@ -92,10 +95,11 @@ def test_flip_moves_the_labels_with_the_image():
 
 def test_a_few_hundred_steps_on_8_fixed_samples_drive_the_loss_near_zero():
     batch = fake_arrays(8, seed=1)
-    state = T.create_train_state(jax.random.PRNGKey(0), OVERFIT, steps_per_epoch=1)
+    assert OVERFIT_STEP.program == CONFIG.program
+    state = T.create_train_state(jax.random.PRNGKey(0), OVERFIT_STEP, steps_per_epoch=1)
     first = None
     for _ in range(300):
-        state, m = T.train_step(state, batch, OVERFIT.lambdas)
+        state, m = T.train_step(state, batch)
         first = float(m["loss"]) if first is None else first
     last = float(m["loss"])
     assert int(state.step) == 300
@@ -133,7 +137,7 @@ def test_train_epoch_scan_matches_a_loop_of_train_steps(five_batches):
 def test_train_step_reports_terms_and_updates_batch_statistics(five_batches):
     state = T.create_train_state(jax.random.PRNGKey(0), CONFIG, steps_per_epoch=5)
     stats0 = jax.tree_util.tree_map(np.asarray, state.batch_stats)
-    state, m = T.train_step(state, five_batches[0], CONFIG.lambdas)
+    state, m = T.train_step(state, five_batches[0])
     assert set(m) == {"loss", "coord", "dist", "ori", "obj", "noobj", "l2", "learning_rate"}
     assert float(m["loss"]) == pytest.approx(sum(float(m[k]) for k in T.TERMS), rel=1e-5)
     assert float(m["l2"]) > 0 and float(m["learning_rate"]) == pytest.approx(1e-3)
@@ -154,7 +158,7 @@ def test_eval_step_uses_running_statistics_and_no_augmentation(five_batches):
 
 def test_recalibrated_batchnorm_statistics_are_the_training_batch_moments(five_batches):
     state = T.create_train_state(jax.random.PRNGKey(0), CONFIG, steps_per_epoch=5)
-    state, _ = T.train_step(state, five_batches[0], CONFIG.lambdas)
+    state, _ = T.train_step(state, five_batches[0])
     b1, b2 = five_batches[1]["images"], five_batches[2]["images"]
     one = T.recalibrate_batch_stats(state, b1[None])
     # With the statistics of exactly this batch, eval mode reproduces train mode on it.
