@@ -89,7 +89,9 @@ def test_spec_file_and_cli_errors(tmp_path, capsys):
     assert "missing.yaml does not exist" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
-SMALL = train.TrainConfig(grid=(2, 2), image_size=(64, 48), batch_size=4, epochs=2)
+# two conv layers: the strategies' stacking, not the architecture, is under test (a smaller
+# train step to compile, here and in the two-device subprocess)
+SMALL = train.TrainConfig(grid=(2, 2), image_size=(64, 48), batch_size=4, epochs=2, filters=(8, 8))
 
 
 def _data(n=16, seed=0):
@@ -135,8 +137,8 @@ def test_strategies_train_exactly_what_one_run_alone_trains():
                 np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-5, err_msg=f"{strategy} {name}")
     # different lambdas really train differently
     assert not np.allclose(results["vmap"][1][0], results["vmap"][1][1])
-    with pytest.raises(ValueError, match="unknown strategy"):
-        parallel.train_epochs("nope", *(_stack(1, 4)[:1]), data, _stack(1, 4)[2], _stack(1, 4)[1])
+    with pytest.raises(ValueError, match="unknown strategy"):  # said before the stack is looked at
+        parallel.train_epochs("nope", None, data, None, None)
 
 
 SHARDED = textwrap.dedent(
@@ -188,7 +190,10 @@ def tiny_data(tmp_path_factory):
     return root
 
 
-SWEEP_ARGS = ["--quiet", "--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--bn-recalibration-batches", "2"]
+# two conv layers: the sweep's plumbing is under test, not the network (a smaller train step to compile)
+NET = ["--filters", "8,8"]
+SWEEP_ARGS = ["--quiet", "--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--bn-recalibration-batches", "2",
+              *NET]
 
 
 def test_end_to_end_outputs_checkpoints_hparams_and_resume(tiny_data, tmp_path, monkeypatch, capsys):
@@ -250,7 +255,7 @@ def test_one_config_sweep_equals_train_and_reports_what_evaluate_says(tiny_data,
 
     monkeypatch.chdir(tmp_path)
     common = ["--epochs", "2", "--batch-size", "16", "--image-size", "80x60", "--lambda-coord", "2", "--lr-boundaries", "3,4",
-              "--seed", "4", "--patience", "10", "--bn-recalibration-batches", "2", "--quiet"]
+              "--seed", "4", "--patience", "10", "--bn-recalibration-batches", "2", *NET, "--quiet"]
     assert train_cli.main(["--data", str(tiny_data), "--out", str(tmp_path / "tr"), *common]) == 0
     assert sweep.main(["--data", str(tiny_data), "--out", str(tmp_path / "sw"), *common[:-1],
                        "--lambda-dist", "5", "--lambda-ori", "5", "--grid", "3x4", "--quiet"]) == 0
@@ -272,7 +277,7 @@ def test_a_vmap_stack_through_the_driver_trains_what_sequential_trains(tiny_data
     from gatejax.detectors.gatenet import driver
 
     configs = [train.TrainConfig(image_size=(80, 60), batch_size=16, epochs=1, seed=s, bn_recalibration_batches=2,
-                                 lambdas=train.LossWeights(coord=c), learning_rate=lr)
+                                 lambdas=train.LossWeights(coord=c), learning_rate=lr, filters=(8, 8))
                for s, c, lr in ((0, 1.0, 1e-3), (1, 5.0, 3e-3))]
     data = splits.load_data(tiny_data, (80, 60))
     seq = driver.train(configs, data, [tmp_path / "a0", tmp_path / "a1"], strategy="sequential", progress=False,
