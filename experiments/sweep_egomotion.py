@@ -132,8 +132,9 @@ def main(argv=None) -> int:
         ms_pose = SW.time_pose(base)
         poses = len(eval_seq.time_s) - (STACK - 1)
         seconds = SW.estimate(left, args.steps, t["median_s"], poses, ms_pose)
+        total = f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min"
         print(f"estimate: {len(left)} runs x ({args.steps} steps x {t['median_s']:.3f} s + {poses} poses x "
-              f"{ms_pose:.1f} ms) = {seconds / 3600:.2f} h (load average {os.getloadavg()[0]:.2f})", flush=True)
+              f"{ms_pose:.1f} ms) = {total}, compiles not counted (load average {os.getloadavg()[0]:.2f})", flush=True)
     if args.print_plan:
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
