@@ -10,17 +10,20 @@ or a checkpoint path; the family comes from the checkpoint's metadata:
 * GateNet (:mod:`gatejax.detectors.gatenet.onnx_export`): output ``predictions`` ``(batch, R, C, 5)``, decoded
   with :func:`gatejax.detectors.gatenet.encoding.decode`; ``--fold-bn`` folds BatchNorm into the convolutions,
   ``--grid`` checks the checkpoint's grid;
+* a Table I baseline family trained by ``experiments.train --arch NAME``
+  (:mod:`gatejax.detectors.baselines.onnx`): GateNet's output and decoding, BatchNorm kept
+  (``--fold-bn`` is refused), verified within ``gatejax.detectors.baselines.onnx.ATOL``;
 * the corner UNet, with or without its centre head (:mod:`gatejax.detectors.corners.onnx`): output
   ``maps`` ``(batch, h, w, 12 | 16)``, the raw heatmaps and fields; their decoding (peaks,
   PAF grouping, PnP, centre peaks) stays in Python and is described in the graph's
   ``gatejax.decoding`` metadata. ``--fold-bn`` and ``--grid`` are refused.
 
-Both graphs take ``images`` float32 ``(batch, H, W, 3)`` NHWC in ``[0, 1]`` (resize and /255
+Every graph takes ``images`` float32 ``(batch, H, W, 3)`` NHWC in ``[0, 1]`` (resize and /255
 outside), opset 13, dynamic batch, ``gatejax.*`` metadata (family, input, output channels,
 camera, config). ``--verify N`` (default 1000) compares onnxruntime with JAX's eval apply on
 N synthetic test images (dataset seed 1, never used for training; rendered into a temporary
-folder): the maximum absolute difference, bounded (GateNet 1e-5, the corner maps 5e-5:
-``gatejax.detectors.corners.onnx.ATOL``), and the decoded detections (GateNet's cells; the corner gates
+folder): the maximum absolute difference, bounded (GateNet 1e-5, the baselines 1e-4,
+the corner maps 5e-5: ``gatejax.detectors.corners.onnx.ATOL``), and the decoded detections (GateNet's cells; the corner gates
 with their PnP pose, and the centre peaks), identical.
 Nothing is written but ``--out`` and ``--report``. Exit code 0 when the graph is clean and
 the checks pass, 1 when a check fails, 2 on a bad input.
@@ -122,8 +125,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap = Parser(prog="python -m experiments.export_onnx", description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--model", dest="model", metavar="NAME_OR_PATH",
-                     help="shipped model name or checkpoint path to export (GateNet or corner UNet, told apart by "
-                          "its metadata)")
+                     help="shipped model name or checkpoint path to export (GateNet, a Table I baseline or the "
+                          "corner UNet, told apart by its metadata)")
     add_alias(src, "--checkpoint", dest="model")
     src.add_argument("--init-steps", type=int, metavar="K",
                      help="no checkpoint: a GateNet from random init + K training steps (for checking the exporter)")
@@ -193,6 +196,52 @@ def export_gatenet(args, path: Path | None) -> tuple[bool, dict[str, Any]]:
     return ok, result
 
 
+def export_baseline(args, path: Path, arch: str) -> tuple[bool, dict[str, Any]]:
+    """A Table I baseline family's checkpoint (``TrainConfig.arch``) by GateNet's route, BatchNorm kept."""
+    from gatejax.detectors.baselines import onnx as bonnx
+    from gatejax.detectors.gatenet import detector
+
+    if args.fold_bn:
+        raise UsageError(f"--fold-bn is GateNet's; {args.model} is a {arch} model, exported with its BatchNorm "
+                         "(drop --fold-bn)")
+    variables, config, step, camera, note = detector.load_baseline(path)
+    if args.grid is not None and tuple(args.grid) != tuple(config.grid):
+        raise UsageError(f"checkpoint {path} is for grid {config.grid[0]}x{config.grid[1]}, not --grid "
+                         f"{args.grid[0]}x{args.grid[1]}")
+    if args.camera is not None:
+        camera, note = read_camera(args.camera, config.image_size), None
+    if note:
+        print(f"note: {note}; that camera goes into the ONNX metadata (--camera FILE stores another)")
+    t0 = time.perf_counter()
+    m = bonnx.convert(arch, variables, config, camera=fisheye.camera_to_dict(camera), step=step, opset=args.opset)
+    ox.write(m, args.out)
+    rows, cols = config.grid
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KiB): {arch} grid {rows}x{cols}, opset "
+          f"{args.opset}, BatchNorm kept, {len(m.graph.node)} nodes, {time.perf_counter() - t0:.1f} s")
+    warnings = ox.onnxruntime_warnings(m)
+    print(f"onnxruntime warnings: {len(warnings)}" + "".join(f"\n  {w}" for w in warnings))
+    result: dict[str, Any] = {"onnx": str(args.out), "family": arch, "model": args.model, "grid": [rows, cols],
+                              "fold_bn": False, "opset": args.opset, "step": step, "camera_note": note,
+                              "onnxruntime_warnings": warnings}
+    ok = not warnings
+    if args.verify:
+        images = synthetic_test_images(args.verify, config.image_size)
+        v = result["verify"] = bonnx.verify(m, arch, variables, config, images)
+        print(f"verify on {v['images']} images: max |onnx - jax| = {v['max_abs_diff']:.2e} "
+              f"(<= {v['atol']:g}: {v['within_atol']}); detections {v['detections_onnx']} vs {v['detections_jax']}, "
+              f"identical: {v['detection_masks_identical']}; min |conf - threshold| = "
+              f"{v['min_conf_margin_to_threshold']:.2e}")
+        ok = ok and v["within_atol"] and v["detection_masks_identical"]
+    return ok, result
+
+
+def gatenet_arch(path: Path) -> str:
+    """The ``arch`` of a GateNet-driver checkpoint at ``path`` (``gatenet`` for GateNet itself)."""
+    from gatejax.detectors.gatenet import checkpoint as ck
+
+    return ck.config_of(ck.read_meta(path), str(path)).arch
+
+
 def export_corners(args, path: Path, meta: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
     from gatejax.detectors.corners import checkpoint as cck
     from gatejax.detectors.corners import model as M
@@ -257,8 +306,11 @@ def main(argv=None) -> int:
 
         path = resolve(args.model)
         meta = corner_meta(path)
+    arch = gatenet_arch(path) if path is not None and meta is None else "gatenet"
     if meta is not None:
         ok, result = export_corners(args, path, meta)
+    elif arch != "gatenet":
+        ok, result = export_baseline(args, path, arch)
     else:
         ok, result = export_gatenet(args, path)
     if args.report is not None:

@@ -5,6 +5,7 @@
     python -m experiments.sweep --learning-rate 1e-3,1e-2 --mode grid --flip-prob 0,0.5
     python -m experiments.sweep --config sweep.yaml               # the same from a file
     python -m experiments.sweep --preset paper --data /path/to/AU-DR
+    python -m experiments.sweep --arch gatenet,bb-mod,darknet-mod --seeds 0,1 --epochs 5
     python -m experiments.sweep --family corners --data DIR --steps 200 --sigma-px 1.5,2,3 --depth 2,3
 
 A sweep is a base configuration (``gatejax.detectors.gatenet.train.TrainConfig``: recipe, then single-valued
@@ -54,7 +55,12 @@ metrics, and ``result.json``, no TensorBoard). A rerun
 with the same ``--out`` skips finished runs; a run folder trained under other settings or
 data stops the sweep with a message naming what differs.
 
-Configurations that share the compiled program (grid, input size, batch size) can be
+``--arch`` is a model axis like any field: the Table I families of ``gatejax.detectors.baselines``
+(``adrnet-mod``, ``bb-mod``, ``morales-mod``, ``darknet-mod``) beside ``gatenet``, each trained by
+the same driver and recipe and scored by the same test split; runs of different archs are
+different compiled programs, so they never share a stack.
+
+Configurations that share the compiled program (arch, grid, input size, batch size) can be
 trained as one stack (``--strategy vmap|map``); ``auto`` picks the fastest measured for
 the backend (sequential on CPU, ``benchmarks/README.md``). Corner runs are sequential.
 

@@ -1,8 +1,14 @@
-"""Train GateNet from scratch (or resume an interrupted run).
+"""Train GateNet or a Table I baseline from scratch (or resume an interrupted run).
 
     python -m experiments.train --data DIR --out checkpoints/NAME [--recipe gatejax|authors|paper]
-        [--config FILE.yaml] [--epochs N --grid RxC --lambda-coord 5 ... --learning-rate 1e-2 --seed S ...]
-        [--max-minutes M]
+        [--arch gatenet|adrnet-mod|bb-mod|morales-mod|darknet-mod] [--config FILE.yaml]
+        [--epochs N --grid RxC --lambda-coord 5 ... --learning-rate 1e-2 --seed S ...] [--max-minutes M]
+
+``--arch`` picks the network (``gatejax.detectors.baselines``: GateNet by default, or a family
+of the paper's Table I with GateNet's output layer), trained by the same recipe, loss and
+driver; it is recorded in the run's ``config.json`` and checkpoints, from which
+``experiments.evaluate``, ``predict`` and ``export_onnx`` load it. GateNet's fast paths
+(``--kernels fastconv``, the oneDNN ``--conv-backend``) do not apply to the baselines.
 
 Every field of ``gatejax.detectors.gatenet.config.TrainConfig`` has a flag (``--help`` lists
 them); unset flags take the ``--config`` file's value (a YAML or JSON mapping of those fields,

@@ -149,7 +149,7 @@ def test_table1_script_prints_and_writes_the_counts(tmp_path, capsys):
     for r in doc["families"]:
         assert f"{r['params']:,}" in printed and r["within_tolerance"]
     assert doc["image_size"] == list(SIZE) and doc["grid"] == list(GRID)
-    assert table1.main([]) == 2  # the trained columns are not built: a one-line error, not made-up numbers
-    assert "error: the trained columns" in capsys.readouterr().err
+    assert table1.main(["--runs", "bb-mod"]) == 2  # a run without its folder: a one-line error
+    assert "expected NAME=RUN_DIR" in capsys.readouterr().err
     assert table1.main(["--params-only", "--size", "40x30"]) == 2
     assert "too small" in capsys.readouterr().err

@@ -1,9 +1,9 @@
 """The one interface of every gate detector: a grid in GateNet's encoding, and gates per frame.
 
-A :class:`Detector` wraps a trained network of any family (:mod:`gatejax.detectors.gatenet`,
-:mod:`gatejax.detectors.corners`) with what it needs to run on its own: the input size, the
-camera it was trained for, GateNet's grid and the operating threshold. Two calls serve every
-consumer:
+A :class:`Detector` wraps a trained network of any family (:mod:`gatejax.detectors.gatenet`
+and the Table I baselines its driver trains, :mod:`gatejax.detectors.corners`) with what it
+needs to run on its own: the input size, the camera it was trained for, GateNet's grid and
+the operating threshold. Two calls serve every consumer:
 
 * :meth:`Detector.predict` ``(images) -> (N, R, C, 5)``: GateNet's output encoding
   (``gatejax.detectors.gatenet.encoding``: confidence, x / y offset in the cell, distance m, yaw rad) at the
@@ -28,6 +28,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
+from gatejax.detectors import baselines
 from gatejax.detectors.gatenet import encoding
 from gatejax.geometry import fisheye
 
@@ -176,6 +177,8 @@ FAMILY_TITLES = {
     "gatenet": "GateNet (grid of gate centres, distance, yaw)",
     "corners": "corner UNet (corner heatmaps + PAFs, PnP on the opening)",
     "corners-centres": "corner UNet + centre head, fused (corners by PnP, the rest from the centre head)",
+    # the Table I baselines (gatejax.detectors.baselines), trained and loaded as GateNet is
+    **{arch: f"{spec.title} with GateNet's output layer" for arch, spec in baselines.ARCHS.items() if arch != "gatenet"},
 }
 
 

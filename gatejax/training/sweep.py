@@ -5,7 +5,7 @@ A *spec* is ``{"samples", "seeds", "mode", "recipe", "data", "data_seed", "strat
 with the flat options of the spec's model. What a sweep trains is a
 :class:`~gatejax.training.sweep_model.Model` of a family's sweep module: :data:`GATENET`
 (:mod:`gatejax.detectors.gatenet.sweep`: TrainConfig's fields, ``lambda_<name>`` for the
-lambdas) or ``corners`` (:mod:`gatejax.detectors.corners.sweep`). :func:`build_runs` turns a
+lambdas, ``arch`` for the Table I families, each trained as its own compiled program) or ``corners`` (:mod:`gatejax.detectors.corners.sweep`). :func:`build_runs` turns a
 spec into runs (``ablation``: one field at a time around the base; ``grid``: the product) and
 :func:`load_spec_file` reads it from YAML/JSON (errors name file and key). Reports are in
 ``gatejax.sweep_report``."""

@@ -61,7 +61,9 @@ def read_meta(path: str | Path) -> dict[str, Any]:
 
 
 def config_of(meta: dict[str, Any], where: str = "checkpoint") -> T.TrainConfig:
-    """The :class:`~gatejax.detectors.gatenet.train.TrainConfig` recorded in a checkpoint's metadata."""
+    """The :class:`~gatejax.detectors.gatenet.train.TrainConfig` recorded in a checkpoint's metadata
+    (its ``arch`` names the network; a config without one, as every checkpoint written before
+    the field, is GateNet's)."""
     try:
         return T.TrainConfig.from_dict(meta["config"])
     except (KeyError, TypeError, ValueError) as e:

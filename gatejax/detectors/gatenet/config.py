@@ -1,21 +1,32 @@
 """GateNet's training configuration: :class:`TrainConfig`, the named :data:`RECIPES` and the
 static :class:`Program` part of a config (paper III-C; the optimiser's defaults are the authors').
 
-Only :data:`STATIC_FIELDS` (grid, input size, batch size, kernels, conv backend, filters,
-skipped poolings) fix the compiled train step (:class:`Program`, where
+Only :data:`STATIC_FIELDS` (architecture, grid, input size, batch size, kernels, conv backend,
+filters, skipped poolings) fix the compiled train step (:class:`Program`, where
 ``conv_backend="auto"``, the default, is already the backend this machine runs:
 :func:`gatejax.training.conv_backend.resolve_conv_backend`); the rest travel in the state as
 data (:func:`gatejax.detectors.gatenet.train.make_hparams`) or stay on the host, so changing a
 seed, a lambda, the learning rate, the epochs or the patience never recompiles the step.
 The corner UNet's config carries a TrainConfig as its optimiser recipe.
+
+``arch`` picks the network: ``gatenet`` (the default), or a Table I family of
+:data:`gatejax.detectors.baselines.ARCHS` trained by the same recipe, loss and driver. The
+fast paths (``kernels="fastconv"``, the oneDNN ``conv_backend``) and ``filters`` /
+``skip_pools`` are GateNet's: for another family the program holds ``kernels="flax"`` and
+``conv_backend="xla"`` (``"auto"`` resolves to XLA; ``"onednn"`` is an error), and
+``filters`` / ``skip_pools`` must keep their defaults. :meth:`TrainConfig.to_dict` writes
+``arch`` only when it is not ``gatenet``, so a GateNet config (and every checkpoint written
+before the field) reads the same as it always has.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Mapping, NamedTuple
 
+from gatejax.detectors import baselines
 from gatejax.detectors.gatenet import model
 from gatejax.detectors.gatenet.loss import LossWeights
 from gatejax.training.conv_backend import CONV_BACKEND_CHOICES, resolve_conv_backend
@@ -25,7 +36,9 @@ SCHEDULES = ("piecewise", "cosine")  # index = the schedule code in the hyper-pa
 KERNELS = ("flax", "fastconv")  # gatejax.detectors.gatenet.model or gatejax.detectors.gatenet.fastconv (same math)
 # Fields that fix the compiled program (shapes, or which functions are traced). Everything
 # else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
-STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters", "skip_pools")
+STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters", "skip_pools", "arch")
+GATENET = "gatenet"
+ARCHS = tuple(baselines.ARCHS)  # gatenet first, then the Table I baselines
 
 
 def check_finite(name: str, value: float, low: float | None = None, high: float | None = None,
@@ -52,6 +65,7 @@ class TrainConfig:
     lambdas, learning rate, schedule, epochs, patience, threshold ... share one program.
     """
 
+    arch: str = GATENET  # the network: gatenet, or a Table I baseline (adrnet-mod, bb-mod, morales-mod, darknet-mod)
     grid: tuple[int, int] = (3, 4)  # (R, C)
     image_size: tuple[int, int] = (160, 120)  # (W, H) of the network input
     filters: tuple[int, ...] = model.FILTERS  # output channels of the conv blocks (the paper's 16-32-16-16-16-16)
@@ -131,12 +145,25 @@ class TrainConfig:
         check_finite("threshold", self.threshold, 0.0, 1.0, low_open=True, high_open=True)
         if not isinstance(self.skip_pools, int) or isinstance(self.skip_pools, bool):
             raise ValueError(f"skip_pools must be an integer, got {self.skip_pools!r}")
-        model.feature_shape(self.image_size, model.n_pools(self.filters, self.skip_pools))
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch must be one of {', '.join(ARCHS)}, got {self.arch!r}")
+        if self.arch == GATENET:
+            model.feature_shape(self.image_size, model.n_pools(self.filters, self.skip_pools))
+            return
+        if self.conv_backend == "onednn":
+            raise ValueError(f"conv_backend onednn is GateNet's fast path; arch {self.arch} trains with XLA's "
+                             "convolutions (conv_backend auto or xla)")
+        if self.filters != tuple(model.FILTERS) or self.skip_pools:
+            raise ValueError(f"filters and skip_pools are GateNet's; arch {self.arch} has its own layers "
+                             "(leave them at their defaults)")
+        _check_baseline_input(self.arch, self.grid, self.image_size)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists, lambdas by name)."""
         out = dataclasses.asdict(self)
         out["lambdas"] = self.lambdas._asdict()
+        if self.arch == GATENET:  # GateNet's dict as it was before the field existed
+            del out["arch"]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
     @classmethod
@@ -150,9 +177,30 @@ class TrainConfig:
 
     @property
     def program(self) -> "Program":
-        """The static part, ``conv_backend="auto"`` resolved (:func:`resolve_conv_backend`)."""
+        """The static part, ``conv_backend="auto"`` resolved (:func:`resolve_conv_backend`); a
+        baseline family's holds ``kernels="flax"`` and ``conv_backend="xla"`` (module docstring)."""
+        if self.arch != GATENET:
+            return Program(self.grid, self.image_size, self.batch_size, "flax", "xla", self.filters, self.skip_pools,
+                           self.arch)
         return Program(self.grid, self.image_size, self.batch_size, self.kernels,
                        resolve_conv_backend(self.conv_backend), self.filters, self.skip_pools)
+
+
+def fast_path_notice(configs) -> str | None:
+    """The one console line for baseline configs whose recipe asks for GateNet's fast paths
+    (``kernels="fastconv"`` or ``conv_backend="auto"``): they train with XLA's convolutions;
+    ``None`` when there are none."""
+    asked = sorted({c.arch for c in configs if c.arch != GATENET and (c.conv_backend != "xla" or c.kernels != "flax")})
+    if not asked:
+        return None
+    return (f"notice: arch {'/'.join(asked)}: GateNet's fast paths (fastconv kernels, oneDNN convolutions) do not "
+            "apply; training with Flax's layers and XLA's convolutions")
+
+
+@functools.lru_cache(maxsize=64)
+def _check_baseline_input(arch: str, grid: tuple[int, int], image_size: tuple[int, int]) -> None:
+    """ValueError when ``image_size`` is too small for family ``arch`` (shapes only, no initialiser runs)."""
+    baselines.param_shapes(baselines.build(arch, Program(grid, image_size, 1, arch=arch)), image_size)
 
 
 # Named recipes: flat TrainConfig options over the defaults (``gatejax.cli.make_config``).
@@ -178,3 +226,4 @@ class Program(NamedTuple):
     conv_backend: str = "xla"
     filters: tuple[int, ...] = model.FILTERS
     skip_pools: int = 0
+    arch: str = GATENET  # gatejax.detectors.baselines.build(arch, program) for any other family

@@ -55,6 +55,7 @@ from gatejax.data import batching
 from gatejax.data.splits import Data
 from gatejax.detectors.gatenet import checkpoint as ck
 from gatejax.detectors.gatenet import train as T
+from gatejax.detectors.gatenet.config import fast_path_notice
 from gatejax.detectors.gatenet.encoding import decode
 from gatejax.detectors.gatenet.evaluation import (SUMMARY_KEYS, assess, best_state, inference_state, load_for_eval,
                                                   predict, recalibrate, summary_line, validate)
@@ -157,7 +158,8 @@ class _Run:
             "train_seconds": 0.0, "cpu_seconds": 0.0, "eval_seconds": 0.0, "history": [], "finished": None,
             "data": str(data.root), "data_fingerprint": data.fingerprint, "camera": camera,
             "camera_source": source, "flip_applied": self.train_config.flip_prob > 0,
-            "conv_backend": T.conv_backend_choice(config.conv_backend)[0],  # what trains here ("auto" resolved)
+            # what trains here ("auto" resolved; a baseline family's is XLA's)
+            "conv_backend": T.conv_backend_choice(config.conv_backend)[0] if config.arch == T.GATENET else "xla",
         }
         latest = self.out / ck.LATEST
         resumable = ck.checkpoints(latest)  # complete ones: an interrupted write is passed over
@@ -245,7 +247,11 @@ def train(
         raise ValueError("two runs share an output folder")
     if strategy not in parallel.STRATEGIES:
         raise ValueError(f"strategy must be one of {parallel.STRATEGIES}, got {strategy!r}")
-    notice = T.conv_backend_notice(c.conv_backend for c in configs)  # "auto" and "onednn": which, and why not oneDNN
+    baseline = fast_path_notice(configs)  # a baseline family trains with XLA's convolutions
+    if baseline is not None:
+        log(baseline)
+    # GateNet's "auto" and "onednn": which convolutions, and why not oneDNN's
+    notice = T.conv_backend_notice(c.conv_backend for c in configs if c.arch == T.GATENET)
     if notice is not None:
         import warnings
 
@@ -275,7 +281,7 @@ def _train_locked(configs, data, outs, strategy, max_seconds, progress, on_step,
         return metas
     keys = {(c.program, len(c.lr_boundaries)) for c in configs}
     if len(keys) > 1:
-        raise ValueError("a vmap/map stack needs configs with the same grid, image size, batch size, "
+        raise ValueError("a vmap/map stack needs configs with the same arch, grid, image size, batch size, "
                          f"kernels and number of lr boundaries; got {len(keys)} different ones")
     return _train_group(configs, data, outs, strategy, max_seconds, progress, on_step, on_validate, log)
 

@@ -69,6 +69,9 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
         config = TrainConfig.from_dict(read_meta(path)["config"])
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path}: bad config in its metadata: {e}") from None
+    if config.arch != "gatenet":
+        raise CheckpointError(f"checkpoint {path} is a {config.arch} model, not GateNet; load it with "
+                              "gatejax.detectors.load (a GateNet-only command cannot serve it)")
     if grid is not None and tuple(grid) != tuple(config.grid):
         raise CheckpointError(
             f"checkpoint {path} is for grid {config.grid[0]}x{config.grid[1]}, not the requested "

@@ -1,7 +1,9 @@
 """GateNet in a sweep (an edge module): :data:`GATENET`, a :class:`gatejax.training.sweep_model.Model`.
 
 GateNet's flat options are those of ``gatejax.cli.make_config`` (TrainConfig's fields,
-``lambda_<name>`` for the lambdas). Runs of one compiled program train together
+``lambda_<name>`` for the lambdas; ``arch`` swaps in a Table I baseline family, so the families
+are one more axis). Runs of one compiled program (``TrainConfig.program``: arch, grid, input
+size, batch size, kernels ...) train together
 (:func:`gatejax.detectors.gatenet.driver.train`, unless the strategy is sequential) and
 :func:`score` scores each run's best checkpoint on the test split with
 :func:`gatejax.detectors.gatenet.driver.assess` (what ``experiments.evaluate`` prints).

@@ -31,6 +31,11 @@ offset are not regularised. We add the same penalty to the loss; see
 :mod:`gatejax.detectors.gatenet.loss` for how our loss reduction scales it relative to the
 authors'. Augmentations: :mod:`gatejax.detectors.gatenet.augment`. The names of ``config``,
 ``augment`` and :mod:`gatejax.training.conv_backend` are importable from here too.
+
+The network is the program's ``arch``: GateNet (:mod:`gatejax.detectors.gatenet.model`, or its
+fastconv / oneDNN formulations) or a Table I family of :mod:`gatejax.detectors.baselines`
+(:func:`network`), whose layers are named as GateNet's (``conv*``, ``bn*``, ``head``) so the
+L2 penalty, the decoupled decay, the warm start and the BatchNorm re-estimation apply unchanged.
 """
 
 from __future__ import annotations
@@ -45,10 +50,11 @@ import numpy as np
 import optax
 from flax import struct
 
+from gatejax.detectors import baselines
 from gatejax.detectors.gatenet import encoding, model
 from gatejax.detectors.gatenet.augment import augment, photometric, to_float01
-from gatejax.detectors.gatenet.config import (BATCH_KEYS, DEFAULT_RECIPE, KERNELS, RECIPES, SCHEDULES, STATIC_FIELDS,
-                                              Program, TrainConfig)
+from gatejax.detectors.gatenet.config import (ARCHS, BATCH_KEYS, DEFAULT_RECIPE, GATENET, KERNELS, RECIPES, SCHEDULES,
+                                              STATIC_FIELDS, Program, TrainConfig)
 from gatejax.detectors.gatenet.loss import TERMS, LossWeights, loss
 from gatejax.training.conv_backend import (CONV_BACKEND_CHOICES, CONV_BACKENDS, conv_backend_choice,
                                            conv_backend_notice, resolve_conv_backend)
@@ -162,7 +168,10 @@ def create_train_state(rng: jax.Array, config: TrainConfig, steps_per_epoch: int
     into steps.
     """
     init_rng, aug_rng = jax.random.split(rng)
-    variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters, config.skip_pools)
+    if config.arch == GATENET:
+        variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters, config.skip_pools)
+    else:
+        variables = baselines.init_variables(network(config.program), init_rng, config.image_size)
     hparams = make_hparams(config, steps_per_epoch)
     return TrainState(
         step=jnp.zeros((), jnp.int32),
@@ -222,6 +231,21 @@ def encode_batch(batch: Batch, grid: tuple[int, int], image_size: tuple[int, int
     return jax.vmap(enc)(batch["center_px"], batch["distance_m"], batch["yaw_rad"], batch["mask"])
 
 
+@functools.lru_cache(maxsize=None)
+def network(program: Program):
+    """The Flax module of a program's baseline family (``baselines.build``); ``None`` for GateNet,
+    whose passes :mod:`gatejax.detectors.gatenet.model` (or fastconv / oneDNN) run."""
+    return None if program.arch == GATENET else baselines.build(program.arch, program)
+
+
+def apply_eval(variables: Any, images_float01: jax.Array, program: Program) -> jax.Array:
+    """Eval-mode predictions ``(B, R, C, 5)`` of the program's network (``model.apply_eval`` for GateNet)."""
+    module = network(program)
+    if module is None:
+        return model.apply_eval(variables, images_float01, program.grid)
+    return baselines.apply_eval(module, variables, images_float01)
+
+
 def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
     conv_backend = resolve_conv_backend(conv_backend)
     if conv_backend == "onednn":
@@ -250,7 +274,11 @@ def _train_step(state: TrainState, batch: Batch, weights: LossWeights | None = N
     batch = augment(batch, flip_key, h["flip_prob"], width)
     images = photometric(to_float01(batch["images"]), photo_key, h["brightness"], h["contrast"], h["saturation"])
     target = encode_batch(batch, grid, state.program.image_size)
-    apply_train = _apply_train_fn(state.program.kernels, state.program.conv_backend)
+    module = network(state.program)
+    if module is None:
+        apply_train = _apply_train_fn(state.program.kernels, state.program.conv_backend)
+    else:
+        apply_train = lambda variables, x, _: baselines.apply_train(module, variables, x)  # noqa: E731
 
     def objective(params):
         variables = {"params": params, "batch_stats": state.batch_stats}
@@ -307,7 +335,7 @@ def eval_step(state: TrainState, batch: Batch, weights: LossWeights | None = Non
     """
     weights = state.hparams["lambdas"] if weights is None else weights
     grid = state.program.grid
-    pred = model.apply_eval(state.variables, to_float01(batch["images"]), grid)
+    pred = apply_eval(state.variables, to_float01(batch["images"]), state.program)
     target = encode_batch(batch, grid, state.program.image_size)
     total, parts = loss(pred, target, weights)
     return {"loss": total, **parts}, pred, target
@@ -328,9 +356,13 @@ def recalibrate_batch_stats(state: TrainState, images: jax.Array) -> TrainState:
       images: (K, B, H, W, 3) uint8 or float [0, 1] training images, without augmentation.
     """
     variables = {"params": state.params, "batch_stats": state.batch_stats}
+    module = network(state.program)
 
     def add(total, batch):
-        moments = model.batch_moments(variables, to_float01(batch), state.program.grid)
+        if module is None:
+            moments = model.batch_moments(variables, to_float01(batch), state.program.grid)
+        else:
+            moments = baselines.batch_moments(module, variables, to_float01(batch))
         return jax.tree_util.tree_map(jnp.add, total, moments), None
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, state.batch_stats)
@@ -366,7 +398,9 @@ def mean_metrics(history: list[Mapping[str, Any]]) -> dict[str, float]:
 
 
 __all__ = [
+    "ARCHS",
     "BATCH_KEYS",
+    "GATENET",
     "DEFAULT_RECIPE",
     "KERNELS",
     "RECIPES",
@@ -385,6 +419,7 @@ __all__ = [
     "LossWeights",
     "TrainConfig",
     "TrainState",
+    "apply_eval",
     "augment",
     "create_train_state",
     "encode_batch",
@@ -393,6 +428,7 @@ __all__ = [
     "learning_rate_schedule",
     "make_optimizer",
     "mean_metrics",
+    "network",
     "recalibrate_batch_stats",
     "select",
     "to_float01",
