@@ -133,11 +133,11 @@ def test_unsupported_shapes_run_xla_blocks(backend):
     assert custom_calls(lambda *a: onednn.block_train(*a, True), *args)["bn_relu_pool_fwd"] == 0
 
 
-@pytest.mark.parametrize("skip_pools", [0, 1])
-def test_whole_train_pass_equals_fastconv_on_an_odd_input(backend, skip_pools):
-    # 75x45: every map odd somewhere (45 -> 22 -> 11 -> 5 -> 2 -> 1, 75 -> 37 -> 18 -> 9 -> 4 -> 2);
-    # skip_pools=1: the last block unpooled at 2x4
-    grid = (1, 2)
+def test_whole_train_pass_equals_fastconv_on_an_odd_input(backend):
+    # 75x45: every map odd somewhere (45 -> 22 -> 11 -> 5 -> 2, 75 -> 37 -> 18 -> 9 -> 4); one
+    # pooling skipped: pooled blocks, then two unpooled ones at 2x4 (the whole pass without the skip
+    # runs the same fused blocks, one pooling more: the pooled odd maps are the block tests')
+    grid, skip_pools = (1, 2), 1
     from gatejax.detectors.gatenet import model
 
     v = model.init_variables(jax.random.PRNGKey(0), grid, (75, 45), skip_pools=skip_pools)
