@@ -164,12 +164,12 @@ def test_checkpoint_errors_are_one_line(tmp_path, capsys, case):
     assert_clear_error(code, capsys.readouterr().err, str(bad))
 
 
-def test_console_error_has_no_traceback(tmp_path):
+def test_console_error_has_no_traceback(tmp_path, capsys):
+    """The real command line once (a checkpoint error); a parse error's message in process."""
     (tmp_path / "empty").mkdir()
     proc = run_cli("experiments.track", "--checkpoint", tmp_path / "empty", "--out", tmp_path / "o")
     assert_clear_error(proc, proc.stderr, "no checkpoint under")
-    proc = run_cli("experiments.track", "--oracle-noise", "-0.5")
-    assert_clear_error(proc, proc.stderr, "--oracle-noise must be in [0, 20]")
+    assert_clear_error(track.main(["--oracle-noise", "-0.5"]), capsys.readouterr().err, "--oracle-noise must be in [0, 20]")
 
 
 def test_help():
