@@ -312,12 +312,14 @@ def test_export_cli_bad_arguments(tmp_path, capsys, argv, fragment):
     assert_clear_error(code, capsys.readouterr().err, fragment)
 
 
-def test_console_errors_have_no_traceback(tmp_path):
-    """The real command line, for the script and its benchmark: one error line, exit 2."""
+def test_console_errors_have_no_traceback(tmp_path, capsys):
+    """The real command line, for the script and its benchmark (one process each): one error line,
+    exit 2; the benchmark's parse error in process."""
+    from benchmarks import export as bench
+
     (tmp_path / "empty").mkdir()
     proc = run_cli("experiments.export_onnx", "--checkpoint", tmp_path / "empty", "--out", tmp_path / "m.onnx")
     assert_clear_error(proc, proc.stderr, "no checkpoint under")
     proc = run_cli("benchmarks.export", "--checkpoint", tmp_path / "nope")
     assert_clear_error(proc, proc.stderr, "does not exist")
-    proc = run_cli("benchmarks.export", "--batches", "1,x")
-    assert_clear_error(proc, proc.stderr, "expected comma-separated integers")
+    assert_clear_error(bench.main(["--batches", "1,x"]), capsys.readouterr().err, "expected comma-separated integers")
