@@ -202,12 +202,17 @@ def main(argv=None) -> int:
         print(f"PnP on gate corners ({p['corners']}): localises {p['frames_valid']}/{p['frames']} frames "
               f"({100 * p['coverage']:.1f} %); {len(p['frames_without_pose'])} frames without a pose are marked in "
               "metrics.json (anchors.pnp.frames_without_pose)")
+        if "ms_detect" in p:
+            print(f"  detector: {p['detections']} gates detected, {p['associated']} associated by the truth, corners "
+                  f"{p['corner_error_median_px']:.2f} px off (median); ms per frame: detection {p['ms_detect']:.2f} + "
+                  f"PnP {p['ms_pnp']:.2f}")
         f = anchors["fusion"]
         print(f"over every frame ({f['frames']}; {f['frames_without_pnp']} without a PnP pose), mean position error: "
               + ", ".join(f"{name} {f[key]['every_frame']['mean_m']:.3f} m (without PnP "
                           f"{f[key]['frames_without_pnp'].get('mean_m', float('nan')):.3f})"
                           for key, name in (("network_and_pnp", "network + PnP"),
-                                            ("pnp_filtered", "PnP + constant velocity"), ("network", "network alone"))))
+                                            ("pnp_filtered", "PnP + constant velocity"), ("network", "network alone")))
+              + f"; PnP poses fused {f['pnp_used']}, refused {f['pnp_rejected']}, restarts {f['resets']}")
     print("\n" + RP.markdown(rows, ("estimate", "t_rel_m", "rmse_m", "ms_per_pose", "frames")) + "\n")
     print(f"wrote {args.out / 'metrics.json'}, trajectory.png, segment_errors.png, estimate.txt"
           + (", anchors.png" if anchors else ""))
