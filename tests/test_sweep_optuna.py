@@ -12,8 +12,11 @@ from gatejax import cli  # noqa: E402
 from gatejax.detectors.gatenet import checkpoint as ck  # noqa: E402
 from gatejax.training import search  # noqa: E402
 
+# a two-layer GateNet (filters 8,8): the search's study, pruning and resume are under test, not the
+# network (a smaller train step to compile)
 ARGS = ["--quiet", "--epochs", "2", "--patience", "2", "--batch-size", "16", "--image-size", "80x60",
-        "--bn-recalibration-batches", "2", "--search", "optuna", "--lambda-coord", "0.5:50:log", "--lambda-ori", "1:10"]
+        "--bn-recalibration-batches", "2", "--filters", "8,8", "--search", "optuna", "--lambda-coord", "0.5:50:log",
+        "--lambda-ori", "1:10"]
 
 
 def test_ranges_parse_and_bad_ones_fail_in_one_line(capsys):
