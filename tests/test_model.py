@@ -31,13 +31,14 @@ def expected_params(grid, image_size, filters=(16, 32, 16, 16, 16, 16), skip_poo
 
 def assert_fastconv_matches_flax(variables, images, grid):
     """fastconv's eval and train passes equal the Flax model's (outputs, BatchNorm statistics);
-    returns the Flax eval output."""
+    returns the Flax eval output. Each pass jitted: one compile each instead of one per eager op."""
     from gatejax.detectors.gatenet import fastconv
 
-    ref = model.apply_eval(variables, images, grid)
-    np.testing.assert_allclose(fastconv.apply_eval(variables, images, grid), ref, rtol=2e-4, atol=2e-4)
-    pred, stats = model.apply_train(variables, images, grid)
-    pred_f, stats_f = fastconv.apply_train(variables, images, grid)
+    run = lambda fn: jax.jit(fn, static_argnums=2)(variables, images, grid)  # noqa: E731
+    ref = run(model.apply_eval)
+    np.testing.assert_allclose(run(fastconv.apply_eval), ref, rtol=2e-4, atol=2e-4)
+    pred, stats = run(model.apply_train)
+    pred_f, stats_f = run(fastconv.apply_train)
     np.testing.assert_allclose(pred_f, pred, rtol=2e-4, atol=2e-4)
     for a, b in zip(jax.tree_util.tree_leaves(stats_f), jax.tree_util.tree_leaves(stats)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
