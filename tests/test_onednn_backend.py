@@ -378,9 +378,11 @@ def test_vmapped_train_steps_of_stacked_configs_match_per_config_steps(backend):
     # batch 2 Adam turns such round-off in near-zero gradients into whole-step differences.
     from gatejax.training import parallel
 
+    # two conv layers: the stacking of the custom calls, not the depth, is under test (a smaller
+    # step to compile three times: stacked, single, XLA's); every layer shape's parity is above
     batch = _batch(2)
-    configs = [T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn", seed=s, learning_rate=lr)
-               for s, lr in ((0, 1e-3), (1, 3e-3))]
+    configs = [T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn", seed=s, learning_rate=lr,
+                             filters=(8, 8)) for s, lr in ((0, 1e-3), (1, 3e-3))]
     singles = [T.create_train_state(jax.random.PRNGKey(c.seed), c, 10) for c in configs]
     stacked = parallel.stack(singles)
     step = jax.jit(jax.vmap(T._train_step, in_axes=(0, None)))
@@ -636,7 +638,8 @@ def test_driver_says_the_fallback_in_one_line_and_trains_on_xla(asked, tiny_data
     from gatejax.detectors.gatenet import driver
 
     monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
-    config = T.TrainConfig(image_size=(64, 48), batch_size=5, epochs=1, conv_backend=asked, bn_recalibration_batches=1)
+    config = T.TrainConfig(image_size=(64, 48), batch_size=5, epochs=1, conv_backend=asked, bn_recalibration_batches=1,
+                           filters=(8, 8))  # the notice and the backend recorded are under test, not the network
     logs = []
     with warnings.catch_warnings():
         warnings.simplefilter("error", onednn.UnavailableWarning)  # no second notice as a warning
