@@ -16,8 +16,10 @@ normalisation, inference and decoding (for the corner families also the grouping
 as Table I's fps. The Eq. 1 loss is reported for GateNet only.
 
 The report goes to ``--json`` (and ``--markdown``, default the JSON path with ``.md``);
-by default into a run folder's own folder, and for a shipped model into
-``runs/eval/<name>-<split>.json`` (a shipped model's folder is never written).
+by default into a run folder's own folder (``eval-<split>.json``), and for a shipped model into
+``runs/eval/<name>-<split>.json`` (a shipped model's folder is never written); on a dataset
+other than the one the model records, the file name holds that folder's name too
+(``eval-<data>-<split>.json``), so one model scored on two datasets keeps both reports.
 """
 
 from __future__ import annotations
@@ -29,16 +31,27 @@ from pathlib import Path
 from gatejax import cli
 
 
-def default_json(det, split: str) -> Path:
-    """Where the report goes without ``--json``: beside a run's checkpoint, never into a shipped model."""
+def default_json(det, split: str, other_data: str | None = None) -> Path:
+    """Where the report goes without ``--json``: beside a run's checkpoint, never into a shipped model.
+
+    ``other_data``: the name of the dataset folder when it is not the one the model records (its
+    training data), so that scoring one model on two datasets writes two files, not one twice."""
     from gatejax import detectors
 
+    tag = f"{other_data}-{split}" if other_data else split
     if detectors.is_shipped(det.path):
-        return Path("runs") / "eval" / f"{Path(det.name).name}-{split}.json"
+        return Path("runs") / "eval" / f"{Path(det.name).name}-{tag}.json"
     ckpt = det.path
     own = (ckpt / "best").is_dir() or (ckpt / "latest").is_dir() or any(
         p.name.isdigit() and p.is_dir() for p in ckpt.iterdir())  # a run folder or an inference checkpoint
-    return (ckpt if own else ckpt.parent) / f"eval-{split}.json"
+    return (ckpt if own else ckpt.parent) / f"eval-{tag}.json"
+
+
+def _other_data(data_root: Path, recorded: str | None) -> str | None:
+    """``data_root``'s folder name when it is not the recorded dataset (by resolved path)."""
+    if recorded and Path(recorded).resolve() == Path(data_root).resolve():
+        return None
+    return Path(data_root).resolve().name
 
 
 def detector_fps(det, frames, repeats: int) -> dict:
@@ -66,7 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold", type=float, default=None,
                     help="detection confidence threshold (default: the model's own, e.g. 0.7 for GateNet)")
     ap.add_argument("--json", type=Path, default=None,
-                    help="JSON output (default: RUN/eval-SPLIT.json; runs/eval/NAME-SPLIT.json for a shipped model)")
+                    help="JSON output (default: RUN/eval-SPLIT.json, RUN/eval-DATA-SPLIT.json on another dataset than "
+                         "the model's; runs/eval/NAME[-DATA]-SPLIT.json for a shipped model)")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown output (default: the JSON path with .md)")
     ap.add_argument("--by-distance", action="store_true",
                     help="also print the errors per gate cell in bins of the true distance, with the yaw's "
@@ -134,7 +148,7 @@ def main(argv=None) -> int:
         result["by_distance"] = by_distance(pred, target, threshold=det.threshold)
         print("\nErrors per gate cell by true distance (not Eq. 2: every gate cell counts once)")
         print(format_by_distance(result["by_distance"], markdown=False))
-    json_path = args.json or default_json(det, args.split)
+    json_path = args.json or default_json(det, args.split, _other_data(data_root, meta.get("data")))
     md_path = args.markdown or json_path.with_suffix(".md")
     json_path.parent.mkdir(parents=True, exist_ok=True)
     md_path.parent.mkdir(parents=True, exist_ok=True)
