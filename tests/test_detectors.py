@@ -206,7 +206,8 @@ def test_evaluate_takes_every_family_and_a_test_only_dataset(fresh, tmp_path, mo
     assert evaluate.main(["--model", "corners-unet-synth10k", "--data", str(root), "--fps-frames", "3"]) == 0
     printed = capsys.readouterr().out
     assert "corners (corners-unet-synth10k)" in printed
-    report = tmp_path / "runs" / "eval" / "corners-unet-synth10k-test.json"
+    # another dataset than the model's own: its folder's name in the report's name
+    report = tmp_path / "runs" / "eval" / "corners-unet-synth10k-only-test-test.json"
     r = json.loads(report.read_text())
     det = detectors.load("corners-unet-synth10k")
     pred = det.predict(fresh.ds.images)

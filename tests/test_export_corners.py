@@ -271,5 +271,5 @@ def test_help_names_both_families(capsys):
 
     assert cli.main(["--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "--model NAME_OR_PATH" in text and "GateNet or corner UNet" in text
+    assert "--model NAME_OR_PATH" in text and "GateNet, a Table I baseline or the corner UNet" in text
     assert "--checkpoint" not in text  # the old spelling, still read, is not shown
