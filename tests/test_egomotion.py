@@ -20,6 +20,7 @@ from gatejax.egomotion import metrics as EM
 from gatejax.egomotion import model as M
 from gatejax.egomotion import sequences as S
 from gatejax.egomotion import train as ET
+from tests._egomotion_compile import fast_compile_patch
 
 FRAMES = 40
 CAMERA = (64, 48)
@@ -31,10 +32,7 @@ def fast_compile():
     """The train step and the network compiled without LLVM's optimisations and with XLA's
     classic fusion emitters (the same programs; a fifth of the compile time on CPU), for every
     test here and the driver and scripts they call."""
-    patch = pytest.MonkeyPatch()
-    options = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
-    patch.setattr(ET, "train_step", jax.jit(ET._train_step, donate_argnums=(0,), compiler_options=options))
-    patch.setattr(ET, "predict", jax.jit(M.apply_eval, static_argnums=(3,), compiler_options=options))
+    patch = fast_compile_patch()
     yield
     patch.undo()
 

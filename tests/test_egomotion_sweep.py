@@ -5,16 +5,15 @@ tabled beside the paper's Table 1, and skipped when run again."""
 import dataclasses
 import json
 
-import jax
 import pytest
 
 from experiments import sweep_egomotion
 from gatejax.data import tum
-from gatejax.egomotion import model as M
 from gatejax.egomotion import report as R
 from gatejax.egomotion import sequences as S
 from gatejax.egomotion import sweep as SW
 from gatejax.egomotion import train as ET
+from tests._egomotion_compile import fast_compile_patch
 
 FRAMES = 30
 
@@ -22,10 +21,7 @@ FRAMES = 30
 @pytest.fixture(scope="module", autouse=True)
 def fast_compile():
     """The train step and the network compiled without LLVM's optimisations (the same programs)."""
-    patch = pytest.MonkeyPatch()
-    options = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
-    patch.setattr(ET, "train_step", jax.jit(ET._train_step, donate_argnums=(0,), compiler_options=options))
-    patch.setattr(ET, "predict", jax.jit(M.apply_eval, static_argnums=(3,), compiler_options=options))
+    patch = fast_compile_patch()
     yield
     patch.undo()
 
