@@ -13,8 +13,9 @@ default sequence's 1,113 stacks). --time-steps N only times the train step of th
 configuration (on random stacks) and exits.
 The training checkpoint goes to OUT/latest every --checkpoint-every steps; starting the
 same command again after the process died continues from it to the uninterrupted run's
-weights; a finished run is not retrained; other arguments or data in an existing --out are
-an error naming what differs (--force starts over). TensorBoard: tensorboard --logdir OUT/tb.
+weights; a finished run is not retrained, and a larger --steps extends it (the rate is
+constant: the weights of a fresh run of that many steps); other arguments or data in an
+existing --out are an error naming what differs (--force starts over). TensorBoard: tensorboard --logdir OUT/tb.
 """
 
 from __future__ import annotations

@@ -243,8 +243,20 @@ def test_resume_gives_the_uninterrupted_weights(samples, tmp_path):
     assert [h["step"] for h in whole["history"]] == [3]
     assert (tmp_path / "whole" / "tb").is_dir()
     assert json.loads((tmp_path / "whole" / "config.json").read_text())["width"] == 0.125
-    with pytest.raises(D.ResumeError, match="steps: 3 -> 4"):
-        D.train(config, samples, tmp_path / "cut", steps=4)
+    with pytest.raises(D.ResumeError, match="3 steps long"):
+        D.train(config, samples, tmp_path / "cut", steps=2)
+    with pytest.raises(D.ResumeError, match="learning_rate"):
+        D.train(ET.EgoConfig(**TINY, learning_rate=0.02), samples, tmp_path / "cut", steps=4)
+    # the rate is constant: a finished 3-step run extended to 4 is a fresh 4-step run
+    logs = []
+    D.train(config, samples, tmp_path / "cut", steps=4, log=logs.append)
+    assert any("resuming" in s and "step 3 of 4" in s for s in logs)
+    D.train(config, samples, tmp_path / "four", steps=4, checkpoint_every=10)
+    c, meta_c, _ = D.load(tmp_path / "cut")
+    d, _, _ = D.load(tmp_path / "four")
+    for x, y in zip(jax.tree_util.tree_leaves(c), jax.tree_util.tree_leaves(d)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert not np.array_equal(np.asarray(c["params"]["out"]["kernel"]), np.asarray(a["params"]["out"]["kernel"]))
 
 
 # ----------------------------------------------------------------------------- metrics

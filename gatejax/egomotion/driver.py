@@ -14,8 +14,10 @@ Training is step-limited and deterministic: the batch order depends only on ``(s
 epoch)`` (:func:`gatejax.data.batching.batches`) and nothing is random in a step, so a run
 killed and started again with the same settings (config, steps, data) continues from
 ``OUT/latest`` to the uninterrupted run's weights; other settings are refused
-(:class:`ResumeError`, naming what differs). One process trains into a folder at a time
-(:class:`gatejax.training.storage.RunLock`).
+(:class:`ResumeError`, naming what differs). The learning rate is constant, so ``steps`` is no
+part of the trajectory: a run of N steps (finished or not) started again with ``steps`` M > N
+goes on to M, to the weights of a fresh M-step run (fewer steps than it has trained are
+refused). One process trains into a folder at a time (:class:`gatejax.training.storage.RunLock`).
 
 :func:`evaluate` runs the pipeline frame by frame as a camera would feed it (resize, Canny,
 the two stacks, the network at batch 1), timing each part of each frame (medians over the
@@ -220,13 +222,24 @@ def differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
 
 
 def _resume(out: Path, settings: dict[str, Any]):
+    """The run in ``out`` (``(None, None)`` without one), extended to ``settings["steps"]`` when
+    that is more than it has (module docstring)."""
     if not checkpoints(out / LATEST):
         return None, None
     state, meta = restore_training(out / LATEST)
-    diff = differences(meta.get("settings", {}), settings)
+    old = dict(meta.get("settings", {}))
+    diff = differences({k: v for k, v in old.items() if k != "steps"},
+                       {k: v for k, v in settings.items() if k != "steps"})
     if diff:
         raise ResumeError(f"{out} holds a run with other settings or data ({'; '.join(diff)}); rerun with the same "
                           "arguments, or use another --out, or --force to start over")
+    steps, done = int(settings["steps"]), int(state.step)
+    if steps < done:
+        raise ResumeError(f"{out} holds a run already {done} steps long; --steps {steps} would need fewer: use "
+                          f"--steps >= {done}, another --out, or --force to start over")
+    if steps != int(old.get("steps", steps)):
+        meta = {**meta, "settings": {**old, "steps": steps}, "finished": False,
+                "extended": [*meta.get("extended", []), {"from_steps": int(old.get("steps", done)), "to_steps": steps}]}
     return state, meta
 
 
