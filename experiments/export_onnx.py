@@ -20,9 +20,10 @@ or a checkpoint path; the family comes from the checkpoint's metadata:
 
 Every graph takes ``images`` float32 ``(batch, H, W, 3)`` NHWC in ``[0, 1]`` (resize and /255
 outside), opset 13, dynamic batch, ``gatejax.*`` metadata (family, input, output channels,
-camera, config). ``--verify N`` (default 1000) compares onnxruntime with JAX's eval apply on
-N synthetic test images (dataset seed 1, never used for training; rendered into a temporary
-folder): the maximum absolute difference, bounded (GateNet 1e-5, the baselines 1e-4,
+camera, config); a model trained on a filtered input (``experiments.train --input-filter``) is
+refused, since its filter is not part of the graph. ``--verify N`` (default 1000) compares
+onnxruntime with JAX's eval apply on N synthetic test images (dataset seed 1, never used for
+training; rendered into a temporary folder): the maximum absolute difference, bounded (GateNet 1e-5, the baselines 1e-4,
 the corner maps 5e-5: ``gatejax.detectors.corners.onnx.ATOL``), and the decoded detections (GateNet's cells; the corner gates
 with their PnP pose, and the centre peaks), identical.
 Nothing is written but ``--out`` and ``--report``. Exit code 0 when the graph is clean and
@@ -235,11 +236,18 @@ def export_baseline(args, path: Path, arch: str) -> tuple[bool, dict[str, Any]]:
     return ok, result
 
 
-def gatenet_arch(path: Path) -> str:
-    """The ``arch`` of a GateNet-driver checkpoint at ``path`` (``gatenet`` for GateNet itself)."""
+def gatenet_arch(path: Path, model: str) -> str:
+    """The ``arch`` of a GateNet-driver checkpoint at ``path`` (``gatenet`` for GateNet itself);
+    UsageError for a model trained on a filtered input (``TrainConfig.input_filter``), whose
+    filter the graph would lack."""
     from gatejax.detectors.gatenet import checkpoint as ck
 
-    return ck.config_of(ck.read_meta(path), str(path)).arch
+    config = ck.config_of(ck.read_meta(path), str(path))
+    if config.input_filter != "none":
+        raise UsageError(f"{model} is trained on the {config.input_filter} input filter, which the ONNX export "
+                         "does not put into the graph (its input is the RGB image): run it in JAX "
+                         "(experiments.evaluate, experiments.predict)")
+    return config.arch
 
 
 def export_corners(args, path: Path, meta: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
@@ -306,7 +314,7 @@ def main(argv=None) -> int:
 
         path = resolve(args.model)
         meta = corner_meta(path)
-    arch = gatenet_arch(path) if path is not None and meta is None else "gatenet"
+    arch = gatenet_arch(path, args.model) if path is not None and meta is None else "gatenet"
     if meta is not None:
         ok, result = export_corners(args, path, meta)
     elif arch != "gatenet":

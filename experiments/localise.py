@@ -250,10 +250,12 @@ def load_detector(args):
     from gatejax import detectors
 
     path = detectors.resolve(args.corners_checkpoint)
-    if detectors.family_of(path) == "gatenet":
-        raise cli.UsageError(f"{args.corners_checkpoint} is a GateNet model, which experiments.localise cannot serve "
+    family = detectors.family_of(path)
+    if family not in ("corners", "corners-centres"):
+        name = "GateNet" if family == "gatenet" else family
+        raise cli.UsageError(f"{args.corners_checkpoint} is a {name} model, which experiments.localise cannot serve "
                              "(PnP needs a gate's corners): pass a corner model (corners-unet-synth10k, "
-                             "corners-centres-synth10k); GateNet maps gates with experiments.track")
+                             f"corners-centres-synth10k); {name} maps gates with experiments.track")
     variables, config, step, _ = cck.load(path)
     if tuple(config.image_size) != tuple(args.size):
         raise cli.UsageError(f"--model {args.corners_checkpoint} takes {config.image_size[0]}x"

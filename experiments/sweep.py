@@ -58,9 +58,11 @@ data stops the sweep with a message naming what differs.
 ``--arch`` is a model axis like any field: the Table I families of ``gatejax.detectors.baselines``
 (``adrnet-mod``, ``bb-mod``, ``morales-mod``, ``darknet-mod``) beside ``gatenet``, each trained by
 the same driver and recipe and scored by the same test split; runs of different archs are
-different compiled programs, so they never share a stack.
+different compiled programs, so they never share a stack. ``--input-filter none,pencil,sobel``
+(PencilNet's filters before the network, ``gatejax.detectors.input_filters``) is one too, for
+any arch.
 
-Configurations that share the compiled program (arch, grid, input size, batch size) can be
+Configurations that share the compiled program (arch, input filter, grid, input size, batch size) can be
 trained as one stack (``--strategy vmap|map``); ``auto`` picks the fastest measured for
 the backend (sequential on CPU, ``benchmarks/README.md``). Corner runs are sequential.
 

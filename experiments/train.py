@@ -1,7 +1,8 @@
 """Train GateNet or a Table I baseline from scratch (or resume an interrupted run).
 
     python -m experiments.train --data DIR --out checkpoints/NAME [--recipe gatejax|authors|paper]
-        [--arch gatenet|adrnet-mod|bb-mod|morales-mod|darknet-mod] [--config FILE.yaml]
+        [--arch gatenet|adrnet-mod|bb-mod|morales-mod|darknet-mod] [--input-filter none|pencil|sobel|canny]
+        [--config FILE.yaml]
         [--epochs N --grid RxC --lambda-coord 5 ... --learning-rate 1e-2 --seed S ...] [--max-minutes M]
 
 ``--arch`` picks the network (``gatejax.detectors.baselines``: GateNet by default, or a family
@@ -9,6 +10,9 @@ of the paper's Table I with GateNet's output layer), trained by the same recipe,
 driver; it is recorded in the run's ``config.json`` and checkpoints, from which
 ``experiments.evaluate``, ``predict`` and ``export_onnx`` load it. GateNet's fast paths
 (``--kernels fastconv``, the oneDNN ``--conv-backend``) do not apply to the baselines.
+``--input-filter`` trains any of them on PencilNet's filtered image (``gatejax.detectors.input_filters``:
+after the photometric jitter, before the network; the first convolution takes the filter's
+channels), also recorded, so the detectors filter as training did (``export_onnx`` refuses it).
 
 Every field of ``gatejax.detectors.gatenet.config.TrainConfig`` has a flag (``--help`` lists
 them); unset flags take the ``--config`` file's value (a YAML or JSON mapping of those fields,

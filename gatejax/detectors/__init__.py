@@ -5,7 +5,8 @@
     grid = det.predict(images)                           # (N, R, C, 5), GateNet's encoding
     gates = det.detect(frame)[0]                         # [Gate(center_px, distance_m, yaw_rad, ...)]
 
-Families (:data:`FAMILIES`): ``gatenet`` (:mod:`gatejax.detectors.gatenet.detector`), ``corners`` and
+Families (:data:`FAMILIES`): ``gatenet`` and the Table I baselines of its driver (``adrnet-mod``,
+``bb-mod``, ... : :mod:`gatejax.detectors.gatenet.detector`), ``corners`` and
 ``corners-centres`` (:mod:`gatejax.detectors.corners.detector`). The family is read from the
 checkpoint's metadata. The operating settings live with the weights: an optional
 ``detector.json`` in the model's folder (beside its step folders, or in the run folder)
@@ -18,6 +19,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from gatejax.detectors import baselines
 from gatejax.detectors.base import FAMILY_TITLES, Detector, Gate, InputError, as_frames, gates_of
 from gatejax.training.storage import SHIPPED_DIR, CheckpointError, resolve
 
@@ -67,17 +69,19 @@ def settings_of(path: str | Path) -> dict[str, Any]:
 
 
 def family_of(path: str | Path) -> str:
-    """The family of the checkpoint at ``path`` (resolved), from its metadata."""
+    """The family of the checkpoint at ``path`` (resolved), from its metadata: ``corners`` or
+    ``corners-centres`` for the corner UNet, else the ``arch`` of GateNet's driver's config
+    (``gatenet``, or a Table I baseline's name)."""
     from gatejax.detectors.corners import checkpoint as cck
 
     path = Path(path)
     try:
         meta = cck.read_meta(path)
     except CheckpointError:
-        from gatejax.detectors.gatenet.checkpoint import read_meta
+        from gatejax.detectors.gatenet.checkpoint import config_of, read_meta
 
-        read_meta(path)  # raises CheckpointError when it is no GateNet checkpoint either
-        return "gatenet"
+        # raises CheckpointError when it is no GateNet-driver checkpoint either
+        return config_of(read_meta(path), str(path)).arch
     return "corners-centres" if int(meta.get("config", {}).get("centre_head", 0)) else "corners"
 
 
@@ -94,7 +98,7 @@ def load(name_or_path: str | Path, threshold: float | None = None) -> Detector:
         settings = {**settings, "threshold": float(threshold)}
     family = family_of(path)
     name = path.name if is_shipped(path) and path.parent.resolve() == SHIPPED_DIR.resolve() else str(name_or_path)
-    if family == "gatenet":
+    if family in baselines.ARCHS:  # GateNet's driver trained it: GateNet or a Table I baseline
         from gatejax.detectors.gatenet import detector as gatenet
 
         return gatenet.load(path, name, settings)

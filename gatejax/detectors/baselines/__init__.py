@@ -11,8 +11,9 @@ count and Jetson TX2 rate. Every module has GateNet's call signature,
 ``[confidence, x_offset, y_offset, distance_m, yaw_rad]``, GateNet's attributes ``grid`` and
 ``bn_momentum``, and variables ``{"params", "batch_stats"}`` (BatchNorm batch statistics in
 train mode, running ones in eval mode), so one train step, loss, evaluator and ONNX route
-serve them all. Layers are named flat (``conv*``, ``bn*``, ``head``) so the train step's L2
-penalty and weight decay apply to them as to GateNet's.
+serve them all. The first layer takes the channels it is given (an input filter's:
+``init_variables(..., channels)``). Layers are named flat (``conv*``, ``bn*``, ``head``) so the
+train step's L2 penalty and weight decay apply to them as to GateNet's.
 
 Families (each module's docstring gives its sources, its parameter count at 160x120 against
 the paper's, and the choices that are ours):
@@ -79,15 +80,16 @@ def build(arch: str, config: Any) -> nn.Module:
     return ARCHS[arch].module(grid=grid)
 
 
-def init_variables(module: nn.Module, rng: jax.Array, image_size: tuple[int, int]) -> Variables:
-    """Fresh variables ``{"params", "batch_stats"}`` of ``module`` for input ``image_size=(W, H)``.
+def init_variables(module: nn.Module, rng: jax.Array, image_size: tuple[int, int], channels: int = 3) -> Variables:
+    """Fresh variables ``{"params", "batch_stats"}`` of ``module`` for input ``image_size=(W, H)``
+    of ``channels`` channels (3: RGB; an input filter's, ``gatejax.detectors.input_filters.channels``).
 
     For ``build("gatenet", config)`` they equal ``model.init_variables`` of the same config and key.
     Raises ValueError when the input is too small for the module's strides and poolings.
     """
     w, h = (int(v) for v in image_size)
-    param_shapes(module, image_size)  # a clear error before anything compiles
-    return _init(module, rng, jnp.zeros((1, h, w, 3), jnp.float32))
+    param_shapes(module, image_size, channels)  # a clear error before anything compiles
+    return _init(module, rng, jnp.zeros((1, h, w, int(channels)), jnp.float32))
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
@@ -97,12 +99,12 @@ def _init(module: nn.Module, rng: jax.Array, dummy: jax.Array) -> Variables:
     return {"params": variables["params"], "batch_stats": variables["batch_stats"]}
 
 
-def param_shapes(module: nn.Module, image_size: tuple[int, int]) -> Variables:
-    """The variables' shapes (``jax.ShapeDtypeStruct`` leaves) for ``image_size=(W, H)``,
-    without running or compiling the initialisers; ValueError when the input is too small
-    for the module's strides and poolings."""
+def param_shapes(module: nn.Module, image_size: tuple[int, int], channels: int = 3) -> Variables:
+    """The variables' shapes (``jax.ShapeDtypeStruct`` leaves) for ``image_size=(W, H)`` and
+    ``channels`` input channels, without running or compiling the initialisers; ValueError when
+    the input is too small for the module's strides and poolings."""
     w, h = (int(v) for v in image_size)
-    dummy = jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)
+    dummy = jax.ShapeDtypeStruct((1, h, w, int(channels)), jnp.float32)
     try:
         shapes = jax.eval_shape(functools.partial(module.init, train=False), jax.random.PRNGKey(0), dummy)
     except (TypeError, ValueError, ZeroDivisionError) as e:

@@ -17,6 +17,13 @@ fast paths (``kernels="fastconv"``, the oneDNN ``conv_backend``) and ``filters``
 ``filters`` / ``skip_pools`` must keep their defaults. :meth:`TrainConfig.to_dict` writes
 ``arch`` only when it is not ``gatenet``, so a GateNet config (and every checkpoint written
 before the field) reads the same as it always has.
+
+``input_filter`` puts one of PencilNet's fixed filters (:mod:`gatejax.detectors.input_filters`:
+``none``, ``pencil``, ``sobel``, ``canny``) between the image and the network, for any arch:
+the train step applies it after the photometric jitter, the eval step, the BatchNorm
+re-estimation and the detectors after ``/255``; the first convolution takes its
+``input_filters.channels(name)`` channels. Like ``arch`` it is written only when it is not
+``none``, so every checkpoint without it reads as unfiltered.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import functools
 import math
 from typing import Any, Mapping, NamedTuple
 
-from gatejax.detectors import baselines
+from gatejax.detectors import baselines, input_filters
 from gatejax.detectors.gatenet import model
 from gatejax.detectors.gatenet.loss import LossWeights
 from gatejax.training.conv_backend import CONV_BACKEND_CHOICES, resolve_conv_backend
@@ -36,8 +43,10 @@ SCHEDULES = ("piecewise", "cosine")  # index = the schedule code in the hyper-pa
 KERNELS = ("flax", "fastconv")  # gatejax.detectors.gatenet.model or gatejax.detectors.gatenet.fastconv (same math)
 # Fields that fix the compiled program (shapes, or which functions are traced). Everything
 # else in TrainConfig is data (HParams) or host-side (epochs count, patience, threshold...).
-STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters", "skip_pools", "arch")
+STATIC_FIELDS = ("grid", "image_size", "batch_size", "kernels", "conv_backend", "filters", "skip_pools", "arch",
+                 "input_filter")
 GATENET = "gatenet"
+NO_FILTER = "none"
 ARCHS = tuple(baselines.ARCHS)  # gatenet first, then the Table I baselines
 
 
@@ -66,6 +75,7 @@ class TrainConfig:
     """
 
     arch: str = GATENET  # the network: gatenet, or a Table I baseline (adrnet-mod, bb-mod, morales-mod, darknet-mod)
+    input_filter: str = NO_FILTER  # PencilNet's filter before the network: none, pencil, sobel or canny
     grid: tuple[int, int] = (3, 4)  # (R, C)
     image_size: tuple[int, int] = (160, 120)  # (W, H) of the network input
     filters: tuple[int, ...] = model.FILTERS  # output channels of the conv blocks (the paper's 16-32-16-16-16-16)
@@ -145,6 +155,11 @@ class TrainConfig:
         check_finite("threshold", self.threshold, 0.0, 1.0, low_open=True, high_open=True)
         if not isinstance(self.skip_pools, int) or isinstance(self.skip_pools, bool):
             raise ValueError(f"skip_pools must be an integer, got {self.skip_pools!r}")
+        try:
+            input_filters.check(self.input_filter)
+        except ValueError:
+            raise ValueError(f"input_filter must be one of {', '.join(input_filters.NAMES)}, "
+                             f"got {self.input_filter!r}") from None
         if self.arch not in ARCHS:
             raise ValueError(f"arch must be one of {', '.join(ARCHS)}, got {self.arch!r}")
         if self.arch == GATENET:
@@ -164,6 +179,8 @@ class TrainConfig:
         out["lambdas"] = self.lambdas._asdict()
         if self.arch == GATENET:  # GateNet's dict as it was before the field existed
             del out["arch"]
+        if self.input_filter == NO_FILTER:  # likewise an unfiltered model's
+            del out["input_filter"]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
     @classmethod
@@ -181,9 +198,10 @@ class TrainConfig:
         baseline family's holds ``kernels="flax"`` and ``conv_backend="xla"`` (module docstring)."""
         if self.arch != GATENET:
             return Program(self.grid, self.image_size, self.batch_size, "flax", "xla", self.filters, self.skip_pools,
-                           self.arch)
+                           self.arch, self.input_filter)
         return Program(self.grid, self.image_size, self.batch_size, self.kernels,
-                       resolve_conv_backend(self.conv_backend), self.filters, self.skip_pools)
+                       resolve_conv_backend(self.conv_backend), self.filters, self.skip_pools,
+                       input_filter=self.input_filter)
 
 
 def fast_path_notice(configs) -> str | None:
@@ -227,3 +245,4 @@ class Program(NamedTuple):
     filters: tuple[int, ...] = model.FILTERS
     skip_pools: int = 0
     arch: str = GATENET  # gatejax.detectors.baselines.build(arch, program) for any other family
+    input_filter: str = NO_FILTER  # gatejax.detectors.input_filters' name, applied before the network

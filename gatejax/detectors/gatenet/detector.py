@@ -6,6 +6,8 @@ a baseline family of :mod:`gatejax.detectors.baselines` trained by the same driv
 detector's ``family`` is that arch. GateNet is read by :func:`gatejax.detectors.gatenet.inference.load`;
 a baseline's variables are checked against its family's shapes. The operating threshold is
 the training config's ``threshold`` unless ``detector.json`` beside the weights says otherwise.
+A model trained on a filtered input (``TrainConfig.input_filter``) gets its filter after ``/255``,
+as in training, so :meth:`~gatejax.detectors.base.Detector.predict` takes RGB images whatever the filter.
 """
 
 from __future__ import annotations
@@ -18,27 +20,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gatejax.detectors import baselines
+from gatejax.detectors import baselines, input_filters
 from gatejax.detectors.base import Detector, batched
 from gatejax.detectors.gatenet import checkpoint as ck
 from gatejax.detectors.gatenet import inference, model
 from gatejax.detectors.gatenet import train as T
 
 
-@functools.partial(jax.jit, static_argnums=(2,))
-def _apply_u8(variables, images_u8, grid):
-    return model.apply_eval(variables, images_u8.astype(jnp.float32) / 255.0, grid)
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _apply_u8(variables, images_u8, grid, input_filter=T.NO_FILTER):
+    images = T.network_input(images_u8.astype(jnp.float32) / 255.0, input_filter)
+    return model.apply_eval(variables, images, grid)
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
 def _apply_u8_program(variables, images_u8, program):
-    return T.apply_eval(variables, images_u8.astype(jnp.float32) / 255.0, program)
+    images = T.network_input(images_u8.astype(jnp.float32) / 255.0, program.input_filter)
+    return T.apply_eval(variables, images, program)
 
 
 def check_baseline_variables(variables: dict[str, Any], config: T.TrainConfig) -> None:
     """ValueError naming the first leaf of ``variables`` that is missing, extra or of another
     shape than family ``config.arch`` has at the config's grid and input size."""
-    expected = baselines.param_shapes(T.network(config.program), config.image_size)
+    expected = baselines.param_shapes(T.network(config.program), config.image_size,
+                                      input_filters.channels(config.input_filter))
 
     def flat(tree):
         leaves = jax.tree_util.tree_leaves_with_path(tree)
@@ -47,6 +52,8 @@ def check_baseline_variables(variables: dict[str, Any], config: T.TrainConfig) -
     want = flat({k: expected[k] for k in ("params", "batch_stats")})
     got = flat({k: variables[k] for k in ("params", "batch_stats") if k in variables})
     where = f"{config.arch} with grid {config.grid[0]}x{config.grid[1]} at input {config.image_size[0]}x{config.image_size[1]}"
+    if config.input_filter != T.NO_FILTER:
+        where += f" after the {config.input_filter} input filter"
     for name in sorted(set(want) | set(got)):
         if name not in got:
             raise ValueError(f"variables lack {name}, which {where} has")
@@ -80,7 +87,8 @@ def load(path: Path, name: str, settings: dict[str, Any]) -> Detector:
     grid = tuple(net.config.grid)
     variables = net.variables
     if arch == T.GATENET:
-        apply = lambda v, x: _apply_u8(v, x, grid)  # noqa: E731
+        input_filter = net.config.input_filter
+        apply = lambda v, x: _apply_u8(v, x, grid, input_filter)  # noqa: E731
     else:
         program = net.config.program
         apply = lambda v, x: _apply_u8_program(v, x, program)  # noqa: E731

@@ -53,17 +53,18 @@ def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
 
 
 def check_variables(variables: Mapping[str, Any], grid: tuple[int, int], image_size: tuple[int, int],
-                    filters: Sequence[int] = model.FILTERS, skip_pools: int = 0) -> None:
+                    filters: Sequence[int] = model.FILTERS, skip_pools: int = 0, channels: int = 3) -> None:
     """Raise ``ValueError`` naming the first mismatch if ``variables`` do not fit
-    ``grid``/``image_size``/``filters``/``skip_pools`` (the conv blocks' widths and the
-    poolings left out, from the saved config).
+    ``grid``/``image_size``/``filters``/``skip_pools``/``channels`` (the conv blocks' widths,
+    the poolings left out and the input's channels, an input filter's: from the saved config).
 
     Only R*C (the head's width) and the input size (the head's fan-in) show in the weights,
     so a 3x4 and a 2x6 checkpoint are told apart only by their saved config.
     """
     grid, image_size, filters = tuple(grid), tuple(image_size), model.check_filters(filters)
     expected = _shapes(
-        jax.eval_shape(lambda k: model.init_variables(k, grid, image_size, filters, skip_pools), jax.random.PRNGKey(0))
+        jax.eval_shape(lambda k: model.init_variables(k, grid, image_size, filters, skip_pools, channels),
+                       jax.random.PRNGKey(0))
     )
     got = _shapes({k: variables[k] for k in ("params", "batch_stats") if k in variables})
     rows, cols = grid
@@ -72,6 +73,8 @@ def check_variables(variables: Mapping[str, Any], grid: tuple[int, int], image_s
         where += f" and filters {','.join(map(str, filters))}"
     if skip_pools:
         where += f" with {skip_pools} pooling(s) skipped"
+    if channels != 3:
+        where += f" on {channels}-channel input"
     missing = sorted(set(expected) - set(got))
     if missing:
         raise ValueError(f"variables lack {missing[:4]} needed by GateNet with {where}")

@@ -14,6 +14,7 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
+from gatejax.detectors import input_filters
 from gatejax.detectors.gatenet.checkpoint import CheckpointError, read_meta, restore_for_inference
 from gatejax.detectors.gatenet.export import check_variables
 from gatejax.detectors.gatenet.train import TrainConfig
@@ -79,7 +80,8 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
     variables, _, step = restore_for_inference(path)  # a training or an inference checkpoint
     meta = read_meta(path)
     try:
-        check_variables(variables, config.grid, config.image_size, config.filters, config.skip_pools)
+        check_variables(variables, config.grid, config.image_size, config.filters, config.skip_pools,
+                        input_filters.channels(config.input_filter))
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from None
     try:
@@ -91,19 +93,21 @@ def load(path: str | Path, grid: tuple[int, int] | None = None) -> InferenceMode
 
 def frame_pipeline(variables, config, threshold: float):
     """``once(frame) -> (centres, distances, yaws)`` of the detected gates: the single-frame
-    pipeline cv2 nearest resize to the network input -> /255 -> network -> decode (jitted;
-    the first call compiles)."""
+    pipeline cv2 nearest resize to the network input -> /255 -> the config's input filter (none:
+    nothing) -> network -> decode (jitted; the first call compiles)."""
     import cv2
     import jax
     import jax.numpy as jnp
 
     from gatejax.detectors.gatenet import encoding, model
+    from gatejax.detectors.gatenet.train import network_input
 
     size = tuple(config.image_size)
 
     @jax.jit
     def infer(image_u8):
-        pred = model.apply_eval(variables, image_u8[None].astype(jnp.float32) / 255.0, config.grid)[0]
+        images = network_input(image_u8[None].astype(jnp.float32) / 255.0, config.input_filter)
+        pred = model.apply_eval(variables, images, config.grid)[0]
         return encoding.decode(pred, threshold, size)
 
     def once(frame):

@@ -155,13 +155,14 @@ def filters_of(variables: Variables) -> tuple[int, ...]:
 
 
 def init_variables(rng: jax.Array, grid: tuple[int, int], image_size: tuple[int, int],
-                   filters: Sequence[int] = FILTERS, skip_pools: int = 0) -> Variables:
-    """Fresh variables ``{"params", "batch_stats"}`` for ``grid=(R, C)``, ``image_size=(W, H)``
-    and ``filters`` (output channels per conv block; ``len(filters) - 1 - skip_pools`` poolings)."""
+                   filters: Sequence[int] = FILTERS, skip_pools: int = 0, channels: int = 3) -> Variables:
+    """Fresh variables ``{"params", "batch_stats"}`` for ``grid=(R, C)``, ``image_size=(W, H)``,
+    ``filters`` (output channels per conv block; ``len(filters) - 1 - skip_pools`` poolings) and
+    ``channels`` input channels (3: RGB; an input filter's, ``gatejax.detectors.input_filters.channels``)."""
     filters = check_filters(filters)
     feature_shape(image_size, n_pools(filters, skip_pools))
     w, h = image_size
-    dummy = jnp.zeros((1, h, w, 3), jnp.float32)
+    dummy = jnp.zeros((1, h, w, int(channels)), jnp.float32)
     return _init(rng, dummy, tuple(grid), filters, int(skip_pools))
 
 

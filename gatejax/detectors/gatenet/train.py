@@ -36,6 +36,9 @@ The network is the program's ``arch``: GateNet (:mod:`gatejax.detectors.gatenet.
 fastconv / oneDNN formulations) or a Table I family of :mod:`gatejax.detectors.baselines`
 (:func:`network`), whose layers are named as GateNet's (``conv*``, ``bn*``, ``head``) so the
 L2 penalty, the decoupled decay, the warm start and the BatchNorm re-estimation apply unchanged.
+The program's ``input_filter`` (:mod:`gatejax.detectors.input_filters`) stands between the
+images and the network in every pass (:func:`network_input`): after the photometric jitter in
+the train step, after ``/255`` in the eval step and the BatchNorm re-estimation.
 """
 
 from __future__ import annotations
@@ -50,11 +53,11 @@ import numpy as np
 import optax
 from flax import struct
 
-from gatejax.detectors import baselines
+from gatejax.detectors import baselines, input_filters
 from gatejax.detectors.gatenet import encoding, model
 from gatejax.detectors.gatenet.augment import augment, photometric, to_float01
-from gatejax.detectors.gatenet.config import (ARCHS, BATCH_KEYS, DEFAULT_RECIPE, GATENET, KERNELS, RECIPES, SCHEDULES,
-                                              STATIC_FIELDS, Program, TrainConfig)
+from gatejax.detectors.gatenet.config import (ARCHS, BATCH_KEYS, DEFAULT_RECIPE, GATENET, KERNELS, NO_FILTER, RECIPES,
+                                              SCHEDULES, STATIC_FIELDS, Program, TrainConfig)
 from gatejax.detectors.gatenet.loss import TERMS, LossWeights, loss
 from gatejax.training.conv_backend import (CONV_BACKEND_CHOICES, CONV_BACKENDS, conv_backend_choice,
                                            conv_backend_notice, resolve_conv_backend)
@@ -169,9 +172,11 @@ def create_train_state(rng: jax.Array, config: TrainConfig, steps_per_epoch: int
     """
     init_rng, aug_rng = jax.random.split(rng)
     if config.arch == GATENET:
-        variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters, config.skip_pools)
+        variables = model.init_variables(init_rng, config.grid, config.image_size, config.filters, config.skip_pools,
+                                         input_filters.channels(config.input_filter))
     else:
-        variables = baselines.init_variables(network(config.program), init_rng, config.image_size)
+        variables = baselines.init_variables(network(config.program), init_rng, config.image_size,
+                                             input_filters.channels(config.input_filter))
     hparams = make_hparams(config, steps_per_epoch)
     return TrainState(
         step=jnp.zeros((), jnp.int32),
@@ -238,12 +243,22 @@ def network(program: Program):
     return None if program.arch == GATENET else baselines.build(program.arch, program)
 
 
-def apply_eval(variables: Any, images_float01: jax.Array, program: Program) -> jax.Array:
-    """Eval-mode predictions ``(B, R, C, 5)`` of the program's network (``model.apply_eval`` for GateNet)."""
+def network_input(images_float01: jax.Array, input_filter: str) -> jax.Array:
+    """``(B, H, W, 3)`` float [0, 1] images as a network trained with ``input_filter`` takes them
+    (``TrainConfig.input_filter``): ``(B, H, W, input_filters.channels(input_filter))``; the
+    images themselves, untouched, for ``none``."""
+    if input_filter == NO_FILTER:
+        return images_float01
+    return input_filters.apply(input_filter, images_float01)
+
+
+def apply_eval(variables: Any, images: jax.Array, program: Program) -> jax.Array:
+    """Eval-mode predictions ``(B, R, C, 5)`` of the program's network (``model.apply_eval`` for GateNet)
+    on its input (:func:`network_input` of the float [0, 1] images)."""
     module = network(program)
     if module is None:
-        return model.apply_eval(variables, images_float01, program.grid)
-    return baselines.apply_eval(module, variables, images_float01)
+        return model.apply_eval(variables, images, program.grid)
+    return baselines.apply_eval(module, variables, images)
 
 
 def _apply_train_fn(kernels: str, conv_backend: str = "xla"):
@@ -273,6 +288,7 @@ def _train_step(state: TrainState, batch: Batch, weights: LossWeights | None = N
     flip_key, photo_key = jax.random.split(jax.random.fold_in(state.rng, state.step))
     batch = augment(batch, flip_key, h["flip_prob"], width)
     images = photometric(to_float01(batch["images"]), photo_key, h["brightness"], h["contrast"], h["saturation"])
+    images = network_input(images, state.program.input_filter)
     target = encode_batch(batch, grid, state.program.image_size)
     module = network(state.program)
     if module is None:
@@ -310,7 +326,8 @@ def committed(tree):
 
 @functools.partial(jax.jit, donate_argnums=(0,))
 def train_step(state: TrainState, batch: Batch, weights: LossWeights | None = None):
-    """One Adam step on a batch (BatchNorm in train mode, flip and photometric augmentation).
+    """One Adam step on a batch (BatchNorm in train mode, flip and photometric augmentation, then
+    the program's input filter).
 
     Args:
       state: the train state; its buffers are donated (do not reuse the argument).
@@ -335,7 +352,8 @@ def eval_step(state: TrainState, batch: Batch, weights: LossWeights | None = Non
     """
     weights = state.hparams["lambdas"] if weights is None else weights
     grid = state.program.grid
-    pred = apply_eval(state.variables, to_float01(batch["images"]), state.program)
+    images = network_input(to_float01(batch["images"]), state.program.input_filter)
+    pred = apply_eval(state.variables, images, state.program)
     target = encode_batch(batch, grid, state.program.image_size)
     total, parts = loss(pred, target, weights)
     return {"loss": total, **parts}, pred, target
@@ -359,10 +377,11 @@ def recalibrate_batch_stats(state: TrainState, images: jax.Array) -> TrainState:
     module = network(state.program)
 
     def add(total, batch):
+        x = network_input(to_float01(batch), state.program.input_filter)
         if module is None:
-            moments = model.batch_moments(variables, to_float01(batch), state.program.grid)
+            moments = model.batch_moments(variables, x, state.program.grid)
         else:
-            moments = baselines.batch_moments(module, variables, to_float01(batch))
+            moments = baselines.batch_moments(module, variables, x)
         return jax.tree_util.tree_map(jnp.add, total, moments), None
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, state.batch_stats)
@@ -403,6 +422,7 @@ __all__ = [
     "GATENET",
     "DEFAULT_RECIPE",
     "KERNELS",
+    "NO_FILTER",
     "RECIPES",
     "SCHEDULES",
     "STATIC_FIELDS",
@@ -429,6 +449,7 @@ __all__ = [
     "make_optimizer",
     "mean_metrics",
     "network",
+    "network_input",
     "recalibrate_batch_stats",
     "select",
     "to_float01",
