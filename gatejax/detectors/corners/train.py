@@ -210,14 +210,19 @@ def make_targets(state: CornerState, batch: Mapping[str, jax.Array]) -> dict[str
 
 
 def _apply_train_fn(conv_backend: str):
-    """:func:`gatejax.detectors.corners.model.apply_train`, its 3x3 convs by oneDNN for ``"onednn"``
-    where the backend can be built (else XLA's, with an ``UnavailableWarning`` saying why);
-    ``"auto"`` as :func:`gatejax.training.conv_backend.resolve_conv_backend` resolves it."""
+    """:func:`gatejax.detectors.corners.model.apply_train`, for ``"onednn"`` where the backend can be
+    built its conv3x3 + BatchNorm + ReLU blocks by oneDNN (:func:`gatejax.detectors.corners.fused.apply_train`;
+    ``GATEJAX_ONEDNN_FUSED=0``: only the 3x3 convs), else XLA's, with an ``UnavailableWarning``
+    saying why; ``"auto"`` as :func:`gatejax.training.conv_backend.resolve_conv_backend` resolves it."""
     conv_backend = CB.resolve_conv_backend(conv_backend)
     if conv_backend == "onednn":
         from gatejax.training import onednn
 
         if onednn.usable_for_training():
+            if onednn.fused_blocks():
+                from gatejax.detectors.corners import fused
+
+                return fused.apply_train
             return onednn.with_onednn_convs(M.apply_train)
     return M.apply_train
 
