@@ -1,18 +1,22 @@
-"""Train-step time of the corner UNet (issue 15's detector) on XLA's and on oneDNN's convolutions.
+"""Train-step time of the corner UNet on XLA, on oneDNN's convolutions and on oneDNN's fused blocks.
 
     python -m benchmarks.corner_speed [--json OUT] [--steps 20] [--rounds 3] [--batch 16]
-                                      [--only xla,onednn]
+                                      [--only xla,onednn-convs,onednn]
 
 ``gatejax.detectors.corners.train.train_step`` as ``experiments.train_corners`` runs it (the default
 UNet: depth 3, width 8, stride 2, 121k parameters; 160x120 uint8 images with corner labels
 drawn at random; flip, photometric jitter and the heatmap / PAF targets inside the step),
-once with ``conv_backend="xla"`` and once with ``"onednn"`` (every 3x3 conv of the UNet by
-:func:`gatejax.training.onednn.conv3x3`; the same math, ``tests/test_onednn_backend.py``). Each
+in three variants: ``xla`` (``conv_backend="xla"``), ``onednn-convs`` (``conv_backend="onednn"``
+with ``GATEJAX_ONEDNN_FUSED=0``: every 3x3 conv by :func:`gatejax.training.onednn.conv3x3`,
+BatchNorm, ReLU and the biases in XLA) and ``onednn`` (the default oneDNN step: every
+conv3x3 + BatchNorm + ReLU block by :func:`gatejax.training.onednn.block_train`,
+:mod:`gatejax.detectors.corners.fused`); the same math, ``tests/test_corners_fused.py``. Each
 variant runs in its own subprocess with the training scripts' malloc setting
-(``gatejax.training.machine.HEAP_ENV``); the rounds interleave them so load from elsewhere hits both
-alike. Per worker: 3 warm-up steps (compilation included), then ``--steps`` timed steps;
-medians over steps and rounds, wall and process CPU time; the ratio is to ``xla`` in the
-same run. ``onednn`` is skipped with the reason when the backend cannot be built.
+(``gatejax.training.machine.HEAP_ENV``) and its ``GATEJAX_ONEDNN_FUSED``; the rounds interleave
+them so load from elsewhere hits all alike. Per worker: 3 warm-up steps (compilation
+included), then ``--steps`` timed steps; medians over steps and rounds, wall and process CPU
+time; the ratio is to ``xla`` in the same run. The oneDNN variants are skipped with the
+reason when the backend cannot be built.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import numpy as np
 from benchmarks import _rounds
 from gatejax.training.machine import HEAP_ENV
 
-VARIANTS = ("xla", "onednn")
+VARIANTS = ("xla", "onednn-convs", "onednn")
+# each variant: (conv_backend, GATEJAX_ONEDNN_FUSED in its worker's environment; None: not read)
+SETUP = {"xla": ("xla", None), "onednn-convs": ("onednn", "0"), "onednn": ("onednn", "1")}
 IMAGE_SIZE = (160, 120)  # (W, H)
 WARMUP = 3
 
@@ -50,14 +56,17 @@ def worker(variant: str, steps: int, batch_size: int) -> dict:
     from gatejax.detectors.gatenet import train as T
     from gatejax.training.onednn import UnavailableWarning
 
-    if variant == "onednn":
+    conv_backend, fused = SETUP[variant]
+    if conv_backend == "onednn":
         from gatejax.training import onednn
 
         ok, reason = onednn.availability()
         if not ok:
             raise SystemExit(f"oneDNN backend unavailable: {reason}")
+        if onednn.fused_blocks() != (fused == "1"):  # the switch is read when the step is traced
+            raise SystemExit(f"{variant} needs GATEJAX_ONEDNN_FUSED={fused} in its environment")
     cfg = CT.CornerConfig(train=T.TrainConfig(**{**T.RECIPES["gatejax"], "batch_size": batch_size,
-                                                 "conv_backend": variant}))
+                                                 "conv_backend": conv_backend}))
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnavailableWarning)  # an unavailable backend must not be timed as XLA
         state = CT.create_state(jax.random.PRNGKey(0), cfg, steps_per_epoch=375)
@@ -77,7 +86,9 @@ def worker(variant: str, steps: int, batch_size: int) -> dict:
 
 def _spawn(variant: str, args) -> dict | None:
     argv = ["--worker", variant, "--steps", str(args.steps), "--batch", str(args.batch)]
-    return _rounds.spawn_json("benchmarks.corner_speed", argv, HEAP_ENV, variant)
+    fused = SETUP[variant][1]
+    env = {**HEAP_ENV, **({} if fused is None else {"GATEJAX_ONEDNN_FUSED": fused})}
+    return _rounds.spawn_json("benchmarks.corner_speed", argv, env, variant)
 
 
 def summarise(results: dict[str, list[dict]], batch: int) -> dict[str, dict]:
@@ -101,7 +112,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=20, help="timed steps per worker (default 20)")
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     p.add_argument("--batch", type=int, default=16, help="batch size (default 16, as the corner runs)")
-    p.add_argument("--only", default=",".join(VARIANTS), help="comma list of xla, onednn")
+    p.add_argument("--only", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.steps < 1 or args.rounds < 1 or args.batch < 1:
@@ -115,11 +126,11 @@ def main(argv=None) -> None:
     rows = summarise(results, args.batch)
     print(f"\ncorner UNet train step, batch {args.batch}, {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}; medians of "
           f"{args.steps} steps x {args.rounds} rounds")
-    print(f"| {'convs':8} | {'step ms':>8} | {'cpu ms':>7} | {'img/s':>6} | {'vs xla':>6} | round medians ms |")
-    print(f"|{'-' * 10}|{'-' * 10}:|{'-' * 8}:|{'-' * 7}:|{'-' * 7}:|{'-' * 18}|")
+    print(f"| {'variant':12} | {'step ms':>8} | {'cpu ms':>7} | {'img/s':>6} | {'vs xla':>6} | round medians ms |")
+    print(f"|{'-' * 14}|{'-' * 9}:|{'-' * 8}:|{'-' * 7}:|{'-' * 7}:|{'-' * 18}|")
     for n, r in rows.items():
         rounds = ", ".join(f"{v:.0f}" for v in r["round_medians_ms"])
-        print(f"| {n:8} | {r['step_ms']:8.1f} | {r['cpu_ms']:7.1f} | {r['img_per_s']:6.0f} | "
+        print(f"| {n:12} | {r['step_ms']:8.1f} | {r['cpu_ms']:7.1f} | {r['img_per_s']:6.0f} | "
               f"{r['speedup_vs_xla']:5.2f}x | {rounds} |")
     print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after (1-min; {machine['cores']} cores)")
     _rounds.write_json(args.json, machine, load_before, load_after, args, rows, results)
