@@ -68,16 +68,16 @@ def test_the_field_is_checked_static_and_written_only_when_set():
     assert spec["vary"]["input_filter"] == ["none", "pencil"]
 
 
-# An unfiltered GateNet on the default recipe's kernels (fastconv; test_arch.py holds Flax's steps):
-# three steps with the photometric jitter on, then the eval step and the BatchNorm re-estimation,
-# as the code gave them before TrainConfig had an input_filter field (recorded with the previous
-# commit's gatejax on these batches).
-BEFORE = {"losses": (256.577392578125, 193.35313415527344, 266.0526428222656), "head_sum": 50.27540830428916,
-          "eval": 212.00347900390625, "recal_sum": 10.171762547455728}
+# An unfiltered GateNet (test_arch.py's program, so that the suite compiles it once; the filter
+# sits in the train step that every kernel shares): three steps with the photometric jitter on,
+# then the eval step and the BatchNorm re-estimation, as the code gave them before TrainConfig had
+# an input_filter field (recorded with the previous commit's gatejax on these batches).
+BEFORE = {"losses": (256.577392578125, 193.35311889648438, 266.0527038574219), "head_sum": 50.275415949046874,
+          "eval": 211.8395538330078, "recal_sum": 10.168965620920062}
 
 
 def run_unfiltered() -> dict:
-    config = T.TrainConfig(kernels="fastconv", brightness=0.2, contrast=0.2, saturation=0.2, **TINY)
+    config = T.TrainConfig(brightness=0.2, contrast=0.2, saturation=0.2, **TINY)
     state = T.committed(T.create_train_state(jax.random.PRNGKey(0), config, 10))
     losses = []
     for k in range(3):
