@@ -1,15 +1,19 @@
-"""Train the two-stream ego-motion network (gatejax.egomotion) on a rendered flight sequence.
+"""Train the two-stream ego-motion network (gatejax.egomotion) on rendered flight sequences.
 
-    python -m experiments.train_egomotion --out runs/egomotion [--steps N] [--data DIR]
+    python -m experiments.train_egomotion --out runs/egomotion [--steps N]
+        [--data DIR[,DIR...] | --train-tracks eight-train,oval --train-seeds 0,1]
         [--input-size 224 --width 1.0 --grey-only] [--canny-low 250 --canny-high 300]
         [--lr 0.01 --batch-size 8 --seed 0] [--checkpoint-every 100] [--force]
 
 Without --data, the default training sequence (the eight-train figure-eight, 5 laps at
 racing speed, 320x240 fisheye frames, 1,118 frames) is rendered once into
-data/egomotion-eight-train-5laps-320x240 and reused after. --data takes any sequence folder
-(frames + a TUM pose file, gatejax.data.tum). The recipe is the paper's (Adam 0.01, batch 8,
-Eq. 3); training is step-limited, by default to the paper's 100 epochs (13,900 steps over the
-default sequence's 1,113 stacks). --time-steps N only times the train step of the
+data/egomotion-eight-train-5laps-320x240 and reused after. --data takes any sequence folders
+(frames + a TUM pose file, gatejax.data.tum), comma-separated; --train-tracks / --train-seeds
+render the training sequence's spec on each track with each hall seed instead (every pair,
+into data/egomotion-TRACK-5laps-320x240[-seedN], once). Several sequences train as one set
+whose stacks each lie within one sequence. The recipe is the paper's (Adam 0.01, batch 8,
+Eq. 3); training is step-limited, by default to the paper's 100 epochs of the stacks (13,900
+steps over the default sequence's 1,113). --time-steps N only times the train step of the
 configuration (on random stacks) and exits.
 The training checkpoint goes to OUT/latest every --checkpoint-every steps; starting the
 same command again after the process died continues from it to the uninterrupted run's
@@ -21,6 +25,7 @@ existing --out are an error naming what differs (--force starts over). TensorBoa
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -31,7 +36,48 @@ from gatejax import cli
 PAPER_EPOCHS = 100
 
 
+def paths(text: str) -> list[Path]:
+    out = [Path(part.strip()) for part in text.split(",")]
+    if not all(part.strip() for part in text.split(",")):
+        raise argparse.ArgumentTypeError(f"expected comma-separated folders, got {text!r}")
+    if len(set(out)) < len(out):
+        raise argparse.ArgumentTypeError(f"a folder is named twice in {text!r}")
+    return out
+
+
+def names(text: str) -> list[str]:
+    from gatejax.egomotion import sequences as S
+
+    known = train_tracks()
+    out = [part.strip() for part in text.split(",")]
+    bad = [n for n in out if n not in known]
+    if bad:
+        hint = f" ({S.EVAL.track} is the evaluation track)" if S.EVAL.track in bad else ""
+        raise argparse.ArgumentTypeError(f"unknown training track {bad[0]!r}{hint}; known: {', '.join(known)}")
+    if len(set(out)) < len(out):
+        raise argparse.ArgumentTypeError(f"a track is named twice in {text!r}")
+    return out
+
+
+def seeds(text: str) -> list[int]:
+    try:
+        out = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,1, got {text!r}") from None
+    if any(v < 0 for v in out) or len(set(out)) < len(out):
+        raise argparse.ArgumentTypeError(f"seeds must be >= 0 and distinct, got {text!r}")
+    return out
+
+
+def train_tracks() -> list[str]:
+    """The tracks one may train on: every track but the evaluation one."""
+    from gatejax.egomotion import sequences as S
+
+    return [name for name in S.TRACKS if name != S.EVAL.track]
+
+
 def build_parser() -> cli.Parser:
+    from gatejax.egomotion import sequences as S
     from gatejax.egomotion.train import EgoConfig
 
     d = EgoConfig()
@@ -41,8 +87,14 @@ def build_parser() -> cli.Parser:
                     help="run folder (checkpoints, tb/, config.json, results.json); required unless --time-steps")
     ap.add_argument("--steps", type=int, default=None,
                     help=f"optimizer steps (default: the paper's {PAPER_EPOCHS} epochs of the sequence's stacks)")
-    ap.add_argument("--data", type=Path, default=None,
-                    help="sequence folder (default: the training sequence, rendered once into data/)")
+    ap.add_argument("--data", type=paths, default=None, metavar="DIR[,DIR...]",
+                    help="sequence folders, comma-separated (default: the training sequence, rendered once into "
+                         "data/)")
+    ap.add_argument("--train-tracks", type=names, default=None, metavar="TRACK[,TRACK...]",
+                    help=f"render the training sequence on these tracks instead ({', '.join(train_tracks())}; "
+                         f"default {S.TRAIN.track} when only --train-seeds is given)")
+    ap.add_argument("--train-seeds", type=seeds, default=None, metavar="N[,N...]",
+                    help="with each of these hall seeds (textures, lighting, camera noise; default 0)")
     ap.add_argument("--input-size", type=int, default=d.input_size,
                     help=f"stacks resized to SxS, a multiple of 32 (default {d.input_size}, the paper's)")
     ap.add_argument("--width", type=float, default=d.width,
@@ -80,7 +132,15 @@ def config_from_args(args):
 
 def default_data_dir(spec) -> Path:
     w, h = spec.camera_size
-    return Path("data") / f"egomotion-{spec.track}-{spec.laps}laps-{w}x{h}"
+    return Path("data") / f"egomotion-{spec.track}-{spec.laps}laps-{w}x{h}{f'-seed{spec.seed}' if spec.seed else ''}"
+
+
+def training_specs(tracks: list[str] | None, seeds: list[int] | None) -> list:
+    """The training sequence's spec on every ``(track, seed)`` pair; ``[TRAIN]`` without either."""
+    from gatejax.egomotion import sequences as S
+
+    return [dataclasses.replace(S.TRAIN, track=t, seed=s) for t in (tracks or [S.TRAIN.track])
+            for s in (seeds or [S.TRAIN.seed])]
 
 
 @cli.guard
@@ -98,32 +158,55 @@ def main(argv=None) -> int:
 
     from gatejax.data import tum
     from gatejax.egomotion import driver
-    from gatejax.egomotion import sequences as S
 
     progress = not (args.quiet or args.no_progress)
     log = (lambda s: None) if args.quiet else (tqdm.write if progress else (lambda s: print(s, flush=True)))
-    data = args.data
-    if data is None:
-        data, rendered = driver.ensure_sequence(default_data_dir(S.TRAIN), S.TRAIN,
-                                                progress=lambda it: tqdm(it, desc="rendering", unit="frame",
-                                                                         disable=not progress))
-        if rendered:
-            log(f"rendered the training sequence into {data}")
-    seq = driver.read_sequence(data)
-    samples = driver.make_samples(seq, config)
+    if args.data is not None and (args.train_tracks or args.train_seeds):
+        raise cli.UsageError("--data and --train-tracks / --train-seeds exclude each other")
+    folders = args.data
+    if folders is None:
+        folders = []
+        for spec in training_specs(args.train_tracks, args.train_seeds):
+            folder, rendered = driver.ensure_sequence(default_data_dir(spec), spec,
+                                                      progress=lambda it: tqdm(it, desc="rendering", unit="frame",
+                                                                               disable=not progress))
+            if rendered:
+                log(f"rendered the training sequence into {folder}")
+            folders.append(folder)
+    samples, lines = read_samples(folders, config)
+    where = folders[0] if len(folders) == 1 else f"the {len(folders)} sequences"
     if len(samples.ends) < config.batch_size:
         raise cli.UsageError(f"--batch-size {config.batch_size} is larger than the {len(samples.ends)} stacks of "
-                             f"{data}")
+                             f"{where}")
     steps = args.steps or PAPER_EPOCHS * (len(samples.ends) // config.batch_size)
     print("config:", json.dumps(config.to_dict()), flush=True)
-    print(f"data: {data} ({seq.describe()}; {len(samples.ends)} stacks)  out: {args.out}  steps: {steps} "
+    if len(folders) > 1:
+        print("\n".join(f"data: {line}" for line in lines), flush=True)
+        lines = [f"{len(folders)} sequences, {len(samples.ends)} stacks"]
+    print(f"data: {lines[0]}  out: {args.out}  steps: {steps} "
           f"({steps / (len(samples.ends) // config.batch_size):.1f} epochs)", flush=True)
+    described = [{"path": str(f), "spec": tum.read_meta(f).get("spec")} for f in folders]
+    # several: each one's, and the first's spec (evaluate_egomotion renders at its frame size)
+    data = described[0] if len(described) == 1 else {"sequences": described, "spec": described[0]["spec"]}
     result = driver.train(config, samples, args.out, steps, args.checkpoint_every, log, progress, args.force,
-                          data={"path": str(data), "spec": tum.read_meta(data).get("spec")})
+                          data=data)
     last = result["history"][-1]
     print(f"done: {result['steps']} steps, {result['param_count']:,} parameters, {result['wall_s']:.0f} s of "
           f"training; loss {last['loss']:.4f} m over the last logged steps", flush=True)
     return 0
+
+
+def read_samples(folders: list[Path], config):
+    """``(samples, lines)``: the sequences' samples end to end (gatejax.egomotion.driver.concat_samples)
+    and a line describing each."""
+    from gatejax.egomotion import driver
+
+    parts, lines = [], []
+    for folder in folders:
+        seq = driver.read_sequence(folder)
+        parts.append(driver.make_samples(seq, config))
+        lines.append(f"{folder} ({seq.describe()}; {len(parts[-1].ends)} stacks)")
+    return driver.concat_samples(parts), lines
 
 
 def time_steps(config, steps: int) -> int:

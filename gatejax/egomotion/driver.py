@@ -63,16 +63,20 @@ class ResumeError(CheckpointError):
 
 @dataclass
 class Samples:
-    """The preprocessed frames of a sequence and Eq. 1's targets."""
+    """The preprocessed frames of one sequence, or of several end to end
+    (:func:`concat_samples`), and Eq. 1's targets."""
 
     grey: np.ndarray  # (T, S, S) uint8
     edges: np.ndarray  # (T, S, S) uint8
-    target_m: np.ndarray  # (T - 1, 3) float32: row i - 1 is p^c_i
+    target_m: np.ndarray  # (T - 1, 3) float32: row i - 1 is p^c_i (NaN at a sequence's first frame)
+    starts: tuple[int, ...] = (0,)  # the first frame of each sequence
 
     @property
     def ends(self) -> np.ndarray:
-        """The frames a full stack ends at: ``STACK - 1 .. T - 1``."""
-        return np.arange(S.STACK - 1, len(self.grey))
+        """The frames a full stack ends at: ``start + STACK - 1 .. stop - 1`` of each sequence
+        (no stack spans two)."""
+        stops = (*self.starts[1:], len(self.grey))
+        return np.concatenate([np.arange(a + S.STACK - 1, b) for a, b in zip(self.starts, stops)])
 
     @property
     def fingerprint(self) -> str:
@@ -80,7 +84,22 @@ class Samples:
         for a in (self.grey, self.edges, self.target_m):
             h.update(str(a.shape).encode())
             h.update(np.ascontiguousarray(a).tobytes())
+        if self.starts != (0,):
+            h.update(f"starts {list(self.starts)}".encode())
         return h.hexdigest()[:16]
+
+
+def concat_samples(parts: list[Samples]) -> Samples:
+    """One :class:`Samples` of several sequences' end to end (one of them: itself)."""
+    if not parts:
+        raise ValueError("no sequences to train on")
+    if len(parts) == 1:
+        return parts[0]
+    gap = np.full((1, 3), np.nan, np.float32)  # the target of a first frame, which no stack ends at
+    offsets = np.cumsum([0, *(len(p.grey) for p in parts[:-1])])
+    starts = tuple(int(o + a) for o, p in zip(offsets, parts) for a in p.starts)
+    target = np.concatenate([x for p in parts for x in (gap, p.target_m)][1:])
+    return Samples(np.concatenate([p.grey for p in parts]), np.concatenate([p.edges for p in parts]), target, starts)
 
 
 def make_samples(seq: S.Sequence, config: ET.EgoConfig) -> Samples:
