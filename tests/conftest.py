@@ -67,8 +67,8 @@ def onednn_backend() -> str:
 # handed out first; a file not named here runs after them, so a stale list costs balance only
 SLOWEST_FILES = (
     "test_onednn_backend.py", "test_egomotion.py", "test_sweep.py", "test_track.py", "test_localise.py",
-    "test_calibration.py", "test_export_corners.py", "test_ekf.py", "test_corners_script.py", "test_train.py",
-    "test_sweep_ray.py", "test_model.py", "test_corners.py", "test_corner_centres.py", "test_resume_kill.py",
+    "test_calibration.py", "test_export_corners.py", "test_ekf.py", "test_train.py", "test_sweep_ray.py",
+    "test_model.py", "test_corners.py", "test_corner_centres.py", "test_corners_script.py", "test_resume_kill.py",
     "test_onednn_fused.py", "test_sweep_optuna.py", "test_pnp.py",
 )
 

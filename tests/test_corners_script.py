@@ -15,8 +15,19 @@ from gatejax.detectors.corners import driver
 from gatejax.detectors.corners import model as M
 from gatejax.detectors.corners.train import CornerConfig
 from gatejax.detectors.gatenet.checkpoint import CheckpointError
+from tests import _fast_compile
 
 SIZE = (64, 48)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fast_build():
+    """The corner programs of this file in the faster-compiling build (tests/_fast_compile.py): its
+    tests compare runs and checkpoints of this process only."""
+    patch = pytest.MonkeyPatch()
+    _fast_compile.patch_corners(patch)
+    yield
+    patch.undo()
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,7 @@ from gatejax.detectors.gatenet import train as T
 from gatejax.training import onednn
 from gatejax.training.onednn import build as B
 from gatejax.training.onednn import conv as C
+from tests import _fast_compile
 
 DN = ("NHWC", "HWIO", "NHWC")
 # GateNet's six convs at the 160x120 input (H, W, Cin, Cout), then odd sizes
@@ -231,22 +232,24 @@ def test_flax_module_with_swapped_convs_matches(backend):
     assert hlo.count("custom_call @gatejax_onednn_conv_fwd") == 6  # all six convs of the module
 
 
-def test_corner_unet_train_step_on_onednn_matches_xla(backend):
+def test_corner_unet_train_step_on_onednn_matches_xla(backend, monkeypatch):
     """The corner UNet's whole train step (flip, jitter, targets, loss, Adam) with
     ``conv_backend="onednn"``: the same loss and weights as on XLA's convs, every 3x3 conv of
-    the UNet (encoder, decoder with its concatenated skips) a oneDNN call, the 1x1 head XLA's."""
+    the UNet (encoder, decoder with its concatenated skips) a oneDNN call, the 1x1 head XLA's.
+    (A width-2 UNet on a small input, both steps in the faster-compiling build, tests/_fast_compile.py.)"""
     from gatejax.detectors.corners import model as CM
     from gatejax.detectors.corners import train as CT
 
-    size = (48, 40)
+    _fast_compile.patch_corners(monkeypatch)
+    size = (32, 24)
     rng = np.random.default_rng(3)
-    batch = {"images": rng.integers(0, 255, (4, 40, 48, 3)).astype(np.uint8),
-             "corners_px": rng.uniform(4, 36, (4, 2, 4, 2)).astype(np.float32),
+    batch = {"images": rng.integers(0, 255, (4, 24, 32, 3)).astype(np.uint8),
+             "corners_px": rng.uniform(4, 20, (4, 2, 4, 2)).astype(np.float32),
              "corner_visible": rng.random((4, 2, 4)) < 0.8, "mask": np.array([[1, 1], [1, 0], [0, 0], [1, 1]], bool)}
     states, losses = {}, {}
     for backend_name in ("xla", "onednn"):
         tc = T.TrainConfig(batch_size=4, conv_backend=backend_name, flip_prob=0.5, brightness=0.2)
-        cfg = CT.CornerConfig(depth=2, width=4, stride=2, image_size=size, train=tc)
+        cfg = CT.CornerConfig(depth=2, width=2, stride=2, image_size=size, train=tc)
         assert cfg.program.conv_backend == backend_name
         state = CT.create_state(jax.random.PRNGKey(0), cfg, steps_per_epoch=10)
         losses[backend_name] = []
@@ -260,9 +263,9 @@ def test_corner_unet_train_step_on_onednn_matches_xla(backend):
             if key == "bias" and name != "conv_head":
                 continue  # before a train-mode BatchNorm: zero gradient, Adam scales its round-off up
             assert rel_err(states["onednn"].params[name][key], b) < 1e-4, f"{name}/{key}"
-    arch = CM.Arch(2, 4, 2)
+    arch = CM.Arch(2, 2, 2)
     v = CM.init_variables(jax.random.PRNGKey(0), arch, size)
-    x = jnp.zeros((2, 40, 48, 3), jnp.float32)
+    x = jnp.zeros((2, 24, 32, 3), jnp.float32)
     hlo = jax.jit(lambda p: onednn.with_onednn_convs(CM.apply_train)({"params": p, "batch_stats": v["batch_stats"]},
                                                                       x, arch)[0]).lower(v["params"]).as_text()
     n3x3 = sum(1 for name, layer in v["params"].items() if name.startswith("conv") and layer["kernel"].shape[0] == 3)
@@ -337,9 +340,12 @@ def _batch(n, w=64, h=48):
     }
 
 
-def test_three_train_steps_match_xla(backend):
+def test_three_train_steps_match_xla(backend, monkeypatch):
     # kernels="flax" (the module's convs swapped); fastconv's step on oneDNN, the same test with
-    # its fused blocks counted, is tests/test_onednn_fused.py's
+    # its fused blocks counted, is tests/test_onednn_fused.py's. Each backend's step and the init in
+    # the faster-compiling build (tests/_fast_compile.py)
+    _fast_compile.patch_gatenet_init(monkeypatch)
+    train_step = _fast_compile.jit(T._train_step, donate_argnums=(0,))
     batch = _batch(4)
     states, metrics = {}, {}
     for conv_backend in T.CONV_BACKENDS:
@@ -351,7 +357,7 @@ def test_three_train_steps_match_xla(backend):
         assert hlo.count("custom_call @gatejax_onednn_conv") == (6 + 5 + 6 if conv_backend == "onednn" else 0)
         history = []
         for _ in range(3):
-            state, m = T.train_step(state, batch)  # donates the state
+            state, m = train_step(state, batch)  # donates the state
             history.append(float(m["loss"]))
         states[conv_backend], metrics[conv_backend] = state, history
     np.testing.assert_allclose(metrics["onednn"], metrics["xla"], rtol=1e-4)
@@ -369,7 +375,7 @@ def test_three_train_steps_match_xla(backend):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-4)
 
 
-def test_vmapped_train_steps_of_stacked_configs_match_per_config_steps(backend):
+def test_vmapped_train_steps_of_stacked_configs_match_per_config_steps(backend, monkeypatch):
     # gatejax.training.parallel's "vmap" strategy: configurations stacked on a leading axis. The custom
     # calls loop over that axis, so the vmapped steps are each configuration's own steps (within
     # a tenth of one Adam step: the ops left to XLA round differently when batched). Not compared
@@ -379,15 +385,17 @@ def test_vmapped_train_steps_of_stacked_configs_match_per_config_steps(backend):
     from gatejax.training import parallel
 
     # two conv layers: the stacking of the custom calls, not the depth, is under test (a smaller
-    # step to compile three times: stacked, single, XLA's); every layer shape's parity is above
+    # step to compile three times: stacked, single, XLA's, each in the faster-compiling build,
+    # tests/_fast_compile.py); every layer shape's parity is above
+    _fast_compile.patch_gatenet_init(monkeypatch)
     batch = _batch(2)
     configs = [T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn", seed=s, learning_rate=lr,
                              filters=(8, 8)) for s, lr in ((0, 1e-3), (1, 3e-3))]
     singles = [T.create_train_state(jax.random.PRNGKey(c.seed), c, 10) for c in configs]
     stacked = parallel.stack(singles)
-    step = jax.jit(jax.vmap(T._train_step, in_axes=(0, None)))
+    step = _fast_compile.jit(jax.vmap(T._train_step, in_axes=(0, None)))
     assert "gatejax_onednn_conv" in step.lower(stacked, batch).as_text()
-    one = jax.jit(T._train_step)
+    one = _fast_compile.jit(T._train_step)
     first_xla = None
     for k in range(2):
         stacked, m = step(stacked, batch)
@@ -659,11 +667,12 @@ class _Stop(Exception):
 def test_corner_driver_says_the_fallback_in_one_line_and_records_it(asked, tiny_data, monkeypatch, tmp_path):
     """The corner driver: one log line (XLA's convolutions and why), no warning at the trace, and
     the backend that trained in the run's segment (a one-step run of a depth-1 UNet, stopped
-    after its first checkpoint)."""
+    after its first checkpoint; in the faster-compiling build, tests/_fast_compile.py)."""
     from gatejax.detectors.corners import checkpoint as CK
     from gatejax.detectors.corners import driver as CD
     from gatejax.detectors.corners import train as CT
 
+    _fast_compile.patch_corners(monkeypatch)
     monkeypatch.setattr(C, "_state", B.BackendUnavailable("no oneDNN here (test)"))
     config = CT.CornerConfig(depth=1, width=2, image_size=(64, 48),
                              train=T.TrainConfig(batch_size=4, conv_backend=asked))

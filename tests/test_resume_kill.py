@@ -15,6 +15,7 @@ import pytest
 
 from experiments import train as train_cli
 from gatejax.detectors.gatenet import checkpoint as ck
+from tests import _fast_compile
 from tests.test_train_script import ARGS, tiny_dataset, trained_run
 
 REPO = Path(__file__).resolve().parents[1]
@@ -167,12 +168,14 @@ def test_a_corner_run_interrupted_while_rewriting_its_last_step_resumes(tmp_path
     """4 steps, resume checkpoints every 2: latest/4 is written at step 4 and again, finished,
     after the last validation; that rewrite is interrupted at its commit. The old latest/4 was
     set aside and is what the rerun resumes from; it ends with the uninterrupted run's results.
-    (The network and data of tests/test_corners_script.py: its compiled programs are reused.)"""
+    (The network, data and faster-compiling build of tests/test_corners_script.py: its compiled
+    programs are reused.)"""
     from experiments import train_corners
     from gatejax.data import splits, synthetic
     from gatejax.detectors.corners import checkpoint as cck
     from gatejax.detectors.corners import driver
 
+    _fast_compile.patch_corners(monkeypatch)
     root = tmp_path_factory.getbasetemp() / "tiny-corners-64x48"
     if not (root / "test-indices.npy").exists():
         synthetic.generate_dataset(root, samples=24, seed=5, size=(64, 48), workers=1, progress=False)

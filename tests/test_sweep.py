@@ -18,6 +18,7 @@ from gatejax import cli
 from gatejax.detectors.gatenet import checkpoint as ck
 from gatejax.detectors.gatenet import train
 from gatejax.training import parallel
+from tests import _fast_compile
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,9 +90,17 @@ def test_spec_file_and_cli_errors(tmp_path, capsys):
     assert "missing.yaml does not exist" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
-# two conv layers: the strategies' stacking, not the architecture, is under test (a smaller
-# train step to compile, here and in the two-device subprocess)
-SMALL = train.TrainConfig(grid=(2, 2), image_size=(64, 48), batch_size=4, epochs=2, filters=(8, 8))
+# one conv layer on a small input: the strategies' stacking, not the architecture, is under test
+# (a smaller train step to compile, here and in the two-device subprocess)
+SMALL = train.TrainConfig(grid=(2, 2), image_size=(32, 24), batch_size=4, epochs=2, filters=(4,))
+
+
+def _fast_strategies(patch):
+    """Every strategy's step, and the init, in the faster-compiling build (tests/_fast_compile.py): each
+    configuration is compared with its own run in this process, under the same build."""
+    _fast_compile.patch_gatenet_init(patch)
+    for name in ("_step_one", "_step_vmap", "_step_map"):
+        patch.setattr(parallel, name, _fast_compile.jit(getattr(parallel, name).__wrapped__, donate_argnums=(0,)))
 
 
 def _data(n=16, seed=0):
@@ -113,7 +122,8 @@ def _stack(k, steps):
     return states, weights, orders
 
 
-def test_strategies_train_exactly_what_one_run_alone_trains():
+def test_strategies_train_exactly_what_one_run_alone_trains(monkeypatch):
+    _fast_strategies(monkeypatch)
     data = _data()
     results = {}
     for strategy in parallel.STRATEGIES:
@@ -124,7 +134,7 @@ def test_strategies_train_exactly_what_one_run_alone_trains():
     states, weights, orders = _stack(3, 4)
     for i, s in enumerate(parallel.unstack(states, 3)):
         w = jax.tree_util.tree_map(lambda x: x[i], weights)
-        s, m = jax.jit(train.train_epoch)(s, data, orders[i], w)
+        s, m = _fast_compile.jit(train.train_epoch)(s, data, orders[i], w)
         for strategy, (params, loss) in results.items():
             np.testing.assert_allclose(loss[i], np.asarray(m["loss"]), rtol=2e-4, err_msg=strategy)
             got = jax.tree_util.tree_map(lambda x: x[i], params)
@@ -144,11 +154,12 @@ def test_strategies_train_exactly_what_one_run_alone_trains():
 SHARDED = textwrap.dedent(
     """
     import json, sys
-    import jax, jax.numpy as jnp, numpy as np
+    import jax, jax.numpy as jnp, numpy as np, pytest
     sys.path.insert(0, {root!r})
-    from tests.test_sweep import _data, _stack
+    from tests.test_sweep import _data, _fast_strategies, _stack
     from gatejax import parallel
     assert jax.device_count() == 2, jax.devices()
+    _fast_strategies(pytest.MonkeyPatch())
     data = _data()
     states, weights, orders = _stack(4, 4)
     ref, mref = parallel.train_epochs("vmap", states, data, orders, weights)

@@ -14,11 +14,22 @@ from gatejax.data import splits
 from gatejax.detectors.corners import checkpoint as ck
 from gatejax.detectors.corners import driver
 from gatejax.detectors.corners.sweep import METRIC_KEYS, CornerRun
+from tests import _fast_compile
 from tests.test_corners_script import SIZE, tiny  # noqa: F401 - the tiny rendered corner set (a fixture)
 
 # the smallest UNet (no pooling; its train step's compile is most of this file's time), 2 steps
 NET = ["--steps", "2", "--batch-size", "4", "--image-size", "64x48", "--depth", "0", "--stride", "1", "--width", "4",
        "--eval-images", "4"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fast_build():
+    """The corner programs of this file in the faster-compiling build (tests/_fast_compile.py): its
+    tests compare runs of this process only."""
+    patch = pytest.MonkeyPatch()
+    _fast_compile.patch_corners(patch)
+    yield
+    patch.undo()
 
 
 @pytest.fixture(scope="module")

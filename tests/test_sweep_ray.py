@@ -22,9 +22,11 @@ from gatejax.detectors.gatenet import checkpoint as ck  # noqa: E402
 from gatejax.training import ray_engine  # noqa: E402
 
 NODE = {"num_cpus": 1, "object_store_memory": 80 * 2**20, "node_ip_address": "127.0.0.1"}
+# three configurations (the base, coord 1, ori 1) for two worker nodes; two conv layers: the engine
+# is under test, not the network (a smaller train step to compile, locally and on the nodes)
 ARGS = ["--quiet", "--epochs", "2", "--patience", "2", "--batch-size", "16", "--image-size", "80x60",
-        "--bn-recalibration-batches", "2", "--lambda-coord", "1,5,20", "--lambda-dist", "5", "--lambda-ori", "1,5",
-        "--grid", "3x4", "--seeds", "0"]  # four configurations: the base, coord 1 and 20, ori 1
+        "--bn-recalibration-batches", "2", "--lambda-coord", "1,5", "--lambda-dist", "5", "--lambda-ori", "1,5",
+        "--grid", "3x4", "--seeds", "0", "--filters", "8,8"]
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +144,7 @@ def test_ray_sweep_survives_a_lost_node_and_equals_the_local_engine(cluster, tin
     # every run finished once: one result each, the lost one resumed from its folder on the other node
     tasks = json.loads((remote / ray_engine.TASKS).read_text())
     names = [r["name"] for r in csv.DictReader(open(local / "results.csv"))]
-    assert sorted(tasks) == sorted(names) and len(names) == 4
+    assert sorted(tasks) == sorted(names) and len(names) == 3
     lost, node = killed
     assert tasks[lost]["resumed"] is True and tasks[lost]["node"] != node.node_id
     assert [n for n, t in tasks.items() if t["resumed"]] == [lost]

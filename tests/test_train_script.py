@@ -17,8 +17,10 @@ from gatejax.detectors.gatenet import model
 from gatejax.detectors.gatenet import train as T
 
 REPO = Path(__file__).resolve().parents[1]
-# 40 samples -> 24 train (3 steps of 8 per epoch), 4 val, 12 test.
-ARGS = ["--size", "80x60", "--batch-size", "8", "--epochs", "3", "--seed", "3", "--quiet"]
+# 40 samples -> 24 train (3 steps of 8 per epoch), 4 val, 12 test. Two conv layers: checkpoints,
+# resume and logging are under test, not the network (a smaller train step to compile, here and in
+# the files that train this run: tests/test_resume_kill.py, tests/test_evaluate.py)
+ARGS = ["--size", "80x60", "--batch-size", "8", "--epochs", "3", "--seed", "3", "--filters", "8,8", "--quiet"]
 
 
 def tiny_dataset(tmp_path_factory) -> Path:
