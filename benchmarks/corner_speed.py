@@ -130,8 +130,10 @@ def main(argv=None) -> None:
     print(f"|{'-' * 14}|{'-' * 9}:|{'-' * 8}:|{'-' * 7}:|{'-' * 7}:|{'-' * 18}|")
     for n, r in rows.items():
         rounds = ", ".join(f"{v:.0f}" for v in r["round_medians_ms"])
+        ratio = r["speedup_vs_xla"]
+        ratio = f"{ratio:5.2f}x" if ratio == ratio else "     -"  # NaN: xla not in this run
         print(f"| {n:12} | {r['step_ms']:8.1f} | {r['cpu_ms']:7.1f} | {r['img_per_s']:6.0f} | "
-              f"{r['speedup_vs_xla']:5.2f}x | {rounds} |")
+              f"{ratio} | {rounds} |")
     print(f"load average: {load_before[0]:.1f} before, {load_after[0]:.1f} after (1-min; {machine['cores']} cores)")
     _rounds.write_json(args.json, machine, load_before, load_after, args, rows, results)
 
