@@ -59,6 +59,8 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--track", choices=sorted(TRACKS), default=None,
                     help=f"track rendered without --data (default {EVAL.track})")
     ap.add_argument("--laps", type=int, default=None, help=f"laps rendered without --data (default {EVAL.laps})")
+    ap.add_argument("--hall-seed", type=int, default=None,
+                    help=f"hall seed (textures, lighting, camera noise) rendered without --data (default {EVAL.seed})")
     ap.add_argument("--anchors", default="vo,pnp", metavar="LIST",
                     help="anchors beside the constant-motion one: vo, pnp, both comma-separated, or none "
                          "(default vo,pnp)")
@@ -122,8 +124,8 @@ def run_anchors(names, data, seq, corners: str, corner_model: str) -> dict:
 @cli.guard
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.data is not None and (args.track is not None or args.laps is not None):
-        raise cli.UsageError("--track and --laps choose the track to render; they do not apply with --data")
+    if args.data is not None and (args.track is not None or args.laps is not None or args.hall_seed is not None):
+        raise cli.UsageError("--track, --laps and --hall-seed choose the flight to render; they do not apply with --data")
     if args.laps is not None and args.laps < 1:
         raise cli.UsageError(f"--laps must be >= 1, got {args.laps}")
     if not args.motion_std > 0:
@@ -145,6 +147,7 @@ def main(argv=None) -> int:
     if data is None:
         trained_on = (meta.get("data") or {}).get("spec") or {}
         spec = dataclasses.replace(S.EVAL, track=args.track or S.EVAL.track, laps=args.laps or S.EVAL.laps,
+                                   seed=S.EVAL.seed if args.hall_seed is None else args.hall_seed,
                                    camera_size=tuple(trained_on.get("camera_size", S.EVAL.camera_size)))
         data = driver.write_sequence(args.out / "sequence", spec,
                                      progress=lambda it: tqdm(it, desc="rendering", unit="frame", disable=args.quiet))

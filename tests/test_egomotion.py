@@ -349,3 +349,20 @@ def test_scripts_help_and_one_line_errors(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("error: ")
     assert train_egomotion.main(["--out", str(tmp_path / "r"), "--data", str(tmp_path / "missing")]) == 2
     assert "not a sequence folder" in capsys.readouterr().err
+    assert evaluate_egomotion.main(["--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "e"),
+                                    "--data", str(tmp_path), "--hall-seed", "2"]) == 2
+    assert "do not apply with --data" in capsys.readouterr().err
+
+
+def test_every_track_flies_inside_the_hall_and_the_validation_track_is_its_own():
+    from gatejax.data.scenes import HALL
+
+    gates = {name: S.track(name) for name in S.TRACKS}
+    assert "eight-val" in gates
+    for name, g in gates.items():
+        f = S.racing_flight(g, 1)
+        assert np.all(np.abs(f.position_m[:, 0]) < HALL[0] / 2 - 1.0), name
+        assert np.all(np.abs(f.position_m[:, 1]) < HALL[1] / 2 - 1.0), name
+        assert np.all((f.position_m[:, 2] > 0.5) & (f.position_m[:, 2] < HALL[2] - 0.5)), name
+    for other in ("eight-train", "eight-eval", "oval"):  # step choice on a flight neither trained nor evaluated on
+        assert np.abs(gates["eight-val"][:, :3] - gates[other][:, :3]).min(axis=0).max() > 0.3, other

@@ -7,11 +7,12 @@ flies it: the speed is capped by the lateral acceleration the path's curvature a
 ``longitudinal_accel_mps2`` (forward and backward passes), so the drone brakes into the
 turns and accelerates out of them. The attitude is the quadrotor's of ``fly``: yaw along
 the velocity, pitch and roll tilting the thrust against the horizontal acceleration (up
-to ``max_tilt_rad``), plus ``flight.BASE_PITCH_RAD`` nose down. :data:`TRACKS` holds two
+to ``max_tilt_rad``), plus ``flight.BASE_PITCH_RAD`` nose down. :data:`TRACKS` holds three
 figure-eights (``eight-train``, ``eight-eval``: different sizes, orientations and gate
-heights, the paper's training / evaluation split of two eight-shaped tracks) and an
-``oval``; :data:`TRAIN` and :data:`EVAL` are the default sequences (30 Hz, as the
-dataset's camera; 4-10 m/s, braking into the turns at 9 m/s^2 of lateral acceleration).
+heights, the paper's training / evaluation split of two eight-shaped tracks; ``eight-val``,
+a third to choose a run's step on, neither trained on nor evaluated on) and an
+``oval``; :data:`TRAIN` and :data:`EVAL` are the default sequences (30 Hz, as the dataset's
+camera; 4-10 m/s, braking into the turns at 9 m/s^2 of lateral acceleration).
 
 Poses. The body frame is :mod:`gatejax.fisheye`'s (x forward, y left, z up); the body's
 orientation in the world is ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (body -> world), stored as
@@ -83,6 +84,9 @@ TRACKS: dict[str, Callable[[], np.ndarray]] = {
     "eight-eval": lambda: figure_eight(7.5, 3.0, [2.0, 1.5, 2.3, 1.9, 1.6, 2.2], center_m=(1.0, -1.0),
                                        rotation_rad=0.5),
     "oval": lambda: oval(10.0, 5.0, [1.8, 2.3, 1.5, 2.0, 2.4, 1.6]),
+    # a third figure-eight for choosing a run's step: neither a training nor the evaluation track
+    "eight-val": lambda: figure_eight(8.2, 3.3, [1.7, 2.1, 2.4, 1.6, 2.0, 1.8], center_m=(-0.8, 0.6),
+                                      rotation_rad=-0.6),
 }
 
 
