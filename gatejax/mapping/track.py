@@ -6,9 +6,10 @@ The flight and the track are in :mod:`gatejax.mapping.flight`; the filter in :mo
   :func:`oracle_detector` (the "network" that knows the truth: labels plus Table-I-like
   noise, encoded into the output grid with ``gatejax.detectors.gatenet.encoding.encode``) or
   :func:`network_detector` (every frame rendered by ``gatejax.data.synthetic.ViewRenderer``
-  and run through a trained GateNet; :func:`model_detector` the same for a detector of any
-  family, ``gatejax.detectors``). All decode with ``gatejax.detectors.gatenet.encoding.decode``, so they
-  take the same path into the filter.
+  and run through a trained GateNet or Table I baseline, its input filter applied;
+  :func:`model_detector` the same for a detector of any family, ``gatejax.detectors``). All
+  decode with ``gatejax.detectors.gatenet.encoding.decode``, so they take the same path into
+  the filter.
 * :func:`run_flights` -- detect and filter F flights as one batched (``vmap``) EKF run.
 * :func:`map_errors`, :func:`next_gate_errors`, :func:`flight_summary` -- how good the map is,
   above all the error of the next gate when the previous one is passed (paper: < 0.25 m).
@@ -146,11 +147,14 @@ def _decode(pred, poses, *, threshold, size: tuple[int, int]):
     return jax.vmap(ekf.from_decoded)(dets, poses)
 
 
-@functools.partial(jax.jit, static_argnames=("grid",))
-def _apply_eval_uint8(variables, images, *, grid: tuple[int, int]):
-    from gatejax.detectors.gatenet import model
+@functools.partial(jax.jit, static_argnames=("program",))
+def _apply_eval_uint8(variables, images, *, program):
+    """The program's network on uint8 RGB ``images``: /255, its input filter, eval mode (as the
+    eval step and ``gatejax.detectors.load``'s detector run it: ``network_input``, ``apply_eval``)."""
+    from gatejax.detectors.gatenet import train as T
 
-    return model.apply_eval(variables, images.astype(jnp.float32) / 255.0, grid)
+    return T.apply_eval(variables, T.network_input(images.astype(jnp.float32) / 255.0, program.input_filter),
+                        program)
 
 
 @dataclass(frozen=True)
@@ -216,10 +220,13 @@ def _rendered(camera: fisheye.Camera, apply: Callable[[np.ndarray], np.ndarray],
 def network_detector(variables, config, camera: fisheye.Camera, threshold: float | None = None,
                      progress: Callable[..., Iterable] = _no_progress, batch: int = 128,
                      noise: Any = None, crowd_radius_px: float = 0.0) -> Detector:
-    """A trained GateNet on rendered frames (``gatejax.data.synthetic.ViewRenderer``).
+    """A trained GateNet or Table I baseline on rendered frames (``gatejax.data.synthetic.ViewRenderer``).
 
     Args:
-      variables, config: the network (``gatejax.detectors.gatenet.inference.load``); its grid and input size.
+      variables, config: the network (``gatejax.detectors.gatenet.inference.load``, or a
+        ``gatejax.detectors.Detector``'s ``variables`` and ``config``); its family
+        (``config.arch``), grid, input size and input filter (``config.input_filter``: the
+        rendered RGB frames are filtered after /255, as in training).
       camera: the camera the network was trained for, at ``config.image_size``; the frames
         are rendered through it and the detections back-projected with it.
       threshold: decode threshold (default: the config's).
@@ -236,7 +243,7 @@ def network_detector(variables, config, camera: fisheye.Camera, threshold: float
     if tuple(camera.size) != tuple(config.image_size):
         raise ValueError(f"camera size {camera.size} is not the network input {tuple(config.image_size)}")
     threshold = float(config.threshold if threshold is None else threshold)
-    apply = functools.partial(_apply_eval_uint8, grid=grid)
+    apply = functools.partial(_apply_eval_uint8, program=config.program)
     predict = _rendered(camera, lambda frames: np.asarray(apply(variables, jnp.asarray(frames))), progress, batch)
     return Detector(camera, grid, threshold, predict, make_decoder(threshold, camera), noise,
                     float(crowd_radius_px))
