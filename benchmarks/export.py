@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from gatejax.cli import Parser, guard, parse_grid, positive_ints
+from gatejax.cli import Parser, UsageError, guard, parse_grid, positive_ints
 from gatejax.detectors.gatenet import export as gx
 from gatejax.detectors.gatenet import inference, model
 from gatejax.detectors.gatenet import onnx_export as ox
@@ -121,6 +121,9 @@ def main(argv=None) -> int:
         except CheckpointError:  # not a corner checkpoint: GateNet's
             net = inference.load(path)
             variables, config = net.variables, net.config
+            if config.input_filter != "none":  # the graph's input is the RGB image (experiments.export_onnx)
+                raise UsageError(f"{args.model} is trained on the {config.input_filter} input filter, which the "
+                                 "ONNX export does not put into the graph: there is no export to time")
         else:
             variables, config, _, _ = cck.load(path)
             corners = config

@@ -9,7 +9,8 @@ run their whole single-frame pipeline, as a drone would:
 * **corners** (``gatejax.detectors.corners.driver.frame_pipeline``): /255 -> UNet -> peak decoding
   (jitted), then PAF grouping into gates (numpy).
 
-Each also runs network-only (the jitted forward, ``block_until_ready``). Compile excluded
+Each also runs network-only (the jitted forward, ``block_until_ready``; for a GateNet trained on
+an input filter, ``TrainConfig.input_filter``, the filter is part of it: :func:`gatenet_network`). Compile excluded
 (warm-up frames); ``--rounds`` rounds of ``--frames`` frames, the pipelines alternating within
 a round; the table gives the median over rounds of wall and process-CPU milliseconds per
 frame, and the ratio corners / GateNet. The machine and the load average are printed.
@@ -52,6 +53,20 @@ def timed_per_frame(fn, frames) -> tuple[float, float]:
     return 1e3 * (time.perf_counter() - w) / n, 1e3 * (time.process_time() - c) / n
 
 
+def gatenet_network(variables, config):
+    """GateNet's jitted network-only ``forward(frame (H, W, 3) uint8 at the input) -> (1, R, C, 5)``:
+    /255 -> the config's input filter (``gatejax.detectors.gatenet.train.network_input``; none:
+    nothing) -> network, as :func:`gatejax.detectors.gatenet.inference.frame_pipeline` runs it."""
+    import jax
+    import jax.numpy as jnp
+
+    from gatejax.detectors.gatenet import model
+    from gatejax.detectors.gatenet.train import network_input
+
+    return jax.jit(lambda x: model.apply_eval(
+        variables, network_input(x[None].astype(jnp.float32) / 255.0, config.input_filter), config.grid))
+
+
 def pipelines(gatenet: str, corners: str):
     """``({name: once(frame)}, frames' size, info)`` of the four timed functions."""
     import jax
@@ -68,7 +83,7 @@ def pipelines(gatenet: str, corners: str):
     if tuple(cc.image_size) != tuple(g.config.image_size):
         raise UsageError(f"the corner detector's input {tuple(cc.image_size)} is not GateNet's "
                          f"{tuple(g.config.image_size)}: the frames could not be the same")
-    g_net = jax.jit(lambda x: model.apply_eval(g.variables, x[None].astype(jnp.float32) / 255.0, g.config.grid))
+    g_net = gatenet_network(g.variables, g.config)
     c_net = jax.jit(lambda x: cm.apply_eval(cv, x[None].astype(jnp.float32) / 255.0, cc.arch))
     fns = {
         "gatenet": inference.frame_pipeline(g.variables, g.config, float(g.config.threshold)),
