@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from gatejax.detectors.gatenet import model
+from tests._checkpoints import perturbed_variables
 
 
 def shapes(rng, grid, image_size):
@@ -69,14 +70,16 @@ def test_output_shape_and_parameter_count(grid, image_size):
 
 @pytest.mark.parametrize("filters", [(16, 32, 32, 64, 64, 64), (8, 12, 8, 8)])  # wider; shallower, odd widths
 def test_wider_and_shallower_variants_read_their_filters_from_the_variables(filters):
-    """init_variables builds any widths/depth; apply_* and fastconv take them from the variables."""
+    """init_variables builds any widths/depth; apply_* and fastconv take them from the variables.
+    (init_variables' tree, traced by eval_shape, with numpy-drawn values: its initialisers, a
+    program of their own per width, are test_initialisation_is_he_normal_with_zero_biases's.)"""
 
     size = (96, 64)
-    variables = model.init_variables(jax.random.PRNGKey(2), (2, 3), size, filters)
+    variables = perturbed_variables((2, 3), 2, size, filters)
     assert model.filters_of(variables) == filters
     assert model.count_params(variables["params"]) == expected_params((2, 3), size, filters)
     assert model.count_params(variables["batch_stats"]) == 2 * sum(filters)
-    images = jax.random.uniform(jax.random.PRNGKey(3), (3, 64, 96, 3))
+    images = jnp.asarray(np.random.default_rng(3).uniform(size=(3, 64, 96, 3)), jnp.float32)
     assert assert_fastconv_matches_flax(variables, images, (2, 3)).shape == (3, 2, 3, 5)
     moments = model.batch_moments(variables, images, (2, 3))
     assert jax.tree_util.tree_structure(moments) == jax.tree_util.tree_structure(variables["batch_stats"])
@@ -87,11 +90,11 @@ def test_skipped_poolings_give_a_finer_last_map_read_back_from_the_head(skip, ma
     """skip_pools leaves out the last poolings; every apply reads it from the head's fan-in."""
 
     size = (160, 120)
-    variables = model.init_variables(jax.random.PRNGKey(4), (3, 4), size, skip_pools=skip)
+    variables = perturbed_variables((3, 4), 4, size, skip_pools=skip)  # init_variables' tree, numpy values
     assert variables["params"]["head"]["kernel"].shape == (map_hw[0] * map_hw[1] * 16, 60)
     assert model.count_params(variables["params"]) == expected_params((3, 4), size, skip_pools=skip)
     assert model.skip_pools_of(variables, size) == skip
-    images = jax.random.uniform(jax.random.PRNGKey(5), (2, 120, 160, 3))
+    images = jnp.asarray(np.random.default_rng(5).uniform(size=(2, 120, 160, 3)), jnp.float32)
     assert_fastconv_matches_flax(variables, images, (3, 4))
     with pytest.raises(ValueError, match="fits no pooling"):  # a head of another input size
         model.skip_pools_of(variables, (96, 64))
@@ -131,7 +134,7 @@ def variables_80x60():
 
 def test_eval_mode_is_per_sample_and_train_mode_uses_batch_statistics(variables_80x60):
     grid, variables = (3, 4), variables_80x60
-    images = jax.random.uniform(jax.random.PRNGKey(4), (4, 60, 80, 3))
+    images = jnp.asarray(np.random.default_rng(4).uniform(size=(4, 60, 80, 3)), jnp.float32)
     apply_eval = jax.jit(model.apply_eval, static_argnums=2)
     apply_train = jax.jit(model.apply_train, static_argnums=2)
     full = apply_eval(variables, images, grid)
