@@ -4,7 +4,9 @@
 
 GateNet: four variants at batch 1 and 32: JAX ``jit(model.apply_eval)``, JAX ``jit`` of the
 BatchNorm-folded function, onnxruntime (CPU provider, default graph optimisations) on the
-plain and on the folded export. A corner UNet (``--model`` of that family, e.g.
+plain and on the folded export; a GateNet trained on a filtered input
+(``TrainConfig.input_filter``) runs its filter in every variant (inside the ONNX graph, before
+the network in JAX). A corner UNet (``--model`` of that family, e.g.
 ``corners-centres-synth10k``): JAX ``jit(gatejax.detectors.corners.model.apply_eval)`` and onnxruntime
 on its export (:mod:`gatejax.detectors.corners.onnx`). Each call starts from a host float32 NHWC
 array and ends with the host output array (JAX: ``np.asarray`` of the result, which waits for it).
@@ -27,18 +29,18 @@ import time
 import jax
 import numpy as np
 
-from gatejax.cli import Parser, UsageError, guard, parse_grid, positive_ints
+from gatejax.cli import Parser, guard, parse_grid, positive_ints
 from gatejax.detectors.gatenet import export as gx
 from gatejax.detectors.gatenet import inference, model
 from gatejax.detectors.gatenet import onnx_export as ox
-from gatejax.detectors.gatenet.train import TrainConfig
+from gatejax.detectors.gatenet.train import TrainConfig, network_input
 from gatejax.training.machine import describe
 
 
 def _variants(variables, config, threads, unoptimized):
-    grid = config.grid
-    jax_plain = jax.jit(functools.partial(model.apply_eval, grid=grid))
-    jax_folded = jax.jit(functools.partial(gx.apply_folded, grid=grid))
+    grid, f = config.grid, config.input_filter  # a filtered model's filter runs in every variant
+    jax_plain = jax.jit(lambda v, x: model.apply_eval(v, network_input(x, f), grid))
+    jax_folded = jax.jit(lambda v, x: gx.apply_folded(v, network_input(x, f), grid))
     folded = gx.fold_batchnorm(variables)
     m_plain, m_folded = ox.convert(variables, config), ox.convert(variables, config, fold_bn=True)
     run = lambda m, opt=True: functools.partial(  # noqa: E731
@@ -121,9 +123,6 @@ def main(argv=None) -> int:
         except CheckpointError:  # not a corner checkpoint: GateNet's
             net = inference.load(path)
             variables, config = net.variables, net.config
-            if config.input_filter != "none":  # the graph's input is the RGB image (experiments.export_onnx)
-                raise UsageError(f"{args.model} is trained on the {config.input_filter} input filter, which the "
-                                 "ONNX export does not put into the graph: there is no export to time")
         else:
             variables, config, _, _ = cck.load(path)
             corners = config
@@ -151,7 +150,9 @@ def main(argv=None) -> int:
         what, shape = co.describe(corners.centre_head), {"family": co.FAMILY, "model": args.model}
     else:
         rows, cols = config.grid
-        what, shape = f"GateNet {rows}x{cols}", {"grid": [rows, cols]}
+        what, shape = f"GateNet {rows}x{cols}", {"grid": [rows, cols], "input_filter": config.input_filter}
+        if config.input_filter != "none":
+            what += f" after the {config.input_filter} input filter"
     print(f"{what} at {w}x{h}; {machine['cpu']}, {machine['cores']} cores, "
           f"load {machine['load_average_at_end'][0]:.1f}")
     print(f"{'batch':>5} {'variant':>24} {'median ms':>10} {'/ jax':>6} {'min ms':>8} {'/ jax':>6} {'p10':>8} {'p90':>8}")

@@ -2,6 +2,7 @@
 
     python -m experiments.export_onnx --model NAME_OR_PATH --out model.onnx [--fold-bn] [--verify 1000]
     python -m experiments.export_onnx --grid 2x2 --init-steps 30 --out m.onnx --verify 1000
+    python -m experiments.export_onnx --init-steps 0 --input-filter pencil --out p.onnx --verify 200
 
 ``--model`` is a shipped model's name (``gatenet-3x4-synth40k``,
 ``corners-unet-synth10k``, ``corners-centres-synth10k``: found from any working directory)
@@ -20,9 +21,11 @@ or a checkpoint path; the family comes from the checkpoint's metadata:
 
 Every graph takes ``images`` float32 ``(batch, H, W, 3)`` NHWC in ``[0, 1]`` (resize and /255
 outside), opset 13, dynamic batch, ``gatejax.*`` metadata (family, input, output channels,
-camera, config); a model trained on a filtered input (``experiments.train --input-filter``) is
-refused, since its filter is not part of the graph. ``--verify N`` (default 1000) compares
-onnxruntime with JAX's eval apply on N synthetic test images (dataset seed 1, never used for
+input filter, camera, config); a GateNet or a baseline trained on a filtered input
+(``experiments.train --input-filter pencil|sobel|canny``) has that filter inside the graph,
+between the RGB input and the network, traced from the function training and the detectors
+run (``gatejax.detectors.gatenet.train.network_input``). ``--verify N`` (default 1000) compares
+onnxruntime with JAX's eval apply (after the filter) on N synthetic test images (dataset seed 1, never used for
 training; rendered into a temporary folder): the maximum absolute difference, bounded (GateNet 1e-5, the baselines 1e-4,
 the corner maps 5e-5: ``gatejax.detectors.corners.onnx.ATOL``), and the decoded detections (GateNet's cells; the corner gates
 with their PnP pose, and the centre peaks), identical.
@@ -45,6 +48,7 @@ import jax
 import numpy as np
 
 from gatejax.cli import Parser, UsageError, add_alias, guard, parse_grid
+from gatejax.detectors import input_filters
 from gatejax.detectors.gatenet import inference
 from gatejax.detectors.gatenet import onnx_export as ox
 from gatejax.detectors.gatenet.train import TrainConfig
@@ -134,6 +138,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--grid", type=parse_grid, default=None,
                     help="GateNet RxC; with --model it must match the checkpoint's grid (default: the checkpoint's "
                          "/ 3x4)")
+    ap.add_argument("--input-filter", default=None, metavar="NAME",
+                    help="with --init-steps: the GateNet's input filter (none, pencil, sobel, canny; default none), "
+                         "exported inside the graph; a checkpoint brings its own")
     ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     ap.add_argument("--fold-bn", action="store_true", help="GateNet: fold BatchNorm into the convolutions")
     ap.add_argument("--opset", type=int, default=ox.DEFAULT_OPSET, help=f"ONNX opset (default {ox.DEFAULT_OPSET})")
@@ -145,6 +152,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if args.init_steps is not None and args.init_steps < 0:
         ap.error(f"--init-steps must be >= 0, got {args.init_steps}")
+    if args.input_filter is not None:
+        if args.init_steps is None:
+            ap.error("--input-filter goes with --init-steps; a checkpoint is exported with its own filter")
+        try:
+            input_filters.check(args.input_filter)
+        except ValueError as e:
+            ap.error(f"--input-filter: {e}")
     if args.verify < 0:
         ap.error(f"--verify must be >= 0, got {args.verify}")
     if args.opset < 13:
@@ -167,7 +181,7 @@ def export_gatenet(args, path: Path | None) -> tuple[bool, dict[str, Any]]:
     if path is not None:
         variables, config, step, camera, note = inference.load(path, args.grid)
     else:
-        config = TrainConfig(grid=args.grid or (3, 4))
+        config = TrainConfig(grid=args.grid or (3, 4), input_filter=args.input_filter or "none")
         variables, step = briefly_trained(config, args.init_steps)
         camera, note = inference.camera_or_authors(None, config.image_size, "--init-steps (no checkpoint)")
     if args.camera is not None:
@@ -179,13 +193,14 @@ def export_gatenet(args, path: Path | None) -> tuple[bool, dict[str, Any]]:
                 camera=fisheye.camera_to_dict(camera), step=step)
     rows, cols = config.grid
     print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KiB): GateNet grid {rows}x{cols}, opset "
-          f"{args.opset}, BatchNorm {'folded' if args.fold_bn else 'kept'}, {len(m.graph.node)} nodes, "
-          f"{time.perf_counter() - t0:.1f} s")
+          f"{args.opset}, BatchNorm {'folded' if args.fold_bn else 'kept'}{filter_words(config)}, "
+          f"{len(m.graph.node)} nodes, {time.perf_counter() - t0:.1f} s")
     warnings = ox.onnxruntime_warnings(m)
     print(f"onnxruntime warnings: {len(warnings)}" + "".join(f"\n  {w}" for w in warnings))
     result: dict[str, Any] = {"onnx": str(args.out), "family": "gatenet", "model": args.model,
-                              "grid": [rows, cols], "fold_bn": args.fold_bn, "opset": args.opset, "step": step,
-                              "camera_note": note, "onnxruntime_warnings": warnings}
+                              "grid": [rows, cols], "fold_bn": args.fold_bn, "input_filter": config.input_filter,
+                              "opset": args.opset, "step": step, "camera_note": note,
+                              "onnxruntime_warnings": warnings}
     ok = not warnings
     if args.verify:
         v = result["verify"] = ox.verify(m, variables, config, synthetic_test_images(args.verify, config.image_size))
@@ -218,12 +233,13 @@ def export_baseline(args, path: Path, arch: str) -> tuple[bool, dict[str, Any]]:
     ox.write(m, args.out)
     rows, cols = config.grid
     print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.0f} KiB): {arch} grid {rows}x{cols}, opset "
-          f"{args.opset}, BatchNorm kept, {len(m.graph.node)} nodes, {time.perf_counter() - t0:.1f} s")
+          f"{args.opset}, BatchNorm kept{filter_words(config)}, {len(m.graph.node)} nodes, "
+          f"{time.perf_counter() - t0:.1f} s")
     warnings = ox.onnxruntime_warnings(m)
     print(f"onnxruntime warnings: {len(warnings)}" + "".join(f"\n  {w}" for w in warnings))
     result: dict[str, Any] = {"onnx": str(args.out), "family": arch, "model": args.model, "grid": [rows, cols],
-                              "fold_bn": False, "opset": args.opset, "step": step, "camera_note": note,
-                              "onnxruntime_warnings": warnings}
+                              "fold_bn": False, "input_filter": config.input_filter, "opset": args.opset,
+                              "step": step, "camera_note": note, "onnxruntime_warnings": warnings}
     ok = not warnings
     if args.verify:
         images = synthetic_test_images(args.verify, config.image_size)
@@ -236,18 +252,16 @@ def export_baseline(args, path: Path, arch: str) -> tuple[bool, dict[str, Any]]:
     return ok, result
 
 
-def gatenet_arch(path: Path, model: str) -> str:
-    """The ``arch`` of a GateNet-driver checkpoint at ``path`` (``gatenet`` for GateNet itself);
-    UsageError for a model trained on a filtered input (``TrainConfig.input_filter``), whose
-    filter the graph would lack."""
+def gatenet_arch(path: Path) -> str:
+    """The ``arch`` of a GateNet-driver checkpoint at ``path`` (``gatenet`` for GateNet itself)."""
     from gatejax.detectors.gatenet import checkpoint as ck
 
-    config = ck.config_of(ck.read_meta(path), str(path))
-    if config.input_filter != "none":
-        raise UsageError(f"{model} is trained on the {config.input_filter} input filter, which the ONNX export "
-                         "does not put into the graph (its input is the RGB image): run it in JAX "
-                         "(experiments.evaluate, experiments.predict)")
-    return config.arch
+    return ck.config_of(ck.read_meta(path), str(path)).arch
+
+
+def filter_words(config: TrainConfig) -> str:
+    """``", the pencil input filter in the graph"`` for a filtered model, ``""`` otherwise."""
+    return "" if config.input_filter == "none" else f", the {config.input_filter} input filter in the graph"
 
 
 def export_corners(args, path: Path, meta: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
@@ -314,7 +328,7 @@ def main(argv=None) -> int:
 
         path = resolve(args.model)
         meta = corner_meta(path)
-    arch = gatenet_arch(path, args.model) if path is not None and meta is None else "gatenet"
+    arch = gatenet_arch(path) if path is not None and meta is None else "gatenet"
     if meta is not None:
         ok, result = export_corners(args, path, meta)
     elif arch != "gatenet":

@@ -5,8 +5,8 @@ The models are untrained (random weights of a one-block GateNet and of BB-mod), 
 inference checkpoints; the frames are a few rendered views of the default track at the
 network input. The reference is the filter applied on its own
 (``gatejax.detectors.input_filters.apply``) and the family's eval-mode network on its output.
-The detector interface (``gatejax.detectors.load``) and ``experiments.export_onnx``'s refusal
-are also covered by ``test_input_filter_train.py``; here they are the yardstick of the other paths.
+The detector interface (``gatejax.detectors.load``) and ``experiments.export_onnx`` are also
+covered by ``test_input_filter_train.py``; here they are the yardstick of the other paths.
 """
 
 from __future__ import annotations
@@ -129,18 +129,17 @@ def test_the_inference_benchmark_times_the_filtered_network(tmp_path):
 
 
 @pytest.mark.parametrize("arch,name", [("gatenet", "sobel"), ("bb-mod", "pencil")])
-def test_the_onnx_export_and_its_benchmark_refuse_a_filtered_model(tmp_path, capsys, arch, name):
+def test_the_onnx_export_and_its_benchmark_take_a_filtered_model(tmp_path, capsys, arch, name):
+    # the filter goes into the graph (tests/test_export_filters.py compares it with the detector)
     from experiments import export_onnx
 
     path, _, _ = checkpoint(tmp_path, arch, name)
     out = tmp_path / "m.onnx"
-    assert export_onnx.main(["--model", str(path), "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert f"is trained on the {name} input filter" in err and len(err.splitlines()) == 1
-    assert not out.exists()
+    assert export_onnx.main(["--model", str(path), "--out", str(out), "--verify", "0"]) == 0
+    assert f"the {name} input filter in the graph" in capsys.readouterr().out
+    assert out.exists()
     if arch == "gatenet":  # the benchmark times GateNet's export only
         from benchmarks import export as bench
 
-        assert bench.main(["--model", str(path)]) == 2
-        err = capsys.readouterr().err.strip()
-        assert f"is trained on the {name} input filter" in err and len(err.splitlines()) == 1
+        assert bench.main(["--model", str(path), "--repeats", "1", "--batches", "1"]) == 0
+        assert f"after the {name} input filter" in capsys.readouterr().out

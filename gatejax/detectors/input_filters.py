@@ -192,19 +192,24 @@ def _local_maximum(gx: jax.Array, gy: jax.Array, mag: jax.Array) -> jax.Array:
 
 def hysteresis(seeds: jax.Array, candidates: jax.Array, steps: int) -> jax.Array:
     """Hysteresis: ``steps`` 8-connected dilations of ``seeds`` within ``candidates`` (bool
-    ``(B, H, W)`` maps): a candidate ``k`` pixels along a chain from a seed joins at step ``k``."""
+    ``(B, H, W)`` maps): a candidate ``k`` pixels along a chain from a seed joins at step ``k``.
+
+    ``candidates`` rides in the loop's carry, unchanged, rather than being closed over: jax2onnx
+    converts a loop body that closes over a traced array into no ONNX graph, and this way the
+    ONNX export (``gatejax.detectors.gatenet.onnx_export``) puts Canny into the graph."""
     shape = seeds.shape[1:]
 
-    def step(_, edges):
+    def step(_, carry):
+        edges, within = carry
         padded = jnp.pad(edges, ((0, 0), (1, 1), (1, 1)))
         near = edges
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 if dy or dx:
                     near = near | _shifted(padded, dy, dx, 1, shape)
-        return near & candidates
+        return near & within, within
 
-    return jax.lax.fori_loop(0, steps, step, seeds)
+    return jax.lax.fori_loop(0, steps, step, (seeds, candidates))[0]
 
 
 def canny(images: jax.Array, low: float = CANNY_LOW, high: float = CANNY_HIGH, blur_sigma: float = 0.0,

@@ -10,7 +10,8 @@ pytrees:
 * :func:`fold_batchnorm` -- BatchNorm (eval mode) folded into the preceding convolutions;
 * :func:`apply_folded` -- the inference function on folded parameters (no BatchNorm);
 * :func:`inference_fn` -- ``images -> (B, R, C, 5)`` with the weights closed over, the
-  function a converter traces;
+  function a converter traces; a model trained on a filtered input gets its filter in front
+  (:func:`filtered`), so the graph's input stays the RGB image;
 * :func:`input_spec`, :func:`metadata` -- the string key/value pairs stored with an exported
   graph (the input's description is shared with the corner UNet's, :mod:`gatejax.detectors.corners.onnx`).
 
@@ -151,18 +152,42 @@ def apply_folded(folded: Folded, images_float01: jax.Array, grid: tuple[int, int
 
 
 def inference_fn(
-    variables: Mapping[str, Any], grid: tuple[int, int], fold_bn: bool = False
+    variables: Mapping[str, Any], grid: tuple[int, int], fold_bn: bool = False, input_filter: str = "none"
 ) -> Callable[[jax.Array], jax.Array]:
     """``images_float01 (B, H, W, 3) -> (B, R, C, 5)`` with the weights as constants.
 
-    ``fold_bn=False`` is exactly ``model.apply_eval``; ``True`` runs :func:`apply_folded`.
+    ``fold_bn=False`` is exactly ``model.apply_eval``; ``True`` runs :func:`apply_folded`. A
+    network trained on a filtered input (``TrainConfig.input_filter``) gets its filter first,
+    by the function training and the detectors use (:func:`filtered`).
     """
     grid = tuple(grid)
     if fold_bn:
         folded = fold_batchnorm(variables)
-        return lambda images: apply_folded(folded, images, grid)
+        return filtered(lambda images: apply_folded(folded, images, grid), input_filter)
     variables = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
-    return lambda images: model.apply_eval(variables, images, grid)
+    return filtered(lambda images: model.apply_eval(variables, images, grid), input_filter)
+
+
+def filtered(net: Callable[[jax.Array], jax.Array], input_filter: str) -> Callable[[jax.Array], jax.Array]:
+    """``images_float01 (B, H, W, 3) -> net(network_input(images, input_filter))``: the network
+    after ``gatejax.detectors.gatenet.train.network_input`` (the eval step's and the detectors'
+    filter); ``net`` itself for ``none``."""
+    from gatejax.detectors.gatenet.train import NO_FILTER, network_input
+
+    if input_filter == NO_FILTER:
+        return net
+    return lambda images: net(network_input(images, input_filter))
+
+
+def filter_doc(input_filter: str) -> str:
+    """The sentence of a graph's ``doc_string`` that names its input filter ("" for ``none``)."""
+    if input_filter == "none":
+        return ""
+    from gatejax.detectors import input_filters
+
+    c = input_filters.channels(input_filter)
+    return (f" The {input_filter} input filter (gatejax.detectors.input_filters; {c} channel{'s' * (c > 1)}) "
+            "runs inside the graph, between the RGB input and the network.")
 
 
 def input_spec(image_size: tuple[int, int]) -> dict[str, Any]:
@@ -191,7 +216,7 @@ def metadata(
 
     Args:
       config: a ``gatejax.detectors.gatenet.train.TrainConfig`` (its ``grid``, ``image_size``, ``lambdas``,
-        ``threshold`` and the whole ``to_dict()`` are stored).
+        ``threshold``, ``input_filter`` and the whole ``to_dict()`` are stored).
       camera: ``gatejax.geometry.fisheye.camera_to_dict`` of the camera the model was trained for, or
         ``None`` when unknown (stored as ``null``).
       fold_bn: whether BatchNorm was folded into the convolutions.
@@ -214,6 +239,8 @@ def metadata(
         "gatejax.camera": None if camera is None else dict(camera),
         "gatejax.lambdas": config.lambdas._asdict(),
         "gatejax.train_config": config.to_dict(),
+        # the filter between the RGB input and the network, inside the graph (none: no filter)
+        "gatejax.input_filter": config.input_filter,
         "gatejax.batchnorm_folded": bool(fold_bn),
         "gatejax.step": None if step is None else int(step),
     }
