@@ -1,5 +1,5 @@
 """TrainConfig.input_filter: GateNet and the Table I baselines trained on PencilNet's filtered input
-(``gatejax.detectors.input_filters``), stored, loaded by the detectors, refused by the ONNX export;
+(``gatejax.detectors.input_filters``), stored, loaded by the detectors, put into the ONNX graph;
 the unfiltered path as it was before the field.
 
 Random images and labels (nothing rendered). The unfiltered steps are test_arch.py's two-block
@@ -184,11 +184,10 @@ def test_pencil_trains_round_trips_and_its_detector_filters(data_root, tmp_path,
     assert len(centres) == 3
     np.testing.assert_allclose(centres, np.asarray(truth.center_px)[np.asarray(truth.mask)], atol=1e-4)
 
-    # the ONNX export refuses it, naming the filter
-    assert export_onnx.main(["--model", str(out), "--out", str(tmp_path / "p.onnx")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "is trained on the pencil input filter" in err and len(err.splitlines()) == 1
-    assert not (tmp_path / "p.onnx").exists()
+    # the ONNX export puts the filter into the graph (tests/test_export_filters.py checks its outputs)
+    assert export_onnx.main(["--model", str(out), "--out", str(tmp_path / "p.onnx"), "--verify", "0"]) == 0
+    assert "the pencil input filter in the graph" in capsys.readouterr().out
+    assert (tmp_path / "p.onnx").exists()
 
 
 @pytest.mark.parametrize("name,kernels", [("sobel", "fastconv"), ("canny", "flax")])

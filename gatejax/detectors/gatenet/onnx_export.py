@@ -70,8 +70,8 @@ from gatejax.detectors.gatenet.train import TrainConfig, network_input
 # Opset 13: the ONNX-TensorRT parser of TensorRT 8.x (JetPack 4.6 on the TX2 of the paper
 # and later JetPacks) reads it, as do onnxruntime and OpenVINO; GateNet's graph uses only
 # Conv, BatchNormalization, Relu, Reshape, ReduceMax, Slice, Transpose, Gemm; the corner
-# UNet's adds Concat and Split; the input filters add Einsum (grey), Pad, Max, Div, Where
-# (pencil), Gather (sobel's reflected border), and Canny's bool ops and one Loop.
+# UNet's adds Concat and Split; the input filters add, among others, Einsum (grey), Pad, Max,
+# Div, Where (pencil), Gather (sobel's reflected border), and Canny's bool ops and one Loop.
 DEFAULT_OPSET = 13
 ATOL = 1e-5  # the bound on |onnx - jax| that verify() holds the export to
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
