@@ -10,6 +10,7 @@ train steps ended with NaN BatchNorm biases on both backends.)"""
 from __future__ import annotations
 
 import jax
+import numpy as np
 import pytest
 
 OPTIONS = {"xla_backend_optimization_level": 1}
@@ -68,3 +69,49 @@ def patch_gatenet_init(patch: pytest.MonkeyPatch) -> None:
     from gatejax.detectors.gatenet import model as GM
 
     patch.setattr(GM, "_init", _top_level(GM._init, static_argnums=(2, 3, 4)))
+
+
+def _drawn_gatenet_init(rng, dummy, grid, filters, skip_pools):
+    """GateNet's fresh variables drawn with numpy from ``rng``'s bits, on the tree of its init
+    (``jax.eval_shape``): He-normal kernels truncated at two standard deviations (Flax's
+    ``he_normal``), zero biases, BatchNorm at scale 1, offset 0, mean 0 and variance 1."""
+    real = _REAL_INIT["gatenet"]
+    try:
+        key = jax.random.key_data(rng) if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
+        bits = np.asarray(key)
+    except jax.errors.TracerArrayConversionError:  # called inside a trace (eval_shape, jit): the real one
+        return real(rng, dummy, grid, filters, skip_pools)
+    shapes = jax.eval_shape(lambda r, d: real(r, d, grid, filters, skip_pools), rng, dummy)
+    draws = np.random.default_rng([int(v) for v in bits.ravel()])
+
+    def truncated_normal(shape):
+        z = draws.standard_normal(shape)
+        while (out := np.abs(z) > 2.0).any():
+            z[out] = draws.standard_normal(int(out.sum()))
+        return z
+
+    def draw(path, leaf):
+        name = jax.tree_util.keystr(path, simple=True, separator="/")
+        if name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
+            value = truncated_normal(leaf.shape) * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
+        elif name.endswith(("scale", "var")):
+            value = np.ones(leaf.shape)
+        else:  # conv and head biases, BatchNorm offsets and means
+            value = np.zeros(leaf.shape)
+        return jax.numpy.asarray(value, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
+_REAL_INIT: dict = {}
+
+
+def patch_gatenet_init_drawn(patch: pytest.MonkeyPatch) -> None:
+    """GateNet's variable init drawn with numpy (:func:`_drawn_gatenet_init`: the real init's
+    distributions, nothing to compile), until ``patch`` is undone. For tests whose assertions hold
+    for any fresh weights: the values are not the real init's, so a run in another process or a
+    recorded figure would not match."""
+    from gatejax.detectors.gatenet import model as GM
+
+    _REAL_INIT.setdefault("gatenet", GM._init)
+    patch.setattr(GM, "_init", _drawn_gatenet_init)

@@ -26,11 +26,20 @@ from gatejax.training import onednn
 from gatejax.training.onednn import build as B
 from gatejax.training.onednn import conv as C
 from tests import _fast_compile
+from tests._checkpoints import perturbed_variables
 
 DN = ("NHWC", "HWIO", "NHWC")
 # GateNet's six convs at the 160x120 input (H, W, Cin, Cout), then odd sizes
 LAYERS = [(120, 160, 3, 16), (60, 80, 16, 32), (30, 40, 32, 16), (15, 20, 16, 16), (7, 10, 16, 16), (3, 5, 16, 16)]
 ODD = [(7, 9, 5, 5), (7, 9, 5, 3), (1, 1, 1, 1), (2, 3, 1, 7), (5, 1, 4, 2), (9, 7, 33, 17)]
+
+
+@pytest.fixture(autouse=True)
+def _drawn_gatenet_init(monkeypatch):
+    """GateNet's fresh variables drawn with numpy in every test here (tests/_fast_compile.py): each
+    test compares two computations on the same weights, none the real init's values, and the init
+    is a program of several seconds of CPU per configuration."""
+    _fast_compile.patch_gatenet_init_drawn(monkeypatch)
 
 
 @pytest.fixture(scope="module")
@@ -109,10 +118,11 @@ def test_fastconv_eval_with_fused_onednn_blocks_matches(backend):
     from gatejax.detectors.gatenet import fastconv
 
     v = model.init_variables(jax.random.PRNGKey(0), (3, 4), (64, 48))
-    stats = jax.tree_util.tree_map(lambda s: s + 0.1 * jax.random.uniform(jax.random.PRNGKey(4), s.shape),
+    rng = np.random.default_rng(4)  # numpy draws: each jax.random shape is a program to compile
+    stats = jax.tree_util.tree_map(lambda s: s + jnp.asarray(0.1 * rng.uniform(size=s.shape), jnp.float32),
                                    v["batch_stats"])
     v = {"params": v["params"], "batch_stats": stats}
-    x = jax.random.uniform(jax.random.PRNGKey(1), (3, 48, 64, 3))
+    x = jnp.asarray(rng.uniform(size=(3, 48, 64, 3)), jnp.float32)
     ref = jax.jit(lambda v, x: model.apply_eval(v, x, (3, 4)))(v, x)
     fused = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu)
     got = jax.jit(fused)(v, x)
@@ -126,8 +136,8 @@ def test_by_size_sends_small_layers_to_xla_with_the_same_values(backend):
     from gatejax.detectors.gatenet import fastconv
     from gatejax.training.onednn import conv as oc
 
-    v = model.init_variables(jax.random.PRNGKey(3), (3, 4), (160, 120))
-    x = jax.random.uniform(jax.random.PRNGKey(2), (1, 120, 160, 3))
+    v = perturbed_variables((3, 4), 3, (160, 120))  # drawn with numpy: no init to compile
+    x = jnp.asarray(np.random.default_rng(2).uniform(size=(1, 120, 160, 3)), jnp.float32)
     by_size = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu_by_size)
     every = lambda v, x: fastconv.apply_eval(v, x, (3, 4), conv_bias_relu=onednn.conv3x3_bias_relu)
     assert rel_err(jax.jit(by_size)(v, x), jax.jit(every)(v, x)) <= 1e-5
@@ -165,7 +175,7 @@ def test_eval_stem_equals_the_blocks_it_replaces(backend, shape):
     with pytest.raises(ValueError, match="too small"):
         onednn.eval_stem(x[:, :4, :4], blocks)
     # in the folded pass: the blocks >= MIN_ONEDNN_PIXELS in one call, the rest as before
-    v = model.init_variables(jax.random.PRNGKey(3), (3, 4), (w, h))
+    v = perturbed_variables((3, 4), 3, (w, h))
     f = jax.jit(lambda v, x: fastconv.apply_folded(fastconv.fold_batchnorm(v), v["params"]["head"], x, (3, 4),
                                                    onednn.conv3x3_bias_relu_by_size, onednn.eval_stem_by_size))
     xi = x[..., :3]
@@ -205,8 +215,9 @@ def test_conv_general_dilated_routes_only_the_supported_case(backend):
 
 def test_flax_module_with_swapped_convs_matches(backend):
     v = model.init_variables(jax.random.PRNGKey(0), (3, 4), (64, 48))
-    x = jax.random.uniform(jax.random.PRNGKey(1), (4, 48, 64, 3))
-    t = jax.random.normal(jax.random.PRNGKey(2), (4, 3, 4, 5))
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.uniform(size=(4, 48, 64, 3)), jnp.float32)
+    t = jnp.asarray(rng.standard_normal((4, 3, 4, 5)), jnp.float32)
 
     def grads(apply):
         def f(p):
@@ -236,7 +247,8 @@ def test_corner_unet_train_step_on_onednn_matches_xla(backend, monkeypatch):
     """The corner UNet's whole train step (flip, jitter, targets, loss, Adam) with
     ``conv_backend="onednn"``: the same loss and weights as on XLA's convs, every 3x3 conv of
     the UNet (encoder, decoder with its concatenated skips) a oneDNN call, the 1x1 head XLA's.
-    (A width-2 UNet on a small input, both steps in the faster-compiling build, tests/_fast_compile.py.)"""
+    (A width-2 UNet of one pooling on a small input: an encoder level, the bottom, and a decoder
+    level with its skip; both steps in the faster-compiling build, tests/_fast_compile.py.)"""
     from gatejax.detectors.corners import model as CM
     from gatejax.detectors.corners import train as CT
 
@@ -249,7 +261,7 @@ def test_corner_unet_train_step_on_onednn_matches_xla(backend, monkeypatch):
     states, losses = {}, {}
     for backend_name in ("xla", "onednn"):
         tc = T.TrainConfig(batch_size=4, conv_backend=backend_name, flip_prob=0.5, brightness=0.2)
-        cfg = CT.CornerConfig(depth=2, width=2, stride=2, image_size=size, train=tc)
+        cfg = CT.CornerConfig(depth=1, width=2, stride=1, image_size=size, train=tc)
         assert cfg.program.conv_backend == backend_name
         state = CT.create_state(jax.random.PRNGKey(0), cfg, steps_per_epoch=10)
         losses[backend_name] = []
@@ -263,13 +275,13 @@ def test_corner_unet_train_step_on_onednn_matches_xla(backend, monkeypatch):
             if key == "bias" and name != "conv_head":
                 continue  # before a train-mode BatchNorm: zero gradient, Adam scales its round-off up
             assert rel_err(states["onednn"].params[name][key], b) < 1e-4, f"{name}/{key}"
-    arch = CM.Arch(2, 2, 2)
+    arch = CM.Arch(1, 2, 1)
     v = CM.init_variables(jax.random.PRNGKey(0), arch, size)
     x = jnp.zeros((2, 24, 32, 3), jnp.float32)
     hlo = jax.jit(lambda p: onednn.with_onednn_convs(CM.apply_train)({"params": p, "batch_stats": v["batch_stats"]},
                                                                       x, arch)[0]).lower(v["params"]).as_text()
     n3x3 = sum(1 for name, layer in v["params"].items() if name.startswith("conv") and layer["kernel"].shape[0] == 3)
-    assert n3x3 == 8 and hlo.count("custom_call @gatejax_onednn_conv_fwd") == n3x3
+    assert n3x3 == 6 and hlo.count("custom_call @gatejax_onednn_conv_fwd") == n3x3
 
 
 # ----------------------------------------------------------------------------- jit, vmap, donation
@@ -342,19 +354,21 @@ def _batch(n, w=64, h=48):
 
 def test_three_train_steps_match_xla(backend, monkeypatch):
     # kernels="flax" (the module's convs swapped); fastconv's step on oneDNN, the same test with
-    # its fused blocks counted, is tests/test_onednn_fused.py's. Each backend's step and the init in
-    # the faster-compiling build (tests/_fast_compile.py)
-    _fast_compile.patch_gatenet_init(monkeypatch)
+    # its fused blocks counted, is tests/test_onednn_fused.py's. Each backend's step in
+    # the faster-compiling build (tests/_fast_compile.py), on a two-layer GateNet: the first conv
+    # (no input gradient) and one after it are the two cases of the swap; every layer shape's
+    # parity is test_forward_and_gradients_equal_xla's
     train_step = _fast_compile.jit(T._train_step, donate_argnums=(0,))
     batch = _batch(4)
     states, metrics = {}, {}
     for conv_backend in T.CONV_BACKENDS:
-        config = T.TrainConfig(image_size=(64, 48), batch_size=4, kernels="flax", conv_backend=conv_backend)
+        config = T.TrainConfig(image_size=(64, 48), batch_size=4, kernels="flax", conv_backend=conv_backend,
+                               filters=(8, 8))
         state = T.create_train_state(jax.random.PRNGKey(3), config, 10)
         assert state.program.conv_backend == conv_backend
         hlo = jax.jit(T._train_step).lower(state, batch).as_text()
-        # forward, input grad of 5 layers (not the images'), weight grad of 6
-        assert hlo.count("custom_call @gatejax_onednn_conv") == (6 + 5 + 6 if conv_backend == "onednn" else 0)
+        # forward of both layers, input grad of the second (not the images'), weight grad of both
+        assert hlo.count("custom_call @gatejax_onednn_conv") == (2 + 1 + 2 if conv_backend == "onednn" else 0)
         history = []
         for _ in range(3):
             state, m = train_step(state, batch)  # donates the state
@@ -387,7 +401,6 @@ def test_vmapped_train_steps_of_stacked_configs_match_per_config_steps(backend, 
     # two conv layers: the stacking of the custom calls, not the depth, is under test (a smaller
     # step to compile three times: stacked, single, XLA's, each in the faster-compiling build,
     # tests/_fast_compile.py); every layer shape's parity is above
-    _fast_compile.patch_gatenet_init(monkeypatch)
     batch = _batch(2)
     configs = [T.TrainConfig(image_size=(64, 48), batch_size=2, conv_backend="onednn", seed=s, learning_rate=lr,
                              filters=(8, 8)) for s, lr in ((0, 1e-3), (1, 3e-3))]
