@@ -281,27 +281,30 @@ def test_run_map_converges_and_vmaps_over_flights(model="camera"):
 
 
 def test_map_step_equals_single_gate_filter():
-    """The map's per-gate updates are filter_sequence's with the associated measurements."""
+    """The map's per-gate updates are filter_sequence's with the associated measurements.
+    (60 frames, the map program of test_infinite_gate_is_the_ungated_filter_and_rejection_only_predicts[camera]:
+    one compile for both in a run.)"""
     with jax.enable_x64(True):
         rng = np.random.default_rng(5)
         truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
-        camera, frames = _world_frames(rng, truth, 25, dtype=jnp.float64)
+        n_frames = 60
+        camera, frames = _world_frames(rng, truth, n_frames, dtype=jnp.float64)
         config = ekf.default_config()
         init = ekf.initial_map(jnp.asarray(truth + 0.2), 0.5, 0.3)
-        out = ekf.run_map(init, frames, camera, config, model="camera")
+        out = jax.jit(ekf.run_map, static_argnames="model")(init, frames, camera, config, model="camera")
         a = out.association
         k = a.det_of_gate.T  # (G, T)
-        z = frames.raw[jnp.arange(25)[None, :], k]  # (G, T, 4)
+        z = frames.raw[jnp.arange(n_frames)[None, :], k]  # (G, T, 4)
         R = ekf.measurement_noise(z[..., 2], config.noise, "camera")
-        single = jax.vmap(lambda m, P, z_g, R_g, mask_g: ekf.filter_sequence(
+        single = jax.jit(jax.vmap(lambda m, P, z_g, R_g, mask_g: ekf.filter_sequence(
             ekf.GaussState(m, P), z_g, R_g, mask_g, config.Q, "camera",
-            (camera, frames.pose, fe.Mount()), config.yaw_period_rad))(
+            (camera, frames.pose, fe.Mount()), config.yaw_period_rad)))(
             init.mean, init.cov, z, R, a.gate_mask.T)
         np.testing.assert_allclose(out.posterior.mean, np.swapaxes(single.mean, 0, 1),
                                    rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(out.posterior.cov, np.swapaxes(single.cov, 0, 1),
                                    rtol=1e-12, atol=1e-15)
-        assert 10 < int(a.gate_mask.sum()) < 50
+        assert 10 < int(a.gate_mask.sum()) < len(truth) * n_frames  # some fused, not every gate in every frame
 
 
 @pytest.mark.parametrize("model", ["world", "camera"])
@@ -334,9 +337,9 @@ def test_batched_filter_equals_per_gate_and_vmap(model):
         assert out.mean.shape == (n, F, G, 4) and out.cov.shape == (n, F, G, 4, 4)
         f, g = 1, 2
         # the same filter under vmap over gates (time axis first inside)
-        vm = jax.vmap(lambda m, P, zz, RR, mm: ekf.filter_sequence(
+        vm = jax.jit(jax.vmap(lambda m, P, zz, RR, mm: ekf.filter_sequence(
             ekf.GaussState(m, P), zz, RR, mm, jnp.asarray(Q), model, h_args),
-            in_axes=(0, 0, 1, 1, 1), out_axes=1)(
+            in_axes=(0, 0, 1, 1, 1), out_axes=1))(
             jnp.asarray(mean0[f]), jnp.asarray(cov0[f]), jnp.asarray(z[:, f]),
             jnp.asarray(R[:, f]), jnp.asarray(mask[:, f]))
         np.testing.assert_allclose(out.mean[:, f], vm.mean, rtol=1e-12, atol=1e-12)
@@ -452,12 +455,16 @@ def test_chi2_quantile_matches_scipy():
     probs = np.array([0.5, 0.9, 0.95, 0.99, 0.997, 0.999])
     dofs = np.array([1, 2, 3, 4, 6])
     expected = chi2.ppf(probs[None, :], dofs[:, None])
-    quantile = jax.jit(ekf.chi2_quantile)  # one program for every dof (it broadcasts)
-    q32 = quantile(jnp.asarray(probs, jnp.float32)[None, :], jnp.asarray(dofs)[:, None])
+    # eager, as ekf.default_config calls it (under jit its six Newton steps inline six copies of
+    # gammaincc, a program of about 10 s of CPU to compile per dtype); every dof at once (it broadcasts)
+    q32 = ekf.chi2_quantile(jnp.asarray(probs, jnp.float32)[None, :], jnp.asarray(dofs)[:, None])
     assert q32.dtype == jnp.float32 and q32.shape == expected.shape
     np.testing.assert_allclose(q32, expected, rtol=5e-6)
+    # and it traces under jit (pure jnp: no Python branch on a value)
+    traced = jax.jit(ekf.chi2_quantile).eval_shape(jnp.asarray(probs, jnp.float32)[None, :], jnp.asarray(dofs)[:, None])
+    assert (traced.shape, traced.dtype) == (expected.shape, jnp.float32)
     with jax.enable_x64(True):
-        q = quantile(jnp.asarray(probs)[None, :], jnp.asarray(dofs)[:, None])
+        q = ekf.chi2_quantile(jnp.asarray(probs)[None, :], jnp.asarray(dofs)[:, None])
         assert q.dtype == jnp.float64
         np.testing.assert_allclose(q, expected, rtol=1e-12)
     assert float(ekf.default_config(innovation_gate_prob=0.997).innovation_gate_chi2) == pytest.approx(
