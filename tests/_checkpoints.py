@@ -9,9 +9,11 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 from gatejax.detectors.gatenet import checkpoint, model, train
 from gatejax.detectors.gatenet.train import TrainConfig
+from tests import _fast_compile
 
 
 def perturbed_variables(grid, seed, image_size=(160, 120), filters=model.FILTERS, skip_pools=0):
@@ -45,7 +47,9 @@ def write_checkpoint(run_dir: Path, grid=(2, 2), camera: dict | None = None, see
     config = TrainConfig(grid=tuple(grid), filters=tuple(filters), skip_pools=skip_pools,
                          image_size=tuple(image_size))
     v = perturbed_variables(config.grid, seed, config.image_size, config.filters, config.skip_pools)
-    fresh = train.create_train_state(jax.random.PRNGKey(seed), config, 1)
+    with pytest.MonkeyPatch.context() as patch:  # its weights are replaced: no init program to compile
+        _fast_compile.patch_gatenet_init_drawn(patch)
+        fresh = train.create_train_state(jax.random.PRNGKey(seed), config, 1)
     state = fresh.replace(step=jax.numpy.asarray(step, jax.numpy.int32), params=v["params"],
                           batch_stats=v["batch_stats"])
     checkpoint.save_checkpoint(Path(run_dir) / checkpoint.BEST, state,
