@@ -49,6 +49,9 @@ class Fusion(NamedTuple):
     centre_pred: np.ndarray | None  # every centre peak gridded (the centre head alone), if the UNet has one
     counts: dict  # corner gates with >= min_corners corners, solved, with 3 / 2 corners, two-corner yaws from the source
     placed: list | None = None  # per image, the solved corner gates: (center_px (k, 2), corners_px (k, 4, 2), present (k, 4))
+    unexplained: list | None = None  # per image (residual "centres"): which centre peaks no corner gate explains
+    poses: list | None = None  # per image, the solved corner gates (placed's order): center_px, distance_m, yaw_rad,
+    # box_px (k, 4) and corners (k,), as :func:`gatejax.detectors.corners.gates.quantities` gives them
 
 
 def centre_peaks(outputs: np.ndarray, stride: int, max_peaks: int = 12) -> list:
@@ -128,7 +131,9 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
               "with": {c: (int((q["corners"] == c).sum()), int(q["ok"][q["corners"] == c].sum())) for c in (3, 2)}}
     placed = [(q["center_px"][ks].reshape(-1, 2), quads[ks].reshape(-1, 4, 2), seen[ks].reshape(-1, 4))
               for ks in per_image]
-    return Fusion(corner_pred, has, source, gone, residual != "gatenet", centre_pred, counts, placed)
+    poses = [{k: q[k][ks] for k in ("center_px", "distance_m", "yaw_rad", "box_px", "corners")} for ks in per_image]
+    return Fusion(corner_pred, has, source, gone, residual != "gatenet", centre_pred, counts, placed,
+                  left if residual == "centres" else None, poses)
 
 
 def combine(f: Fusion, threshold: float) -> tuple[np.ndarray, np.ndarray]:
