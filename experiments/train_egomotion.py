@@ -3,7 +3,7 @@
     python -m experiments.train_egomotion --out runs/egomotion [--steps N]
         [--data DIR[,DIR...] | --train-tracks eight-train,oval --train-seeds 0,1]
         [--input-size 224 --width 1.0 --grey-only] [--canny-low 250 --canny-high 300]
-        [--lr 0.01 --batch-size 8 --seed 0] [--checkpoint-every 100] [--force]
+        [--lr 0.01 --batch-size 8 --seed 0] [--checkpoint-every 100] [--keep-every N] [--force]
 
 Without --data, the default training sequence (the eight-train figure-eight, 5 laps at
 racing speed, 320x240 fisheye frames, 1,118 frames) is rendered once into
@@ -19,7 +19,10 @@ The training checkpoint goes to OUT/latest every --checkpoint-every steps; start
 same command again after the process died continues from it to the uninterrupted run's
 weights; a finished run is not retrained, and a larger --steps extends it (the rate is
 constant: the weights of a fresh run of that many steps); other arguments or data in an
-existing --out are an error naming what differs (--force starts over). TensorBoard: tensorboard --logdir OUT/tb.
+existing --out are an error naming what differs (--force starts over). --keep-every N keeps the
+inference checkpoint of every N-th step in OUT/kept/<step> (snapshots for
+experiments.average_egomotion; evaluate_egomotion --checkpoint OUT/kept/<step> reads one).
+TensorBoard: tensorboard --logdir OUT/tb.
 """
 
 from __future__ import annotations
@@ -110,6 +113,8 @@ def build_parser() -> cli.Parser:
     ap.add_argument("--seed", type=int, default=d.seed, help="initial weights and batch order (default 0)")
     ap.add_argument("--checkpoint-every", type=int, default=100,
                     help="resume checkpoint every this many steps (default 100)")
+    ap.add_argument("--keep-every", type=int, default=None, metavar="N",
+                    help="keep the inference checkpoint of every N-th step in OUT/kept/<step> (default: none)")
     ap.add_argument("--force", action="store_true", help="discard the run in --out and start over")
     ap.add_argument("--no-progress", action="store_true", help="a log line every 10 steps instead of a progress bar")
     ap.add_argument("--quiet", action="store_true", help="no progress bar, no per-step log")
@@ -147,7 +152,7 @@ def training_specs(tracks: list[str] | None, seeds: list[int] | None) -> list:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     config = config_from_args(args)
-    for name in ("steps", "checkpoint_every"):
+    for name in ("steps", "checkpoint_every", "keep_every"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise cli.UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.time_steps is not None:
@@ -189,7 +194,7 @@ def main(argv=None) -> int:
     # several: each one's, and the first's spec (evaluate_egomotion renders at its frame size)
     data = described[0] if len(described) == 1 else {"sequences": described, "spec": described[0]["spec"]}
     result = driver.train(config, samples, args.out, steps, args.checkpoint_every, log, progress, args.force,
-                          data=data)
+                          data=data, keep_every=args.keep_every)
     last = result["history"][-1]
     print(f"done: {result['steps']} steps, {result['param_count']:,} parameters, {result['wall_s']:.0f} s of "
           f"training; loss {last['loss']:.4f} m over the last logged steps", flush=True)

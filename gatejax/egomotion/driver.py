@@ -6,6 +6,7 @@ Layout of a run folder::
     OUT/latest/<step>/{state,meta}  the training checkpoint: weights, BatchNorm statistics, Adam, step;
                                     meta: the run's settings, loss history, data, wall time
     OUT/model/<step>/{state,meta}   the inference checkpoint written at the end (weights and statistics)
+    OUT/kept/<step>/<step>/...      ``keep_every``'s inference checkpoints, each in a folder of its own
     OUT/tb/                         TensorBoard event files (tensorboardX): loss and gradient norm
     OUT/config.json                 the EgoConfig of the run
     OUT/results.json                history, wall time, parameter count, the load average while it trained
@@ -50,7 +51,7 @@ from gatejax.egomotion import train as ET
 
 Log = Callable[[str], None]
 LOG_EVERY = 10
-LATEST, MODEL, TB = "latest", "model", "tb"
+LATEST, MODEL, TB, KEPT = "latest", "model", "tb", "kept"
 TRAIN_FORMAT, FORMAT = "gatejax-egomotion-train-v1", "gatejax-egomotion-v1"
 
 
@@ -266,7 +267,7 @@ def clear(out: Path) -> None:
     """Remove a run's files from ``out`` (checkpoints, TensorBoard events, config, results)."""
     import shutil
 
-    for name in (LATEST, MODEL, TB):
+    for name in (LATEST, MODEL, TB, KEPT):
         if (out / name).is_dir():
             shutil.rmtree(out / name)
     for name in ("config.json", "results.json"):
@@ -275,19 +276,22 @@ def clear(out: Path) -> None:
 
 def train(config: ET.EgoConfig, samples: Samples, out: str | Path, steps: int, checkpoint_every: int = 100,
           log: Log = lambda s: None, progress: bool = False, force: bool = False, data: dict[str, Any] | None = None,
-          on_step: Callable[[int], None] | None = None) -> dict[str, Any]:
+          on_step: Callable[[int], None] | None = None, keep_every: int | None = None) -> dict[str, Any]:
     """Train ``steps`` Adam steps on every stack of ``samples`` (or resume them; module
     docstring); returns and writes ``results.json``'s dict. The training checkpoint is
-    written every ``checkpoint_every`` steps and at the end; ``data`` (e.g. the sequence's
+    written every ``checkpoint_every`` steps and at the end, the inference checkpoint of every
+    ``keep_every`` steps in ``OUT/kept/<step>`` (before that step's training checkpoint: a
+    resumed run writes again only what it trains again, not a setting); ``data`` (e.g. the sequence's
     folder and spec) is recorded in the metadata; ``on_step(step)`` runs after every step
     (tests interrupt there); ``progress``: a tqdm bar, else a ``log`` line every
     :data:`LOG_EVERY` steps."""
     out = Path(out)
     with RunLock(out):
-        return _train(config, samples, out, steps, checkpoint_every, log, progress, force, data or {}, on_step)
+        return _train(config, samples, out, steps, checkpoint_every, log, progress, force, data or {}, on_step,
+                      keep_every)
 
 
-def _train(config, samples, out, steps, checkpoint_every, log, progress, force, data, on_step):
+def _train(config, samples, out, steps, checkpoint_every, log, progress, force, data, on_step, keep_every):
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
@@ -295,8 +299,9 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
     steps_per_epoch = batching.num_batches(len(ends), config.batch_size)
     if steps_per_epoch < 1:
         raise ValueError(f"batch size {config.batch_size} is larger than the sequence's {len(ends)} stacks")
-    if steps < 1 or checkpoint_every < 1:
-        raise ValueError(f"steps and checkpoint_every must be >= 1, got {steps} and {checkpoint_every}")
+    if steps < 1 or checkpoint_every < 1 or (keep_every is not None and keep_every < 1):
+        raise ValueError(f"steps, checkpoint_every and keep_every must be >= 1, got {steps}, {checkpoint_every} and "
+                         f"{keep_every}")
     settings = {"config": config.to_dict(), "steps": int(steps), "data_fingerprint": samples.fingerprint}
     if force:
         clear(out)
@@ -333,6 +338,11 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
         meta["window"] = window
         save_tree(out / LATEST, _tree(state), step, meta)
 
+    def inference(directory):
+        save_tree(directory, {"step": state.step, "params": state.params, "batch_stats": state.batch_stats}, step,
+                  {"format": FORMAT, "config": config.to_dict(), "data": data,
+                   "data_fingerprint": samples.fingerprint, "steps": steps, "target_mean_m": meta["target_mean_m"]})
+
     bar = tqdm(total=steps, initial=step, desc="ego-motion steps", disable=not progress, dynamic_ncols=True,
                leave=False)
     try:
@@ -353,6 +363,8 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
                     if not progress:
                         log(f"step {step}/{steps}: loss {mean['loss']:.4f} m  "
                             f"{(step - step0) / (time.perf_counter() - t0):.2f} steps/s")
+                if keep_every is not None and step % keep_every == 0:
+                    inference(out / KEPT / str(step))
                 if step % checkpoint_every == 0 and step < steps:
                     checkpoint()
                 if on_step is not None:
@@ -363,9 +375,7 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
         bar.close()
         writer.close()
     clock()
-    save_tree(out / MODEL, {"step": state.step, "params": state.params, "batch_stats": state.batch_stats}, step,
-              {"format": FORMAT, "config": config.to_dict(), "data": data, "data_fingerprint": samples.fingerprint,
-               "steps": steps, "target_mean_m": meta["target_mean_m"]})
+    inference(out / MODEL)
     result = {"config": config.to_dict(), "steps": steps, "data": data, "data_fingerprint": samples.fingerprint,
               "stacks": meta["stacks"], "param_count": meta["param_count"], "history": meta["history"],
               "wall_s": meta["wall_s"], "segments": meta["segments"], "devices": [str(d) for d in jax.devices()]}
