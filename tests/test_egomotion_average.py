@@ -1,12 +1,13 @@
 """Weight averaging of ego-motion checkpoints (gatejax.egomotion.average) and
 ``experiments.average_egomotion``: the mean of variable trees against numpy, BatchNorm
 re-estimation against numpy statistics of every BatchNorm layer's input, ``--keep-every``
-snapshots (and their resume), and the averaged folder read by ``evaluate_egomotion``.
+snapshots (and their resume), and the averaged folder read by ``evaluate_egomotion``'s loader
+(``gatejax.egomotion.driver.load``).
 
 Training here uses a fake step that adds 1 to every parameter and 0.5 to every running
 statistic (nothing compiles): what is checked is which weights are kept and averaged.
-What compiles: the network in training mode at batch 2 (input 32, width 0.125) and at batch 1
-in eval mode, each once, fast (tests/_egomotion_compile.py's options)."""
+What compiles: the network in training mode at batch 2 (input 32, width 0.125), for the
+statistics and for the reference's layer inputs, fast (tests/_egomotion_compile.py's options)."""
 
 import dataclasses
 import json
@@ -202,34 +203,39 @@ def samples(seq_dirs):
 
 
 @pytest.fixture(scope="module")
-def run(seq_dirs, samples, tmp_path_factory):
-    """A 4-step run keeping every 2nd step, killed after step 3 (its training checkpoint at 3)
-    and finished by ``train_egomotion --keep-every 2``."""
+def resumed(seq_dirs, samples, tmp_path_factory):
+    """A 6-step run keeping every 2nd step, killed after step 5 (its training checkpoint at 3,
+    kept steps 2 and 4) and finished by ``train_egomotion --keep-every 2`` from step 3."""
     patch = pytest.MonkeyPatch()
     patch.setattr(ET, "train_step", fake_train_step)
     out = tmp_path_factory.mktemp("runs") / "run"
 
     def stop(step):
-        if step == 3:
+        if step == 5:
             raise KeyboardInterrupt
 
     try:
         with pytest.raises(KeyboardInterrupt):
-            D.train(CONFIG, samples, out, 4, checkpoint_every=3, keep_every=2, on_step=stop,
+            D.train(CONFIG, samples, out, 6, checkpoint_every=3, keep_every=2, on_step=stop,
                     data={"sequences": [{"path": str(d), "spec": None} for d in seq_dirs], "spec": None})
-        assert sorted(average_egomotion.inference_checkpoints(out)) == [2]
-        train(out, seq_dirs, "--steps", "4", "--checkpoint-every", "3", "--keep-every", "2")  # from step 3
+        assert sorted(average_egomotion.inference_checkpoints(out)) == [2, 4]
+        written = {s: (out / "kept" / str(s) / str(s) / "_CHECKPOINT_METADATA").read_text() for s in (2, 4)}
+        train(out, seq_dirs, "--steps", "6", "--checkpoint-every", "3", "--keep-every", "2")  # from step 3
     finally:
         patch.undo()
-    return out
+    return out, written
 
 
-def test_keep_every_keeps_each_step_through_a_resume(run, samples, tmp_path):
+def test_keep_every_keeps_each_step_through_a_resume(resumed, samples, tmp_path):
+    run, written = resumed
     found = average_egomotion.inference_checkpoints(run)
-    assert found == {2: run / "kept" / "2" / "2", 4: run / "model" / "4"}
-    assert D.checkpoints(run / "kept" / "4")[-1] == run / "kept" / "4" / "4"  # written again after the resume
+    assert found == {2: run / "kept" / "2" / "2", 4: run / "kept" / "4" / "4", 6: run / "model" / "6"}
+    assert D.checkpoints(run / "kept" / "6")[-1] == run / "kept" / "6" / "6"
+    # step 4, trained again after the resume, written again; step 2, before the training checkpoint, not
+    assert [(run / "kept" / str(s) / str(s) / "_CHECKPOINT_METADATA").read_text() == written[s] for s in (2, 4)] \
+        == [True, False]
     init = leaves(M.init_variables(CONFIG.seed, ARCH)["params"])
-    for step, d in (*found.items(), (4, run / "kept" / "4")):
+    for step, d in (*found.items(), (6, run / "kept" / "6")):
         variables, config, meta = D.load(d)
         assert config == CONFIG and meta["data_fingerprint"] == samples.fingerprint
         for got, x in zip(leaves(variables["params"]), init):
@@ -239,24 +245,29 @@ def test_keep_every_keeps_each_step_through_a_resume(run, samples, tmp_path):
     assert not (tmp_path / "kept").exists()
 
 
+@pytest.fixture(scope="module")
+def run(resumed):
+    return resumed[0]
+
+
 def test_average_script_end_to_end(run, samples, tmp_path, capsys):
     out = tmp_path / "avg"
     assert average_egomotion.main(["--runs", str(run), "--out", str(out), "--bn-steps", "3"]) == 0
     printed = capsys.readouterr().out
-    assert f"averaging 2 checkpoints: {run}:2, {run}:4" in printed and "over 3 batches of 2" in printed
+    assert f"averaging 3 checkpoints: {run}:2, {run}:4, {run}:6" in printed and "over 3 batches of 2" in printed
     variables, config, meta = D.load(out)  # evaluate_egomotion's loader
-    assert config == CONFIG and (out / "model" / "4").is_dir()
-    assert meta["averaged"] == [{"run": str(run), "step": 2}, {"run": str(run), "step": 4}]
+    assert config == CONFIG and (out / "model" / "6").is_dir()
+    assert meta["averaged"] == [{"run": str(run), "step": s} for s in (2, 4, 6)]
     assert meta["batch_stats"]["batches"] == 3
-    trained = model_meta(run / "model" / "4")  # what evaluate_egomotion reads beside the weights
+    trained = model_meta(run / "model" / "6")  # what evaluate_egomotion reads beside the weights
     assert meta["target_mean_m"] == trained["target_mean_m"] and meta["data"] == trained["data"]
     record = json.loads((out / "average.json").read_text())
     assert record["averaged"] == meta["averaged"] and record["config"] == CONFIG.to_dict()
-    # the mean of steps 2 and 4, BatchNorm over the first 3 batches of the training order
+    # the mean of steps 2, 4 and 6, BatchNorm over the first 3 batches of the training order
     init = M.init_variables(CONFIG.seed, ARCH)
     for got, x in zip(leaves(variables["params"]), leaves(init["params"])):
-        np.testing.assert_array_equal(got, ((stepped(x, 2, 1.0).astype(np.float64) + stepped(x, 4, 1.0)) / 2)
-                                      .astype(np.float32))
+        mean = sum(stepped(x, s, 1.0).astype(np.float64) for s in (2, 4, 6)) / 3
+        np.testing.assert_array_equal(got, mean.astype(np.float32))
     batches = [D.batch_of(samples, samples.ends[idx]) for idx in A.training_ends(len(samples.ends), 2, 0, 3)]
     want, _ = A.batch_statistics(variables, batches, ARCH)
     for got, w in zip(leaves(variables["batch_stats"]), leaves(want)):
@@ -287,8 +298,8 @@ def one_line_error(capsys, *needles):
 def test_average_script_help_and_one_line_errors(run, seq_dirs, tmp_path, capsys):
     assert average_egomotion.main(["--help"]) == 0
     assert "--bn-steps" in capsys.readouterr().out
-    a, b, c = f"{run}:4", tmp_path / "b", tmp_path / "c"
-    meta = model_meta(run / "model" / "4")
+    a, b, c = f"{run}:6", tmp_path / "b", tmp_path / "c"
+    meta = model_meta(run / "model" / "6")
     variables = random_variables(4)  # runs with only a final model: another seed, other data
     save_variables(b / "model", variables, 4, {**meta, "config": dataclasses.replace(CONFIG, seed=1).to_dict()})
     save_variables(c / "model", variables, 1, {**meta, "data_fingerprint": "0123456789abcdef"})
@@ -300,7 +311,7 @@ def test_average_script_help_and_one_line_errors(run, seq_dirs, tmp_path, capsys
         (["--runs", str(tmp_path / "missing")], ("missing", "does not exist")),
         (["--runs", f"{a},{b}"], ("another config", "seed: 0 -> 1")),
         (["--runs", f"{a},{c}"], ("other data", "fingerprint")),
-        (["--runs", f"{run}:7"], ("no inference checkpoint of step 7", "steps 2, 4")),
+        (["--runs", f"{run}:7"], ("no inference checkpoint of step 7", "steps 2, 4, 6")),
         (["--runs", f"{run},{run}:2"], ("named twice",)),
         (["--runs", f"{a},"], ("comma-separated",)),
         (["--runs", str(a), "--bn-steps", "-1"], ("--bn-steps must be >= 0",)),
