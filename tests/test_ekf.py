@@ -470,6 +470,10 @@ def test_chi2_quantile_matches_scipy():
     assert float(ekf.default_config(innovation_gate_prob=0.997).innovation_gate_chi2) == pytest.approx(
         16.0143, abs=1e-3)
     assert np.isinf(float(ekf.default_config().innovation_gate_chi2))
+    # gated or not, the same leaf types (weak types included): one run_map program for both
+    kinds = [[(a.dtype, a.weak_type) for a in jax.tree_util.tree_leaves(ekf.default_config(innovation_gate_prob=p))]
+             for p in (None, 0.997)]
+    assert kinds[0] == kinds[1]
     with pytest.raises(ValueError):
         ekf.default_config(innovation_gate_prob=1.0)
 
@@ -567,7 +571,7 @@ def test_infinite_gate_is_the_ungated_filter_and_rejection_only_predicts(model):
         config = ekf.default_config()
         off = run(init, frames, camera, config, model=model)
         # the gate's arithmetic, with a threshold no detection reaches: the same filter
-        huge = run(init, frames, camera, config._replace(innovation_gate_chi2=jnp.asarray(1e30)), model=model)
+        huge = run(init, frames, camera, config._replace(innovation_gate_chi2=jnp.asarray(1e30, config.innovation_gate_chi2.dtype)), model=model)
         gated = run(init, frames, camera, ekf.default_config(innovation_gate_prob=0.997), model=model)
         assert int(off.association.n_rejected.sum()) == int(huge.association.n_rejected.sum()) == 0
         for a, b in ((off.posterior, huge.posterior), (off.association, huge.association)):

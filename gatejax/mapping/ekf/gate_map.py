@@ -209,8 +209,8 @@ def default_config(frame_rate_hz: float = 50.0,
     detector); a trained network's is fitted to its errors (:class:`FittedNoise`).
     ``crowd_radius_px``: :func:`crowded_detections` are not fused (0: off, the oracle's).
     """
-    if innovation_gate_prob is None:
-        chi2 = jnp.asarray(math.inf)
+    if innovation_gate_prob is None:  # strongly typed as chi2_quantile's: one run_map program for both
+        chi2 = jnp.asarray(math.inf, jnp.result_type(float))
     elif not 0 < innovation_gate_prob < 1:
         raise ValueError(f"innovation gate probability must be in (0, 1), got {innovation_gate_prob}")
     else:
