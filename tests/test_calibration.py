@@ -327,12 +327,13 @@ def test_pipeline_with_a_checkpoint_sets_the_oracle_beside_it(capsys, tmp_path):
     from experiments import calibrate
 
     # a 64x48 network: the study renders and runs it on every frame of the lap (the branch, not
-    # the input size, is under test)
+    # the input size, is under test); the posteriors it draws from on this file's problem sizes
+    # (12 board views, 60 flight frames: the calibrations compiled once for both)
     write_checkpoint(tmp_path / "run", grid=(2, 2), image_size=(64, 48))
     out = tmp_path / "o"
     assert calibrate.main(["--study", "pipeline", "--checkpoint", str(tmp_path / "run"), "--detector-noise",
                            "oracle", "--pipeline-seeds", "1", "--pipeline-laps", "1", "--pipeline-draws", "2",
-                           "--out", str(out), "--quiet"]) == 0
+                           "--views", str(NUM_VIEWS), "--frames", "60", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "beside the oracle's" in text and "oracle: final map err m" in text
     assert "the authors' calibration scaled to 64x48" in text  # the network's own camera, not the oracle's
