@@ -1,11 +1,20 @@
 """A faster-compiling build of the GateNet and corner-UNet programs, for tests that compare only
 what they run in their own process: XLA's CPU backend with LLVM's optimisation level 1 instead of
-the default 2. The same programs, a shorter compile (here the corner UNet's init took 2.8 s of
-CPU against 17 s, GateNet's train step 6.5 s against 9.1 s); in the cases checked the values were
-the default build's bit for bit, but that is not promised, so a test under it does not compare with
-a run outside it (a subprocess, a shipped model). (tests/_egomotion_compile.py's level 0 with the
-classic fusion emitters compiles faster still; under it tests/test_onednn_backend.py's three GateNet
-train steps ended with NaN BatchNorm biases on both backends.)"""
+XLA's default 3 (``xla_backend_optimization_level``). The same programs, a shorter compile (here the
+corner UNet's init took 2.8 s of CPU against 17 s, GateNet's train step 6.5 s against 9.1 s).
+
+Its numbers are not promised to be the default build's, and at least once they are wrong: the
+corner UNet of tests/test_corners_fused.py (depth 2 on an odd input size, jax.grad of
+model.apply_train) gets a BatchNorm scale gradient of 191.7 at levels 1 and 2 against 344.6 at
+level 3 (finite differences: 354.9), so that file does not use it. A test under it compares runs
+of this build with each other (a resumed run with an uninterrupted one, a sweep's run with the
+same training alone) and with nothing outside it (a subprocess, a shipped model). Where its
+reference is another computation of the same training (the oneDNN backend's steps against XLA's,
+tests/test_onednn_backend.py; the sweep's strategies against each configuration's train_epoch,
+tests/test_sweep.py), that reference was run at level 3 too and the test says what it gave.
+(tests/_egomotion_compile.py's level 0 with the classic fusion emitters compiles faster still;
+under it tests/test_onednn_backend.py's three GateNet train steps ended with NaN BatchNorm biases
+on both backends.)"""
 
 from __future__ import annotations
 

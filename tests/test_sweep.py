@@ -97,7 +97,9 @@ SMALL = train.TrainConfig(grid=(2, 2), image_size=(32, 24), batch_size=4, epochs
 
 def _fast_strategies(patch):
     """Every strategy's step, and the init, in the faster-compiling build (tests/_fast_compile.py): each
-    configuration is compared with its own run in this process, under the same build."""
+    configuration is compared with its own run in this process, under the same build. (The
+    strategies' test's reference, train_epoch, was run at XLA's default level 3 too: within 1e-4
+    of that test's tolerance of the level-1 one, every strategy within 1 % of it.)"""
     _fast_compile.patch_gatenet_init(patch)
     for name in ("_step_one", "_step_vmap", "_step_map"):
         patch.setattr(parallel, name, _fast_compile.jit(getattr(parallel, name).__wrapped__, donate_argnums=(0,)))
