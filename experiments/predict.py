@@ -1,6 +1,6 @@
 """Detect gates in an image, a folder of images or a video with any trained detector.
 
-    python -m experiments.predict --model corners-centres-synth10k SOURCE --out DETECTIONS.json [--draw DIR]
+    python -m experiments.predict --model corners-centres-d4-synth10k SOURCE --out DETECTIONS.json [--draw DIR]
     python -m experiments.predict --list
 
 SOURCE is an image file, a folder (its images in name order: .png .jpg .jpeg .bmp .tif
@@ -120,7 +120,7 @@ def build_parser() -> cli.Parser:
                     formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
                     epilog=__doc__.split("\n\n", 1)[1])
     ap.add_argument("source", type=Path, nargs="?", help="an image, a folder of images or a video")
-    cli.add_model_argument(ap, default="corners-centres-synth10k")
+    cli.add_model_argument(ap, default="corners-centres-d4-synth10k")
     ap.add_argument("--out", type=Path, default=None, help="detections JSON to write (a CSV is written beside it)")
     ap.add_argument("--draw", type=Path, default=None, metavar="DIR", help="also write each frame with its gates drawn")
     ap.add_argument("--threshold", type=float, default=None, help="detection threshold (default: the model's own)")

@@ -18,7 +18,8 @@ from gatejax.detectors.gatenet import train as T
 from gatejax.detectors.gatenet.checkpoint import SHIPPED_DIR, CheckpointError
 
 SHIPPED = {"gatenet-3x4-synth40k": ("gatenet", 0.7), "corners-unet-synth10k": ("corners", 0.5),
-           "corners-centres-synth10k": ("corners-centres", 0.45)}
+           "corners-centres-synth10k": ("corners-centres", 0.45),
+           "corners-centres-d4-synth10k": ("corners-centres", 0.5)}
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +173,7 @@ def test_predict_command_on_a_folder_and_a_video(fresh, tmp_path, capsys):
     vout = tmp_path / "v.json"
     assert predict.main([str(video), "--out", str(vout), "--quiet"]) == 0
     v = json.loads(vout.read_text())
-    assert v["model"] == "corners-centres-synth10k" and [f["video_frame"] for f in v["frames"]] == [0, 1, 2, 3]
+    assert v["model"] == "corners-centres-d4-synth10k" and [f["video_frame"] for f in v["frames"]] == [0, 1, 2, 3]
     assert any("corners_px" in g for f in v["frames"] for g in f["gates"])
     assert _listing() == before  # nothing written into a shipped model's folder
     capsys.readouterr()

@@ -179,3 +179,41 @@ def test_corner_route_scores_every_kept_validation(fresh, tmp_path, capsys):
     shutil.copytree(CORNERS / "10000", plain / "10000")
     assert corner_route.main(["--run", str(plain), "--data", str(fresh)]) == 2
     assert "without the centre head" in capsys.readouterr().err
+
+
+CENTRES_D4 = SHIPPED.parent / "corners-centres-d4-synth10k"
+# its model card's figures on these 60 images (python -m experiments.make_dataset --out
+# data/fresh60-s123 --samples 60 --seed 123; python -m experiments.evaluate --model
+# corners-centres-d4-synth10k --data data/fresh60-s123 --split all)
+D4_CARD = {"tp": 77, "fp": 6, "fn": 4, "precision": 0.928, "recall": 0.951, "single": (0.005, 0.054, 0.029)}
+
+
+def test_shipped_d4_centre_unet_gives_its_cards_figures_on_a_fresh_seed(fresh, tmp_path, capsys):
+    """The pick of the shipped detectors (a fourth UNet level, 4,000 steps on data/corners10k-s3),
+    by name through experiments.evaluate at its detector.json threshold: its card's counts on the
+    60 fresh images within two gates (another machine's floating point may move a peak across
+    the threshold), its single-gate errors within 0.01 / 0.03 m / 0.02."""
+    import json
+
+    from experiments import evaluate
+    from gatejax import detectors
+    from gatejax.detectors.corners import checkpoint as cck
+
+    size = sum(p.stat().st_size for p in CENTRES_D4.rglob("*") if p.is_file())
+    assert size < 3_000_000
+    _, config, step, _ = cck.load("corners-centres-d4-synth10k")
+    assert step == 4000 and config.depth == 4 and config.centre_head == 1 and config.image_size == (160, 120)
+    assert detectors.settings_of(CENTRES_D4)["threshold"] == 0.5
+    out = tmp_path / "e.json"
+    assert evaluate.main(["--model", "corners-centres-d4-synth10k", "--data", str(fresh), "--split", "all",
+                          "--json", str(out), "--fps-frames", "1"]) == 0
+    assert "corners-centres-d4-synth10k" in capsys.readouterr().out
+    r = json.loads(out.read_text())
+    assert r["threshold"] == 0.5 and r["step"] == 4000
+    o, single = r["overall"], r["labels"]["single"]
+    for k in ("tp", "fp", "fn"):
+        assert abs(o[k] - D4_CARD[k]) <= 2, (k, o[k])
+    assert o["precision"] == pytest.approx(D4_CARD["precision"], abs=0.025)
+    assert o["recall"] == pytest.approx(D4_CARD["recall"], abs=0.025)
+    for got, want, tol in zip((single["e_c"], single["e_d"], single["e_theta"]), D4_CARD["single"], (0.01, 0.03, 0.02)):
+        assert got == pytest.approx(want, abs=tol)
