@@ -15,12 +15,21 @@ from gatejax.detectors.gatenet import fastconv
 from gatejax.detectors.gatenet import train as T
 from gatejax.training import onednn
 from gatejax.training.onednn import fused
+from tests import _fast_compile
 
 # GateNet's blocks at the 160x120 input (H, W, Cin, Cout, pool), then odd sizes
 LAYERS = [(120, 160, 3, 16, True), (60, 80, 16, 32, True), (30, 40, 32, 16, True), (15, 20, 16, 16, True),
           (7, 10, 16, 16, True), (3, 5, 16, 16, False)]
 ODD = [(37, 29, 3, 16, True), (29, 37, 5, 7, True), (9, 7, 33, 17, False), (2, 3, 1, 4, True), (5, 1, 4, 2, False),
        (3, 3, 2, 3, True)]
+
+
+@pytest.fixture(autouse=True)
+def _drawn_gatenet_init(monkeypatch):
+    """GateNet's fresh variables drawn with numpy in every test here (tests/_fast_compile.py): each
+    test compares two computations on the same weights, none the real init's values, and the init
+    is a program of seconds of CPU per configuration."""
+    _fast_compile.patch_gatenet_init_drawn(monkeypatch)
 
 
 @pytest.fixture(scope="module")
@@ -141,8 +150,9 @@ def test_whole_train_pass_equals_fastconv_on_an_odd_input(backend):
     from gatejax.detectors.gatenet import model
 
     v = model.init_variables(jax.random.PRNGKey(0), grid, (75, 45), skip_pools=skip_pools)
-    x = jax.random.uniform(jax.random.PRNGKey(1), (3, 45, 75, 3))
-    t = jax.random.normal(jax.random.PRNGKey(2), (3, *grid, 5))
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.uniform(size=(3, 45, 75, 3)), jnp.float32)
+    t = jnp.asarray(rng.standard_normal((3, *grid, 5)), jnp.float32)
 
     def grads(apply):
         def f(p):
