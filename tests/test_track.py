@@ -60,7 +60,8 @@ def test_noiseless_oracle_backprojects_to_the_true_gates():
 
 def test_track_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
-    assert track.main(["--oracle-noise", "1.0", "--laps", "1", "--out", str(out), "--table2",
+    # 25 Hz: the flight (and its programs) of the outlier and crowding tests below
+    assert track.main(["--oracle-noise", "1.0", "--laps", "1", "--rate", "25", "--out", str(out), "--table2",
                        "--trials", "1", "--no-progress"]) == 0
     report = json.loads((out / "results.json").read_text())
     s = report["summary"]
