@@ -132,8 +132,10 @@ def test_config_and_arch_carry_the_centre_head():
         CT.CornerConfig(centre_head=2)
     with pytest.raises(ValueError, match="centre_sigma_px"):
         CT.CornerConfig(centre_head=1, centre_sigma_px=0.0)
-    v = M.init_variables(jax.random.PRNGKey(0), M.Arch(1, 4, 2, 0.9, 1), (32, 24))
-    assert M.apply_eval(v, jnp.zeros((1, 24, 32, 3)), M.Arch(1, 4, 2, 0.9, 1)).shape == (1, 12, 16, 16)
+    # the traced shapes (nothing to compile: the UNet's init is a program of many seconds)
+    arch = M.Arch(1, 4, 2, 0.9, 1)
+    v = jax.eval_shape(lambda k: M.init_variables(k, arch, (32, 24)), jax.random.PRNGKey(0))
+    assert jax.eval_shape(lambda v, x: M.apply_eval(v, x, arch), v, jnp.zeros((1, 24, 32, 3))).shape == (1, 12, 16, 16)
 
 
 def drawn_batch(n, size, seed=0):
