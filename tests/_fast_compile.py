@@ -124,3 +124,45 @@ def patch_gatenet_init_drawn(patch: pytest.MonkeyPatch) -> None:
 
     _REAL_INIT.setdefault("gatenet", GM._init)
     patch.setattr(GM, "_init", _drawn_gatenet_init)
+
+
+def _drawn_corner_init(rng, dummy, arch):
+    """The corner UNet's fresh variables drawn with numpy from ``rng``'s bits, on the tree of its
+    init (``jax.eval_shape``): He-normal 3x3 kernels truncated at two standard deviations (Flax's
+    ``he_normal``), the 1x1 head's kernel normal with std 0.01, zero biases, BatchNorm at scale 1,
+    offset 0, mean 0 and variance 1 (gatejax.detectors.corners.model's initialisers)."""
+    real = _REAL_INIT["corners"]
+    try:
+        key = jax.random.key_data(rng) if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
+        bits = np.asarray(key)
+    except jax.errors.TracerArrayConversionError:  # called inside a trace (eval_shape, jit): the real one
+        return real(rng, dummy, arch)
+    shapes = jax.eval_shape(lambda r, d: real(r, d, arch), rng, dummy)
+    draws = np.random.default_rng([int(v) for v in bits.ravel()])
+
+    def draw(path, leaf):
+        name = jax.tree_util.keystr(path, simple=True, separator="/")
+        if name.endswith("conv_head/kernel"):  # normal(1e-2)
+            value = draws.standard_normal(leaf.shape) * 1e-2
+        elif name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
+            z = draws.standard_normal(leaf.shape)
+            while (out := np.abs(z) > 2.0).any():
+                z[out] = draws.standard_normal(int(out.sum()))
+            value = z * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
+        elif name.endswith(("scale", "var")):
+            value = np.ones(leaf.shape)
+        else:  # conv biases, BatchNorm offsets and means
+            value = np.zeros(leaf.shape)
+        return jax.numpy.asarray(value, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
+def patch_corner_init_drawn(patch: pytest.MonkeyPatch) -> None:
+    """The corner UNet's variable init drawn with numpy (:func:`_drawn_corner_init`: the real
+    init's distributions, nothing to compile; the default build compiles it for many seconds),
+    until ``patch`` is undone. For tests whose assertions hold for any fresh weights."""
+    from gatejax.detectors.corners import model as CM
+
+    _REAL_INIT.setdefault("corners", CM._init)
+    patch.setattr(CM, "_init", _drawn_corner_init)

@@ -14,6 +14,7 @@ from gatejax.detectors.corners import targets as TG
 from gatejax.detectors.corners import train as CT
 from gatejax.detectors.corners.loss import LossWeights, loss
 from gatejax.detectors.gatenet import train as T
+from tests import _fast_compile
 
 SIZE = (160, 120)
 targets = jax.jit(TG.targets, static_argnums=(3, 4))  # eager dispatch of every op is slow
@@ -204,9 +205,11 @@ def drawn_batch(n, size, seed=0):
             "mask": np.ones((n, 1), bool)}
 
 
-def test_tiny_overfit_loss_falls_and_the_gates_decode():
+def test_tiny_overfit_loss_falls_and_the_gates_decode(monkeypatch):
     """Four drawn gates, 40 Adam steps at the paper rate: the loss falls by more than 10x and
-    the eval-mode outputs decode into the four gates within a pixel."""
+    the eval-mode outputs decode into the four gates within a pixel. (Fresh weights drawn with numpy,
+    tests/_fast_compile.py: the UNet's init is a program of many seconds to compile.)"""
+    _fast_compile.patch_corner_init_drawn(monkeypatch)
     size = (48, 40)
     cfg = CT.CornerConfig(depth=2, width=8, stride=2, image_size=size, sigma_px=1.5, paf_width_px=2.0,
                           train=T.TrainConfig(learning_rate=1e-2, batch_size=4, flip_prob=0.0, weight_decay=0.0))
