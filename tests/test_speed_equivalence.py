@@ -10,19 +10,32 @@ import pytest
 from gatejax.detectors.gatenet import fastconv as F
 from gatejax.detectors.gatenet import model
 from gatejax.detectors.gatenet import train as T
+from tests import _fast_compile
 
 GRID = (3, 4)
 
 
+@pytest.fixture(autouse=True)
+def _drawn_gatenet_init(monkeypatch):
+    """GateNet's fresh variables drawn with numpy in every test here (tests/_fast_compile.py): each
+    test compares two computations on the same weights, none the real init's values, and the init
+    is a program of seconds of CPU to compile."""
+    _fast_compile.patch_gatenet_init_drawn(monkeypatch)
+
+
 @pytest.fixture(scope="module")
 def setup():
-    # A small input keeps the test fast; 5 poolings need at least 32x32.
+    # A small input keeps the test fast; 5 poolings need at least 32x32. The init drawn with
+    # numpy (the module-scoped fixture runs before the autouse patch: patched here for itself)
+    patch = pytest.MonkeyPatch()
+    _fast_compile.patch_gatenet_init_drawn(patch)
     v = model.init_variables(jax.random.PRNGKey(0), GRID, (64, 48))
-    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(1), 3)
-    x = jax.random.uniform(k1, (8, 48, 64, 3))
-    target = jax.random.normal(k2, (8, *GRID, 5))
+    patch.undo()
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.uniform(size=(8, 48, 64, 3)), jnp.float32)
+    target = jnp.asarray(rng.standard_normal((8, *GRID, 5)), jnp.float32)
     # non-trivial running statistics and BN affine parameters
-    stats = jax.tree_util.tree_map(lambda s: s + 0.1 * jax.random.uniform(k3, s.shape), v["batch_stats"])
+    stats = jax.tree_util.tree_map(lambda s: s + 0.1 * jnp.asarray(rng.uniform(size=s.shape), s.dtype), v["batch_stats"])
     params = jax.tree_util.tree_map(lambda p: p * 1.3 + 0.05, v["params"])
     return {"params": params, "batch_stats": stats}, x, target
 
