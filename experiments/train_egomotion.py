@@ -4,6 +4,8 @@
         [--data DIR[,DIR...] | --train-tracks eight-train,oval --train-seeds 0,1]
         [--input-size 224 --width 1.0 --grey-only] [--canny-low 250 --canny-high 300]
         [--lr 0.01 --batch-size 8 --seed 0] [--checkpoint-every 100] [--keep-every N] [--force]
+        [--segment-length K --loss-segment W] [--init-from RUN_OR_CHECKPOINT]
+        [--lr-boundaries STEP[,STEP...] --lr-multipliers M[,M...]]
 
 Without --data, the default training sequence (the eight-train figure-eight, 5 laps at
 racing speed, 320x240 fisheye frames, 1,118 frames) is rendered once into
@@ -22,6 +24,13 @@ constant: the weights of a fresh run of that many steps); other arguments or dat
 existing --out are an error naming what differs (--force starts over). --keep-every N keeps the
 inference checkpoint of every N-th step in OUT/kept/<step> (snapshots for
 experiments.average_egomotion; evaluate_egomotion --checkpoint OUT/kept/<step> reads one).
+Beyond the paper: --segment-length K makes each batch batch-size / K windows of K
+consecutive stacks of one sequence, and --loss-segment W adds W times the drift Eq. 2
+accumulates over a window (the norm of the sum of the world-frame errors, divided by K) to
+Eq. 3; --init-from starts from another run's or a shipped model's weights and BatchNorm
+statistics (the same network: --input-size, --width, --grey-only as it was trained with; a
+fresh Adam state, step 0); --lr-boundaries / --lr-multipliers make the rate --lr times the
+j-th multiplier from the j-th step on. All are recorded in OUT/config.json.
 TensorBoard: tensorboard --logdir OUT/tb.
 """
 
@@ -72,6 +81,26 @@ def seeds(text: str) -> list[int]:
     return out
 
 
+def steps_list(text: str) -> list[int]:
+    try:
+        out = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated steps such as 2000,3000, got {text!r}") from None
+    if any(v < 1 for v in out) or any(b <= a for a, b in zip(out, out[1:])):
+        raise argparse.ArgumentTypeError(f"steps must be >= 1 and increasing, got {text!r}")
+    return out
+
+
+def multipliers(text: str) -> list[float]:
+    try:
+        out = [float(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers such as 0.1,0.01, got {text!r}") from None
+    if not all(v > 0 and v != float("inf") for v in out):
+        raise argparse.ArgumentTypeError(f"multipliers must be positive, got {text!r}")
+    return out
+
+
 def train_tracks() -> list[str]:
     """The tracks one may train on: every track but the evaluation one."""
     from gatejax.egomotion import sequences as S
@@ -111,6 +140,21 @@ def build_parser() -> cli.Parser:
                     help=f"Adam's learning rate (default {d.learning_rate})")
     ap.add_argument("--batch-size", type=int, default=d.batch_size, help=f"(default {d.batch_size})")
     ap.add_argument("--seed", type=int, default=d.seed, help="initial weights and batch order (default 0)")
+    ap.add_argument("--segment-length", type=int, default=d.segment_length, metavar="K",
+                    help="batches of batch-size / K windows of K consecutive stacks of one sequence (default 1: "
+                         "shuffled stacks, the paper's; batch-size must be a multiple of K)")
+    ap.add_argument("--loss-segment", type=float, default=d.loss_segment, metavar="W",
+                    help="weight of the segment term beside Eq. 3: the mean over the windows of "
+                         "||sum_k R(q_k-1)(x_hat_k - x_k)|| / K, Eq. 2's drift over a window (needs K > 1; default 0)")
+    ap.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
+                    help="start from the weights and BatchNorm statistics of this run folder or checkpoint (e.g. "
+                         "checkpoints/egomotion-128-w05-eight), fresh Adam state; the same network (default: "
+                         "fresh weights from --seed)")
+    ap.add_argument("--lr-boundaries", type=steps_list, default=[], metavar="STEP[,STEP...]",
+                    help="steps from which the rate is --lr times the matching --lr-multipliers (default: none, "
+                         "the constant rate)")
+    ap.add_argument("--lr-multipliers", type=multipliers, default=[], metavar="M[,M...]",
+                    help="one per boundary, relative to --lr (e.g. 0.1,0.01)")
     ap.add_argument("--checkpoint-every", type=int, default=100,
                     help="resume checkpoint every this many steps (default 100)")
     ap.add_argument("--keep-every", type=int, default=None, metavar="N",
@@ -130,7 +174,9 @@ def config_from_args(args):
     try:
         return EgoConfig(input_size=args.input_size, canny_low=args.canny_low, canny_high=args.canny_high,
                          width=args.width, edge_stream=not args.grey_only, learning_rate=args.lr,
-                         batch_size=args.batch_size, seed=args.seed)
+                         batch_size=args.batch_size, seed=args.seed, segment_length=args.segment_length,
+                         loss_segment=args.loss_segment, lr_boundaries=tuple(args.lr_boundaries),
+                         lr_multipliers=tuple(args.lr_multipliers), init_from=args.init_from)
     except ValueError as e:
         raise cli.UsageError(str(e)) from None
 

@@ -7,7 +7,10 @@ the last two frames of a stack of 6 grey frames and a stack of their Canny edges
   Eq. 2 (integration), the grey / Canny stacks and the four patches of each input;
 * :mod:`~gatejax.egomotion.model` -- the network (two inception branches, fusion, three
   inception modules, MLP 1024, output 3);
-* :mod:`~gatejax.egomotion.train` -- config, state, Eq. 3 (the loss) and the jitted steps;
+* :mod:`~gatejax.egomotion.samples` -- the training stacks of one or several sequences and
+  their batches (shuffled stacks, or windows of consecutive stacks);
+* :mod:`~gatejax.egomotion.train` -- config, state, Eq. 3 (the loss), the segment drift and
+  the jitted steps;
 * :mod:`~gatejax.egomotion.metrics` -- t_rel (relative translation error over segments)
   and the RMSE of the integrated trajectory;
 * :mod:`~gatejax.egomotion.driver` -- the training loop (checkpoints, resume, TensorBoard)

@@ -7,18 +7,20 @@ Layout of a run folder::
                                     meta: the run's settings, loss history, data, wall time
     OUT/model/<step>/{state,meta}   the inference checkpoint written at the end (weights and statistics)
     OUT/kept/<step>/<step>/...      ``keep_every``'s inference checkpoints, each in a folder of its own
-    OUT/tb/                         TensorBoard event files (tensorboardX): loss and gradient norm
+    OUT/tb/                         TensorBoard event files (tensorboardX): losses, gradient norm, rate
     OUT/config.json                 the EgoConfig of the run
     OUT/results.json                history, wall time, parameter count, the load average while it trained
 
 Training is step-limited and deterministic: the batch order depends only on ``(seed,
-epoch)`` (:func:`gatejax.data.batching.batches`) and nothing is random in a step, so a run
+epoch)`` (:func:`gatejax.egomotion.samples.batches`) and nothing is random in a step, so a run
 killed and started again with the same settings (config, steps, data) continues from
 ``OUT/latest`` to the uninterrupted run's weights; other settings are refused
-(:class:`ResumeError`, naming what differs). The learning rate is constant, so ``steps`` is no
-part of the trajectory: a run of N steps (finished or not) started again with ``steps`` M > N
-goes on to M, to the weights of a fresh M-step run (fewer steps than it has trained are
-refused). One process trains into a folder at a time (:class:`gatejax.training.storage.RunLock`).
+(:class:`ResumeError`, naming what differs). The learning rate is a function of the step
+alone (constant, or a schedule of fixed steps), so ``steps`` is no part of the trajectory: a
+run of N steps (finished or not) started again with ``steps`` M > N goes on to M, to the
+weights of a fresh M-step run (fewer steps than it has trained are refused). A config with
+``init_from`` starts from that run's weights and statistics (:func:`initial_state`). One
+process trains into a folder at a time (:class:`gatejax.training.storage.RunLock`).
 
 :func:`evaluate` runs the pipeline frame by frame as a camera would feed it (resize, Canny,
 the two stacks, the network at batch 1), timing each part of each frame (medians over the
@@ -34,7 +36,6 @@ import itertools
 import json
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -43,11 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from gatejax.training.storage import CheckpointError, RunLock, checkpoints, clean_json, resolve, restore_tree, save_tree
-from gatejax.data import batching
 from gatejax.egomotion import metrics as EM
 from gatejax.egomotion import model as M
+from gatejax.egomotion import samples as SA
 from gatejax.egomotion import sequences as S
 from gatejax.egomotion import train as ET
+from gatejax.egomotion.samples import Samples, batch_of, concat_samples, make_samples  # noqa: F401 - re-exported
 
 Log = Callable[[str], None]
 LOG_EVERY = 10
@@ -60,62 +62,6 @@ class ResumeError(CheckpointError):
 
 
 # ----------------------------------------------------------------------------- data
-
-
-@dataclass
-class Samples:
-    """The preprocessed frames of one sequence, or of several end to end
-    (:func:`concat_samples`), and Eq. 1's targets."""
-
-    grey: np.ndarray  # (T, S, S) uint8
-    edges: np.ndarray  # (T, S, S) uint8
-    target_m: np.ndarray  # (T - 1, 3) float32: row i - 1 is p^c_i (NaN at a sequence's first frame)
-    starts: tuple[int, ...] = (0,)  # the first frame of each sequence
-
-    @property
-    def ends(self) -> np.ndarray:
-        """The frames a full stack ends at: ``start + STACK - 1 .. stop - 1`` of each sequence
-        (no stack spans two)."""
-        stops = (*self.starts[1:], len(self.grey))
-        return np.concatenate([np.arange(a + S.STACK - 1, b) for a, b in zip(self.starts, stops)])
-
-    @property
-    def fingerprint(self) -> str:
-        h = hashlib.sha256()
-        for a in (self.grey, self.edges, self.target_m):
-            h.update(str(a.shape).encode())
-            h.update(np.ascontiguousarray(a).tobytes())
-        if self.starts != (0,):
-            h.update(f"starts {list(self.starts)}".encode())
-        return h.hexdigest()[:16]
-
-
-def concat_samples(parts: list[Samples]) -> Samples:
-    """One :class:`Samples` of several sequences' end to end (one of them: itself)."""
-    if not parts:
-        raise ValueError("no sequences to train on")
-    if len(parts) == 1:
-        return parts[0]
-    gap = np.full((1, 3), np.nan, np.float32)  # the target of a first frame, which no stack ends at
-    offsets = np.cumsum([0, *(len(p.grey) for p in parts[:-1])])
-    starts = tuple(int(o + a) for o, p in zip(offsets, parts) for a in p.starts)
-    target = np.concatenate([x for p in parts for x in (gap, p.target_m)][1:])
-    return Samples(np.concatenate([p.grey for p in parts]), np.concatenate([p.edges for p in parts]), target, starts)
-
-
-def make_samples(seq: S.Sequence, config: ET.EgoConfig) -> Samples:
-    """:func:`gatejax.egomotion.sequences.preprocess` of the sequence's frames at the
-    config's size and thresholds, and its Eq. 1 targets."""
-    if seq.frames is None or len(seq.frames) < S.STACK:
-        raise ValueError(f"a sequence needs at least {S.STACK} frames for one stack")
-    grey, edges = S.preprocess(seq.frames, config.input_size, config.canny_low, config.canny_high)
-    return Samples(grey, edges, seq.relative_translations().astype(np.float32))
-
-
-def batch_of(samples: Samples, ends: np.ndarray) -> dict[str, np.ndarray]:
-    """The batch (:data:`gatejax.egomotion.train.BATCH_KEYS`) of the stacks ending at ``ends``."""
-    return {"grey": S.stacks(samples.grey, ends), "edges": S.stacks(samples.edges, ends),
-            "target_m": samples.target_m[np.asarray(ends) - 1]}
 
 
 def read_sequence(root: str | Path) -> S.Sequence:
@@ -195,27 +141,51 @@ def restore_training(directory: Path) -> tuple[ET.EgoState, dict[str, Any]]:
     meta = _read_meta(found[-1])
     config = _config(meta, found[-1])
     tree, _ = restore_tree(found[-1], _tree(ET.abstract_state(config)))
-    state = ET.EgoState(tree["step"], tree["params"], tree["batch_stats"], tree["opt_state"],
-                        jnp.asarray(config.learning_rate, jnp.float32), config.arch)
-    return state, meta
+    return ET.make_state(config, tree["step"], tree["params"], tree["batch_stats"], tree["opt_state"]), meta
+
+
+def initial_state(config: ET.EgoConfig) -> tuple[ET.EgoState, dict[str, Any] | None]:
+    """``(state, init)``: :func:`gatejax.egomotion.train.create_state` of ``config``; with
+    ``config.init_from``, of the weights and BatchNorm statistics that :func:`load` reads there
+    (a fresh Adam state, step 0), and ``init`` records them (path, steps, config, data
+    fingerprint, a fingerprint of the variables). CheckpointError when that network's
+    architecture is not the config's."""
+    if config.init_from is None:
+        return ET.create_state(config), None
+    step_dir = _step_dir(resolve(config.init_from))
+    meta = _read_meta(step_dir)
+    source = _config(meta, step_dir)
+    if source.arch != config.arch:  # before the weights are read
+        diff = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in zip(source.arch._fields, source.arch, config.arch)
+                         if a != b)
+        raise CheckpointError(f"init_from {config.init_from} is another network ({diff}): train with its "
+                              f"input size, width, streams and BatchNorm momentum")
+    variables, _, _ = load(step_dir)
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(variables):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    init = {"path": str(config.init_from), "steps": meta.get("steps"), "config": source.to_dict(),
+            "data_fingerprint": meta.get("data_fingerprint"), "variables_fingerprint": h.hexdigest()[:16]}
+    return ET.create_state(config, variables), init
+
+
+def _step_dir(path: Path) -> Path:
+    """The step folder :func:`load` reads in ``path``."""
+    for candidate in (path / MODEL, path / LATEST, path):
+        if candidate.name.isdigit() and (candidate / "state").is_dir():
+            return candidate
+        found = checkpoints(candidate) if candidate.is_dir() else []
+        if found:
+            return found[-1]
+    raise CheckpointError(f"no ego-motion checkpoint in {path} (expected {path}/{MODEL}/<step> or "
+                          f"{path}/{LATEST}/<step>)")
 
 
 def load(path: str | Path) -> tuple[dict[str, Any], ET.EgoConfig, dict[str, Any]]:
     """``(variables, config, meta)`` of a run folder (its ``model``, else its ``latest``
     checkpoint), a folder of steps or a step folder; a shipped model's name works too
     (:func:`gatejax.training.storage.resolve`)."""
-    path = resolve(path)
-    for candidate in (path / MODEL, path / LATEST, path):
-        if candidate.name.isdigit() and (candidate / "state").is_dir():
-            step_dir = candidate
-            break
-        found = checkpoints(candidate) if candidate.is_dir() else []
-        if found:
-            step_dir = found[-1]
-            break
-    else:
-        raise CheckpointError(f"no ego-motion checkpoint in {path} (expected {path}/{MODEL}/<step> or "
-                              f"{path}/{LATEST}/<step>)")
+    step_dir = _step_dir(resolve(path))
     meta = _read_meta(step_dir)
     config = _config(meta, step_dir)
     fresh = ET.abstract_state(config)
@@ -244,15 +214,16 @@ def differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
 def _resume(out: Path, settings: dict[str, Any]):
     """The run in ``out`` (``(None, None)`` without one), extended to ``settings["steps"]`` when
     that is more than it has (module docstring)."""
-    if not checkpoints(out / LATEST):
+    found = checkpoints(out / LATEST)
+    if not found:
         return None, None
-    state, meta = restore_training(out / LATEST)
-    old = dict(meta.get("settings", {}))
+    old = dict(_read_meta(found[-1]).get("settings", {}))  # compared before the weights are read
     diff = differences({k: v for k, v in old.items() if k != "steps"},
                        {k: v for k, v in settings.items() if k != "steps"})
     if diff:
         raise ResumeError(f"{out} holds a run with other settings or data ({'; '.join(diff)}); rerun with the same "
                           "arguments, or use another --out, or --force to start over")
+    state, meta = restore_training(out / LATEST)
     steps, done = int(settings["steps"]), int(state.step)
     if steps < done:
         raise ResumeError(f"{out} holds a run already {done} steps long; --steps {steps} would need fewer: use "
@@ -296,9 +267,10 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
     from tqdm import tqdm
 
     ends = samples.ends
-    steps_per_epoch = batching.num_batches(len(ends), config.batch_size)
+    steps_per_epoch = SA.steps_per_epoch(samples, config.batch_size, config.segment_length)
     if steps_per_epoch < 1:
-        raise ValueError(f"batch size {config.batch_size} is larger than the sequence's {len(ends)} stacks")
+        raise ValueError(f"batch size {config.batch_size} is larger than the sequence's {len(ends)} stacks"
+                         + (f" (in windows of {config.segment_length})" if config.segment_length > 1 else ""))
     if steps < 1 or checkpoint_every < 1 or (keep_every is not None and keep_every < 1):
         raise ValueError(f"steps, checkpoint_every and keep_every must be >= 1, got {steps}, {checkpoint_every} and "
                          f"{keep_every}")
@@ -309,16 +281,16 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
     if meta is not None and meta.get("finished"):
         log(f"{out}: run already finished ({steps} steps)")
         return json.loads((out / "results.json").read_text())
-    (out / "config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
     if state is None:
-        state = ET.create_state(config)
-        meta = {"format": TRAIN_FORMAT, "config": config.to_dict(), "settings": settings, "data": data,
+        state, init = initial_state(config)
+        meta = {"format": TRAIN_FORMAT, "config": config.to_dict(), "settings": settings, "data": data, "init": init,
                 "target_mean_m": samples.target_m[ends - 1].mean(0).tolist(),
                 "stacks": int(len(ends)), "steps_per_epoch": steps_per_epoch, "history": [], "window": [],
                 "wall_s": 0.0, "segments": [], "finished": False,
                 "param_count": M.param_count(state.params)}
     else:
         log(f"resuming {out} at step {int(state.step)} of {steps}")
+    (out / "config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
     state = jax.device_put(state, jax.devices()[0])  # a restored state too: committed, one compile per run
     step = step0 = int(state.step)
     segment = {"from_step": step, "load_start": os.getloadavg()[0]}
@@ -348,7 +320,8 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
     try:
         while step < steps:
             epoch, done = divmod(step, steps_per_epoch)
-            for idx in itertools.islice(batching.batches(len(ends), config.batch_size, config.seed, epoch), done, None):
+            order = SA.batches(samples, config.batch_size, config.segment_length, config.seed, epoch)
+            for idx in itertools.islice(order, done, None):
                 state, m = ET.train_step(state, batch_of(samples, ends[idx]))
                 window.append({k: float(v) for k, v in m.items()})
                 step += 1
@@ -361,7 +334,8 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
                         writer.add_scalar(f"train/{k}", v, step)
                     bar.set_postfix(loss=f"{mean['loss']:.4f}", refresh=False)
                     if not progress:
-                        log(f"step {step}/{steps}: loss {mean['loss']:.4f} m  "
+                        drift = f"segment {mean['loss_segment']:.4f} m  " if "loss_segment" in mean else ""
+                        log(f"step {step}/{steps}: loss {mean['loss']:.4f} m  {drift}"
                             f"{(step - step0) / (time.perf_counter() - t0):.2f} steps/s")
                 if keep_every is not None and step % keep_every == 0:
                     inference(out / KEPT / str(step))
@@ -377,6 +351,7 @@ def _train(config, samples, out, steps, checkpoint_every, log, progress, force, 
     clock()
     inference(out / MODEL)
     result = {"config": config.to_dict(), "steps": steps, "data": data, "data_fingerprint": samples.fingerprint,
+              **({"init": meta["init"]} if meta.get("init") else {}),
               "stacks": meta["stacks"], "param_count": meta["param_count"], "history": meta["history"],
               "wall_s": meta["wall_s"], "segments": meta["segments"], "devices": [str(d) for d in jax.devices()]}
     (out / "results.json").write_text(json.dumps(clean_json(result), indent=1) + "\n")
@@ -392,7 +367,8 @@ def time_train_step(config: ET.EgoConfig, steps: int = 10, seed: int = 0) -> dic
     rng = np.random.default_rng(seed)
     shape = M.input_shape(config.arch, config.batch_size)
     batch = {"grey": rng.integers(0, 256, shape, np.uint8), "edges": (rng.random(shape) < 0.05).astype(np.uint8) * 255,
-             "target_m": rng.normal(0.0, 0.2, (config.batch_size, 3)).astype(np.float32)}
+             "target_m": rng.normal(0.0, 0.2, (config.batch_size, 3)).astype(np.float32),
+             "rot_w": np.tile(np.eye(3, dtype=np.float32), (config.batch_size, 1, 1))}
     state = ET.create_state(config)
     params = M.param_count(state.params)
     t0 = time.perf_counter()
