@@ -11,8 +11,17 @@ from gatejax.data import splits
 from gatejax.detectors.gatenet import checkpoint as ck
 from gatejax.detectors.gatenet import driver
 from gatejax.detectors.gatenet import train as T
+from tests import _fast_compile
 
 QUIET = dict(progress=False, log=lambda s: None)
+
+
+@pytest.fixture(autouse=True)
+def _drawn_gatenet_init(monkeypatch):
+    """GateNet's fresh variables drawn with numpy in every test here (tests/_fast_compile.py): the
+    init's distributions from the seed's bits, nothing to compile (the init is a program of ~7 s of
+    CPU per grid); every comparison here is between runs and checkpoints of this process."""
+    _fast_compile.patch_gatenet_init_drawn(monkeypatch)
 
 
 @pytest.fixture(scope="module")
