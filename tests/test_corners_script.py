@@ -23,9 +23,11 @@ SIZE = (64, 48)
 @pytest.fixture(scope="module", autouse=True)
 def fast_build():
     """The corner programs of this file in the faster-compiling build (tests/_fast_compile.py): its
-    tests compare runs and checkpoints of this process only."""
+    tests compare runs and checkpoints of this process only; fresh weights drawn with numpy (no
+    init to compile per architecture and input size)."""
     patch = pytest.MonkeyPatch()
     _fast_compile.patch_corners(patch)
+    _fast_compile.patch_corner_init_drawn(patch)
     yield
     patch.undo()
 

@@ -176,6 +176,7 @@ def test_a_corner_run_interrupted_while_rewriting_its_last_step_resumes(tmp_path
     from gatejax.detectors.corners import driver
 
     _fast_compile.patch_corners(monkeypatch)
+    _fast_compile.patch_corner_init_drawn(monkeypatch)  # as tests/test_corners_script.py
     root = tmp_path_factory.getbasetemp() / "tiny-corners-64x48"
     if not (root / "test-indices.npy").exists():
         synthetic.generate_dataset(root, samples=24, seed=5, size=(64, 48), workers=1, progress=False)

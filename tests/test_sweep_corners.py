@@ -28,6 +28,7 @@ def fast_build():
     tests compare runs of this process only."""
     patch = pytest.MonkeyPatch()
     _fast_compile.patch_corners(patch)
+    _fast_compile.patch_corner_init_drawn(patch)  # fresh weights drawn with numpy: no init to compile
     yield
     patch.undo()
 
