@@ -9,8 +9,17 @@ import pytest
 
 from gatejax.detectors.gatenet import encoding, model
 from gatejax.detectors.gatenet import train as T
+from tests import _fast_compile
 
 SIZE = (80, 60)  # (W, H): a small input keeps compilation and steps cheap
+
+
+@pytest.fixture(autouse=True)
+def _drawn_gatenet_init(monkeypatch):
+    """GateNet's fresh variables drawn with numpy in every test here (tests/_fast_compile.py): the
+    init's distributions from the seed's bits, nothing to compile (the init is a program of ~7 s of
+    CPU per grid); no test here compares with the real init's values or another process."""
+    _fast_compile.patch_gatenet_init_drawn(monkeypatch)
 
 
 def fake_arrays(n, size=SIZE, gates=3, seed=0):
