@@ -23,6 +23,15 @@ from tests import _fast_compile
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def _drawn_gatenet_init(monkeypatch):
+    """GateNet's fresh variables drawn with numpy in every test here (tests/_fast_compile.py): the
+    init's distributions from the seed's bits, nothing to compile per grid; every comparison here
+    is between runs of this process (the strategies' test keeps the real init: its level-1 build,
+    _fast_strategies, wraps this one and traces the real init)."""
+    _fast_compile.patch_gatenet_init_drawn(monkeypatch)
+
+
 def _spec(**kw):
     spec = sweep.merge(dict(sweep.DEFAULTS), {})
     return sweep.merge(spec, kw)
