@@ -42,6 +42,35 @@ def test_the_renderers_corners_give_its_centre_distance_and_yaw(rendered):
     assert np.abs(q2["distance_m"] - ds.distance_m[whole]).max() > 1e-3
 
 
+def test_the_solvers_run_on_one_shape_whatever_the_number_of_gates(rendered, monkeypatch):
+    """Few gates or many, four corners or three: each solver is called on chunks of the one
+    padded size (one program each, seconds of CPU to compile), and a gate's answer among 70 is
+    its answer alone."""
+    ds = rendered
+    corners = np.concatenate([ds.corners_px[ds.mask & ds.corner_visible.all(-1)]] * 4)[:70]
+    present = np.ones(corners.shape[:2], bool)
+    present[1::2, 3] = False  # every other gate on three corners: the upright solver too
+    rows = {"solve": [], "upright": []}
+
+    def recorded(name, fn):
+        def call(*args):
+            rows[name].append(np.shape(args[1 if name == "solve" else 2])[0])
+            return fn(*args)
+        return call
+
+    monkeypatch.setattr(cg, "_solve_batch", recorded("solve", cg._solve_batch))
+    monkeypatch.setattr(cg, "_upright_batch", recorded("upright", cg._upright_batch))
+    with jax.enable_x64(True):
+        many = cg.quantities(ds.camera, corners, present=present)
+        few = cg.quantities(ds.camera, corners[:5], present=present[:5])
+    assert set(rows["solve"]) == set(rows["upright"]) == {cg._SMALL}
+    # 35 gates of each kind padded to 64, then the five's three and two to 8
+    assert len(rows["solve"]) == len(rows["upright"]) == 64 // cg._SMALL + 1
+    assert many["ok"].mean() > 0.9
+    for k in many:
+        np.testing.assert_allclose(few[k], many[k][:5], rtol=1e-9, atol=1e-9, err_msg=k)
+
+
 def test_grid_follows_the_encoders_cell_rule(rendered):
     """grid() of the true labels is encoding.encode's target (nearest gate wins a cell)."""
     ds = rendered

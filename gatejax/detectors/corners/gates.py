@@ -44,7 +44,9 @@ GATE_FRAME_CORNERS = (GATE_INNER_M / 2) * np.array(
     [[0.0, 1.0, 1.0], [0.0, -1.0, 1.0], [0.0, -1.0, -1.0], [0.0, 1.0, -1.0]])
 
 
-# the solvers' batch sizes: a few gates, or chunks of many, so that each compiles twice at most
+# the padded sizes: a few gates, or a multiple of _CHUNK for many; the solvers run on _SMALL rows at a
+# time, so each compiles once (a solver's program takes seconds of CPU to compile whatever its rows;
+# eight chunks of 8 gates run in milliseconds, like one chunk of 64)
 _SMALL, _CHUNK = 8, 64
 
 
@@ -63,9 +65,9 @@ def _pad(x: Any, size: int) -> np.ndarray:
 
 def _batched(fn, n: int, *args):
     """``fn(*args)`` over their first axis of ``n`` rows, padded to :func:`_bucket` and run in
-    chunks of :data:`_CHUNK` (arguments that are not per-row pass as ``(value,)``); numpy out."""
+    chunks of :data:`_SMALL` (arguments that are not per-row pass as ``(value,)``); numpy out."""
     size = _bucket(n)
-    step = min(size, _CHUNK)
+    step = _SMALL
     rows = [_pad(a, size) if not isinstance(a, tuple) else a for a in args]
     parts = [fn(*[a[0] if isinstance(a, tuple) else a[s:s + step] for a in rows]) for s in range(0, size, step)]
     return jax.tree_util.tree_map(lambda *v: np.concatenate([np.asarray(x) for x in v])[:n], *parts)
@@ -80,7 +82,7 @@ _solve_batch = jax.jit(jax.vmap(_solve_one, in_axes=(None, 0)))
 
 
 def _solve(camera: fisheye.Camera, corners_px: jax.Array) -> pnp.PnPResult:
-    # two programs (a few gates, a chunk of many), the camera an argument: shared by every call
+    # one program (chunks of _SMALL gates), the camera an argument: shared by every call
     return _batched(_solve_batch, corners_px.shape[0], (camera,), corners_px)
 
 
