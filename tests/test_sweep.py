@@ -336,3 +336,27 @@ def test_conclusions_tell_differences_beyond_the_seed_spread_from_noise():
     one = conclusions([r for r in results if r["seed"] == 0])
     assert all(one["rows"][0][k]["beyond"] is None for k in ("e_c", "e_theta"))
     assert "one seed" in format_conclusions(one) and "**" not in format_conclusions(one)
+
+
+def test_hparams_file_never_replaces_the_training_log_opened_in_the_same_second(tmp_path, monkeypatch):
+    """A writer's event file is named by the second it opens in and the host: a short run's
+    training writer and the sweep's HParams writer opened in the same second wrote the same
+    file, and the second replaced the training scalars (seen once in a full suite run)."""
+    import time
+
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboardX import SummaryWriter
+
+    from gatejax.detectors.gatenet import sweep as gsweep
+
+    monkeypatch.setattr(time, "time", lambda: 1_797_945_404.25)  # both writers in one second
+    run_dir = tmp_path / "run"
+    with SummaryWriter(str(run_dir / "tb")) as w:
+        w.add_scalar("train/loss", 1.5, 1)
+    gsweep.log_hparams(run_dir, {"values": {"lambda_coord": 5.0}, "seed": 0},
+                       {"overall": {k: 0.5 for k in gsweep.METRIC_KEYS}})
+    monkeypatch.undo()
+    files = sorted((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert len(files) == 2  # TensorBoard's own loader: the training scalar and the HParams, each in a file
+    tags = [{v.tag for e in EventFileLoader(str(f)).Load() for v in e.summary.value} for f in files]
+    assert "train/loss" in tags[0] and "_hparams_/experiment" in tags[1] and "hparam/e_c" in tags[1]

@@ -55,12 +55,19 @@ def gatenet_options() -> dict[str, str]:
 
 def log_hparams(run_dir: Path, run: dict[str, Any], result: dict[str, Any]) -> None:
     from tensorboardX import SummaryWriter
+    from tensorboardX.summary import hparams as hparams_summaries
 
     hparams = {**run["values"], "seed": run["seed"]}
     metric = {f"hparam/{k}": float(result["overall"][k]) for k in METRIC_KEYS
               if result["overall"][k] is not None and math.isfinite(result["overall"][k])}
-    with SummaryWriter(str(run_dir / "tb")) as writer:
-        writer.add_hparams(hparams, metric, name=".")
+    # what SummaryWriter.add_hparams(name=".") writes, in a file of its own name: a writer's
+    # file is named by the second it opens in, and add_hparams' inner writer, opening in the
+    # training writer's second in a short run, replaced the training log
+    with SummaryWriter(str(run_dir / "tb"), filename_suffix=".hparams") as writer:
+        for summary in hparams_summaries(hparams, metric):
+            writer.file_writer.add_summary(summary)
+        for tag, value in metric.items():
+            writer.add_scalar(tag, value)
 
 
 def score(run: dict[str, Any], run_dir: Path, data, strategy: str, meta: dict[str, Any]) -> dict[str, Any]:
