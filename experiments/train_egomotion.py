@@ -71,31 +71,31 @@ def names(text: str) -> list[str]:
     return out
 
 
-def seeds(text: str) -> list[int]:
+def comma_list(text: str, convert, example: str) -> list:
+    """``text`` split at commas, each part through ``convert``; ``example`` names the expected
+    parts in the one-line error (argparse type helpers below)."""
     try:
-        out = [int(part) for part in text.split(",")]
+        return [convert(part) for part in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,1, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated {example}, got {text!r}") from None
+
+
+def seeds(text: str) -> list[int]:
+    out = comma_list(text, int, "integers such as 0,1")
     if any(v < 0 for v in out) or len(set(out)) < len(out):
         raise argparse.ArgumentTypeError(f"seeds must be >= 0 and distinct, got {text!r}")
     return out
 
 
 def steps_list(text: str) -> list[int]:
-    try:
-        out = [int(part) for part in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated steps such as 2000,3000, got {text!r}") from None
+    out = comma_list(text, int, "steps such as 2000,3000")
     if any(v < 1 for v in out) or any(b <= a for a, b in zip(out, out[1:])):
         raise argparse.ArgumentTypeError(f"steps must be >= 1 and increasing, got {text!r}")
     return out
 
 
 def multipliers(text: str) -> list[float]:
-    try:
-        out = [float(part) for part in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers such as 0.1,0.01, got {text!r}") from None
+    out = comma_list(text, float, "numbers such as 0.1,0.01")
     if not all(v > 0 and v != float("inf") for v in out):
         raise argparse.ArgumentTypeError(f"multipliers must be positive, got {text!r}")
     return out
