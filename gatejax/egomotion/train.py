@@ -163,12 +163,13 @@ def abstract_state(config: EgoConfig) -> EgoState:
 def scheduled_rate(learning_rate, step, schedule: tuple[tuple[int, float], ...] = ()):
     """The rate of the update from ``step`` to ``step + 1``: ``learning_rate`` times the
     multiplier of the last boundary ``<= step`` of ``schedule`` ``((boundary, multiplier),
-    ...)`` (increasing boundaries), 1 before the first (optax's ``piecewise_constant_schedule``
-    with the multipliers taken relative to the base rate, not to the previous one)."""
-    rate = learning_rate
-    for boundary, multiplier in schedule:
-        rate = jnp.where(step >= boundary, learning_rate * multiplier, rate)
-    return rate
+    ...)`` (increasing boundaries), 1 before the first: optax's ``piecewise_constant_schedule``,
+    whose scales are relative to the previous rate, with the multipliers relative to the base."""
+    if not schedule:
+        return learning_rate
+    previous = (1.0,) + tuple(m for _, m in schedule[:-1])
+    scales = {int(b): m / p for (b, m), p in zip(schedule, previous)}
+    return learning_rate * optax.piecewise_constant_schedule(1.0, scales)(step)
 
 
 def loss(pred_m: jax.Array, target_m: jax.Array) -> jax.Array:
