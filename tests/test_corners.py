@@ -116,6 +116,25 @@ def test_decoding_targets_recovers_the_corners_and_the_gates_exactly(stride):
     assert counts["corner_error_mean_px"] < 2e-3 and counts["corners_matched"] == 11
 
 
+def _upsample_by_pad(x, shape):
+    """The decoder's upsampling as first written: repeat, crop, ``jnp.pad(mode="edge")``."""
+    x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)[:, : shape[0], : shape[1]]
+    return jnp.pad(x, ((0, 0), (0, shape[0] - x.shape[1]), (0, shape[1] - x.shape[2]), (0, 0)), mode="edge")
+
+
+@pytest.mark.parametrize("shape", [(10, 14), (11, 15), (12, 14), (9, 13), (11, 13), (9, 16)])
+def test_upsampling_and_its_gradient_match_the_edge_pad(shape):
+    """Edge rows / columns only where an axis needs them: the values and the gradient (the transpose that
+    sums each padded edge back onto its source row) of ``jnp.pad(mode="edge")``, crops and pads mixed."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 3))
+    ct = jax.random.normal(jax.random.PRNGKey(1), (2, *shape, 3))
+    got, vjp = jax.vjp(lambda v: M._upsample_to(v, shape), x)
+    want, vjp_ref = jax.vjp(lambda v: _upsample_by_pad(v, shape), x)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    np.testing.assert_allclose(np.asarray(vjp(ct)[0]), np.asarray(vjp_ref(ct)[0]), rtol=1e-6, atol=1e-6)
+    assert float(jnp.abs(vjp(ct)[0]).max()) > 1.0  # the edge rows carry their summed cotangents
+
+
 def test_grouping_keeps_one_corner_per_type_and_min_corners():
     c, vis = synthetic_gates()
     t = targets(jnp.asarray(c), jnp.asarray(vis), jnp.ones(3, bool), SIZE, 2, 2.0, 3.0)

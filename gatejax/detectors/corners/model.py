@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from gatejax.detectors.gatenet.model import BN_EPSILON, max_pool_2x2
 
@@ -77,10 +78,20 @@ def output_shape(image_size: tuple[int, int], stride: int) -> tuple[int, int]:
 
 
 def _upsample_to(x: jax.Array, shape: tuple[int, int]) -> jax.Array:
-    """Nearest 2x upsampling, edge-padded (or cropped) to ``shape=(h, w)``."""
-    x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)[:, : shape[0], : shape[1]]
-    pad = ((0, 0), (0, shape[0] - x.shape[1]), (0, shape[1] - x.shape[2]), (0, 0))
-    return jnp.pad(x, pad, mode="edge")
+    """Nearest 2x upsampling, edge-padded (or cropped) to ``shape=(h, w)``.
+
+    The edge rows and columns are concatenated only along an axis that needs them: ``jnp.pad(mode="edge")``
+    builds a concatenation on every axis even at zero width, and its transpose (a pad of the whole map per
+    axis and side) cost about a tenth of the corner UNet's train step."""
+    x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+    for axis, size in ((1, int(shape[0])), (2, int(shape[1]))):
+        n = size - x.shape[axis]
+        if n < 0:
+            x = lax.slice_in_dim(x, 0, size, axis=axis)
+        elif n > 0:
+            edge = lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
+            x = jnp.concatenate([x, *[edge] * n], axis=axis)
+    return x
 
 
 class CornerUNet(nn.Module):

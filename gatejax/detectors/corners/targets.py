@@ -64,7 +64,9 @@ def pafs(corners_px: jax.Array, visible: jax.Array, gate_mask: jax.Array, image_
     length = jnp.linalg.norm(d, axis=-1)  # (G, 4)
     u = d / jnp.maximum(length, EPS)[..., None]
     rel = p[None, :, :, None, :] - a[:, None, None]  # (G, h, w, 4, 2)
-    along = jnp.sum(rel * u[:, None, None], -1)
+    # the dot product over the last axis of 2 written out: XLA:CPU's library reduction of a size-2 axis cost
+    # more than the rest of the targets together
+    along = rel[..., 0] * u[:, None, None, :, 0] + rel[..., 1] * u[:, None, None, :, 1]
     perp = jnp.abs(rel[..., 0] * u[:, None, None, :, 1] - rel[..., 1] * u[:, None, None, :, 0])
     band = (along >= 0.0) & (along <= length[:, None, None]) & (perp <= width_px) & (length[:, None, None] > EPS)
     both = (visible[:, k] & visible[:, l] & gate_mask[:, None])[:, None, None]  # (G, 1, 1, 4)
