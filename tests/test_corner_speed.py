@@ -41,10 +41,25 @@ def test_batch_has_the_corner_train_steps_keys_and_shapes():
     assert b["images"].shape == (4, h, w, 3) and b["images"].dtype == np.uint8
     assert b["corners_px"].shape == (4, 3, 4, 2) and b["corner_visible"].shape == (4, 3, 4)
     assert b["mask"].shape == (4, 3) and b["mask"].dtype == bool
+    assert b["center_px"].shape == (4, 3, 2) and b["distance_m"].shape == b["yaw_rad"].shape == (4, 3)
+
+
+def test_the_edge_pad_baseline_computes_the_models_upsampling():
+    """``onednn-edge-pad`` times another formulation of the same function, not another function."""
+    import jax
+
+    from gatejax.detectors.corners import model as M
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (1, 7, 10, 2))
+    for shape in ((15, 20), (14, 20), (13, 19)):
+        np.testing.assert_array_equal(np.asarray(corner_speed.edge_pad_upsample(x, shape)),
+                                      np.asarray(M._upsample_to(x, shape)))
 
 
 @pytest.mark.parametrize("argv, message", [(["--only", "xla,cuda"], "unknown variant 'cuda'"),
-                                           (["--steps", "0"], "must be >= 1")])
+                                           (["--steps", "0"], "must be >= 1"),
+                                           (["--depth", "0"], "must be >= 1"),
+                                           (["--only", "onednn-edge"], "unknown variant")])
 def test_bad_arguments_are_refused(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         corner_speed.main(argv)
