@@ -82,7 +82,7 @@ def _upsample_to(x: jax.Array, shape: tuple[int, int]) -> jax.Array:
 
     The edge rows and columns are concatenated only along an axis that needs them: ``jnp.pad(mode="edge")``
     builds a concatenation on every axis even at zero width, and its transpose (a pad of the whole map per
-    axis and side) cost about a tenth of the corner UNet's train step."""
+    axis and side) slowed the train step (``python -m benchmarks.corner_speed --only onednn,onednn-edge-pad``)."""
     x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
     for axis, size in ((1, int(shape[0])), (2, int(shape[1]))):
         n = size - x.shape[axis]

@@ -64,8 +64,8 @@ def pafs(corners_px: jax.Array, visible: jax.Array, gate_mask: jax.Array, image_
     length = jnp.linalg.norm(d, axis=-1)  # (G, 4)
     u = d / jnp.maximum(length, EPS)[..., None]
     rel = p[None, :, :, None, :] - a[:, None, None]  # (G, h, w, 4, 2)
-    # the dot product over the last axis of 2 written out: XLA:CPU's library reduction of a size-2 axis cost
-    # more than the rest of the targets together
+    # the dot product over the last axis of 2 written out: XLA:CPU ran jnp.sum over it as a library
+    # reduction, the costliest op of the targets in a profile of the train step
     along = rel[..., 0] * u[:, None, None, :, 0] + rel[..., 1] * u[:, None, None, :, 1]
     perp = jnp.abs(rel[..., 0] * u[:, None, None, :, 1] - rel[..., 1] * u[:, None, None, :, 0])
     band = (along >= 0.0) & (along <= length[:, None, None]) & (perp <= width_px) & (length[:, None, None] > EPS)
