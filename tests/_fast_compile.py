@@ -166,3 +166,44 @@ def patch_corner_init_drawn(patch: pytest.MonkeyPatch) -> None:
 
     _REAL_INIT.setdefault("corners", CM._init)
     patch.setattr(CM, "_init", _drawn_corner_init)
+
+
+def _drawn_baseline_init(module, rng, dummy):
+    """A Table I baseline's fresh variables drawn with numpy from ``rng``'s bits, on the tree of
+    its init (``jax.eval_shape``): He-normal kernels truncated at two standard deviations (every
+    kernel of gatejax.detectors.baselines.layers, conv and head), zero biases, BatchNorm at scale
+    1, offset 0, mean 0 and variance 1."""
+    real = _REAL_INIT["baselines"]
+    try:
+        key = jax.random.key_data(rng) if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
+        bits = np.asarray(key)
+    except jax.errors.TracerArrayConversionError:  # called inside a trace (eval_shape, jit): the real one
+        return real(module, rng, dummy)
+    shapes = jax.eval_shape(lambda r, d: real(module, r, d), rng, dummy)
+    draws = np.random.default_rng([int(v) for v in bits.ravel()])
+
+    def draw(path, leaf):
+        name = jax.tree_util.keystr(path, simple=True, separator="/")
+        if name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
+            z = draws.standard_normal(leaf.shape)
+            while (out := np.abs(z) > 2.0).any():
+                z[out] = draws.standard_normal(int(out.sum()))
+            value = z * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
+        elif name.endswith(("scale", "var")):
+            value = np.ones(leaf.shape)
+        else:  # conv and head biases, BatchNorm offsets and means
+            value = np.zeros(leaf.shape)
+        return jax.numpy.asarray(value, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
+def patch_baseline_init_drawn(patch: pytest.MonkeyPatch) -> None:
+    """The Table I baselines' variable init (``gatejax.detectors.baselines._init``) drawn with
+    numpy (:func:`_drawn_baseline_init`: the real init's distributions, nothing to compile; the
+    default build compiles BB-mod's for several seconds), until ``patch`` is undone. For tests
+    whose assertions hold for any fresh weights."""
+    from gatejax.detectors import baselines as B
+
+    _REAL_INIT.setdefault("baselines", B._init)
+    patch.setattr(B, "_init", _drawn_baseline_init)

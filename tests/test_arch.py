@@ -20,6 +20,7 @@ from gatejax.detectors import baselines
 from gatejax.detectors.gatenet import checkpoint as ck
 from gatejax.detectors.gatenet import driver
 from gatejax.detectors.gatenet import train as T
+from tests import _fast_compile
 
 SIZE = (64, 48)
 ARCH = "bb-mod"
@@ -100,10 +101,13 @@ def test_gatenet_steps_are_the_ones_before_the_arch_field():
     np.testing.assert_allclose(head, GATENET_BEFORE["head_sum"], rtol=1e-6)
 
 
-def test_a_baseline_trains_through_the_driver_and_loads_and_scores(data_root, tmp_path, capsys):
+def test_a_baseline_trains_through_the_driver_and_loads_and_scores(data_root, tmp_path, capsys, monkeypatch):
     from gatejax import detectors
     from gatejax.detectors.scoring import score
 
+    # fresh BB-mod variables drawn with numpy (the real init's distributions): every check below
+    # compares this run with itself (checkpoint, loader, scores), none with the real init's values
+    _fast_compile.patch_baseline_init_drawn(monkeypatch)
     data = splits.load_data(data_root, SIZE)
     out, logs = tmp_path / "bb-mod-random", []
     meta, = driver.train([baseline_config(eval_every_steps=2)], data, [out], progress=False, log=logs.append)
