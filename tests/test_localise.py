@@ -35,9 +35,15 @@ def short_flight():
 
 
 @pytest.fixture(scope="module")
-def runs(short_flight):
+def localiser():
+    """One localiser for the module: every flight here has the 10 Hz lap's shapes, so one program."""
+    return lo.make_localiser()
+
+
+@pytest.fixture(scope="module")
+def runs(short_flight, localiser):
     f, corners = short_flight
-    run = lo.make_localiser()
+    run = localiser
     out = {}
     with jax.enable_x64(True):
         cam = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), CAMERA)
@@ -284,7 +290,7 @@ def test_compare_counts_each_kind_of_error():
     assert A.AssociationConfig().scaled(720).inlier_px == pytest.approx(4.0 * 4.5)
 
 
-def test_flight_association_is_never_wrong_and_localises_like_the_truths(short_flight, runs):
+def test_flight_association_is_never_wrong_and_localises_like_the_truths(short_flight, runs, localiser):
     """The 10 Hz lap's renderer corners with 1 px noise and 10 % dropped, each frame's gates
     (>= 2 corners) as shuffled detections, associated from the known start pose on (the last
     pose forgotten after 1 s): no detection goes to a wrong gate (the track is nearly
@@ -310,6 +316,6 @@ def test_flight_association_is_never_wrong_and_localises_like_the_truths(short_f
         assert (found.source == A.PREDICTED).sum() > 0.8 * (found.source != A.NONE).sum()
         from gatejax.mapping.corner_flight import localise_detections
 
-        ours = localise_detections(lo.make_localiser(), CAM64, f, found, sigma_px=1.0)
+        ours = localise_detections(localiser, CAM64, f, found, sigma_px=1.0)
     s = lo.summarise(ours.estimate, f)
     assert s["two_or_more_gates"]["frames"] >= 25 and s["two_or_more_gates"]["mean_m"] < 0.25, s
