@@ -107,7 +107,7 @@ def test_onnxruntime_logs_no_warnings_and_the_check_can_fail(exported):
 def test_onnxruntime_equals_jax_on_synthetic_images(exported, images, grid):
     config, variables, models = exported[grid]
     x = images.astype(np.float32) / 255.0
-    want = ex.run_jax(variables, grid, x)
+    want = ex.run_jax(variables, grid, x, batch=len(x))  # one program per grid (its batches are not what is tested)
     spread = want[..., 0]
     # Meaningful detection comparison: some cells above the threshold, some below.
     assert 0.02 < float((spread > config.threshold).mean()) < 0.98
