@@ -45,13 +45,14 @@ def test_world_noise_is_the_raw_noise_carried_through_the_backprojection():
     std = np.asarray(ekf.fitted_raw_std(frame.raw[:, 2], noise))
     for k in range(2):
         draws = raw[k] + 0.05 * std[k] * rng.standard_normal((4000, 4))  # small: the linear regime
+        draws[0] = raw[k]  # the detection itself (its world point: the line of sight below), one program
         pts = jax.vmap(lambda r: ekf.raw_to_world(r, CAMERA, frame.pose))(jnp.asarray(draws, jnp.float32))
-        cov = np.cov(np.asarray(pts, np.float64).T) / 0.05 ** 2
+        pts = np.asarray(pts, np.float64)
+        cov = np.cov(pts.T) / 0.05 ** 2
         np.testing.assert_allclose(R[k], cov, atol=0.06 * np.max(np.abs(R[k])))
     # a distance error lies along the line of sight: the largest axis of R's position block
     w, v = np.linalg.eigh(R[1, :3, :3])
-    sight = np.asarray(ekf.raw_to_world(jnp.asarray(raw[1], jnp.float32), CAMERA, frame.pose))[:3] - np.array(
-        [1.0, -2.0, 1.5])
+    sight = pts[0, :3] - np.array([1.0, -2.0, 1.5])  # detection 1's world point
     cos = abs(v[:, -1] @ sight) / np.linalg.norm(sight)
     assert cos > 0.9  # the camera offset on the body tilts it slightly
     assert np.all(w > 0)
