@@ -283,8 +283,9 @@ def test_solve_small_is_lapacks_solve_with_pivoting():
     b = rng.normal(size=(300, 6))
     x = np.asarray(jax.jit(jax.vmap(pnp.solve_small))(a, b))
     np.testing.assert_allclose(x, np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-10, atol=1e-12)
+    small = jax.jit(pnp.solve_small)  # one program for both 3x3 systems (eager, each unrolled op compiled alone)
     swap = jnp.asarray([[0.0, 1.0, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
-    np.testing.assert_allclose(pnp.solve_small(swap, jnp.asarray([3.0, 4.0, 8.0])), [2.0, 3.0, 2.0])
-    assert not np.isfinite(np.asarray(pnp.solve_small(jnp.ones((3, 3)), jnp.ones(3)))).all()
+    np.testing.assert_allclose(small(swap, jnp.asarray([3.0, 4.0, 8.0])), [2.0, 3.0, 2.0])
+    assert not np.isfinite(np.asarray(small(jnp.ones((3, 3)), jnp.ones(3)))).all()
     with pytest.raises(ValueError, match="solve_small"):
         pnp.solve_small(jnp.ones((3, 2)), jnp.ones(3))
