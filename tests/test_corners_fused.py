@@ -163,9 +163,11 @@ def test_corner_speed_gives_each_variant_its_switch(monkeypatch):
 
     seen = {}
     monkeypatch.setattr(_rounds, "spawn_json", lambda module, argv, env, label: seen.setdefault(label, (argv, env)))
-    args = type("Args", (), {"steps": 1, "batch": 2})()
+    args = type("Args", (), {"steps": 1, "batch": 2, "depth": 4, "centre_head": 1})()
     for variant in corner_speed.VARIANTS:
         corner_speed._spawn(variant, args)
     assert seen["onednn-convs"][1][onednn_fused.ENV] == "0" and seen["onednn"][1][onednn_fused.ENV] == "1"
+    assert seen["onednn-edge-pad"][1][onednn_fused.ENV] == "1"  # the baseline of the upsampling: fused too
+    assert seen["onednn"][0][-4:] == ["--depth", "4", "--centre-head", "1"]  # the architecture reaches the worker
     assert onednn_fused.ENV not in seen["xla"][1] and seen["onednn"][0][:2] == ["--worker", "onednn"]
     assert corner_speed.SETUP["onednn-convs"][0] == corner_speed.SETUP["onednn"][0] == "onednn"
