@@ -80,29 +80,29 @@ def patch_gatenet_init(patch: pytest.MonkeyPatch) -> None:
     patch.setattr(GM, "_init", _top_level(GM._init, static_argnums=(2, 3, 4)))
 
 
-def _drawn_gatenet_init(rng, dummy, grid, filters, skip_pools):
-    """GateNet's fresh variables drawn with numpy from ``rng``'s bits, on the tree of its init
-    (``jax.eval_shape``): He-normal kernels truncated at two standard deviations (Flax's
-    ``he_normal``), zero biases, BatchNorm at scale 1, offset 0, mean 0 and variance 1."""
-    real = _REAL_INIT["gatenet"]
+def _draw_like(rng, real_call, small_normal: tuple[str, ...] = ()):
+    """The variables ``real_call(rng)`` returns, drawn with numpy from ``rng``'s bits on the tree of
+    ``jax.eval_shape(real_call, rng)``: He-normal kernels truncated at two standard deviations
+    (Flax's ``he_normal``) or, for a path ending in one of ``small_normal``, normal with std 0.01;
+    zero biases, BatchNorm at scale 1, offset 0, mean 0 and variance 1. Inside a trace (``eval_shape``,
+    ``jit``), where ``rng`` has no bits, the real init."""
     try:
         key = jax.random.key_data(rng) if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
         bits = np.asarray(key)
-    except jax.errors.TracerArrayConversionError:  # called inside a trace (eval_shape, jit): the real one
-        return real(rng, dummy, grid, filters, skip_pools)
-    shapes = jax.eval_shape(lambda r, d: real(r, d, grid, filters, skip_pools), rng, dummy)
+    except jax.errors.TracerArrayConversionError:
+        return real_call(rng)
+    shapes = jax.eval_shape(real_call, rng)
     draws = np.random.default_rng([int(v) for v in bits.ravel()])
-
-    def truncated_normal(shape):
-        z = draws.standard_normal(shape)
-        while (out := np.abs(z) > 2.0).any():
-            z[out] = draws.standard_normal(int(out.sum()))
-        return z
 
     def draw(path, leaf):
         name = jax.tree_util.keystr(path, simple=True, separator="/")
-        if name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
-            value = truncated_normal(leaf.shape) * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
+        if name.endswith(small_normal):  # normal(1e-2)
+            value = draws.standard_normal(leaf.shape) * 1e-2
+        elif name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
+            z = draws.standard_normal(leaf.shape)
+            while (out := np.abs(z) > 2.0).any():
+                z[out] = draws.standard_normal(int(out.sum()))
+            value = z * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
         elif name.endswith(("scale", "var")):
             value = np.ones(leaf.shape)
         else:  # conv and head biases, BatchNorm offsets and means
@@ -110,6 +110,13 @@ def _drawn_gatenet_init(rng, dummy, grid, filters, skip_pools):
         return jax.numpy.asarray(value, leaf.dtype)
 
     return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
+def _drawn_gatenet_init(rng, dummy, grid, filters, skip_pools):
+    """GateNet's fresh variables drawn with numpy (:func:`_draw_like`: the distributions of its
+    init's He-normal kernels, zero biases and fresh BatchNorm)."""
+    real = _REAL_INIT["gatenet"]
+    return _draw_like(rng, lambda r: real(r, dummy, grid, filters, skip_pools))
 
 
 _REAL_INIT: dict = {}
@@ -127,35 +134,11 @@ def patch_gatenet_init_drawn(patch: pytest.MonkeyPatch) -> None:
 
 
 def _drawn_corner_init(rng, dummy, arch):
-    """The corner UNet's fresh variables drawn with numpy from ``rng``'s bits, on the tree of its
-    init (``jax.eval_shape``): He-normal 3x3 kernels truncated at two standard deviations (Flax's
-    ``he_normal``), the 1x1 head's kernel normal with std 0.01, zero biases, BatchNorm at scale 1,
-    offset 0, mean 0 and variance 1 (gatejax.detectors.corners.model's initialisers)."""
+    """The corner UNet's fresh variables drawn with numpy (:func:`_draw_like`): He-normal 3x3
+    kernels, the 1x1 head's kernel normal with std 0.01, zero biases, fresh BatchNorm
+    (gatejax.detectors.corners.model's initialisers)."""
     real = _REAL_INIT["corners"]
-    try:
-        key = jax.random.key_data(rng) if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
-        bits = np.asarray(key)
-    except jax.errors.TracerArrayConversionError:  # called inside a trace (eval_shape, jit): the real one
-        return real(rng, dummy, arch)
-    shapes = jax.eval_shape(lambda r, d: real(r, d, arch), rng, dummy)
-    draws = np.random.default_rng([int(v) for v in bits.ravel()])
-
-    def draw(path, leaf):
-        name = jax.tree_util.keystr(path, simple=True, separator="/")
-        if name.endswith("conv_head/kernel"):  # normal(1e-2)
-            value = draws.standard_normal(leaf.shape) * 1e-2
-        elif name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
-            z = draws.standard_normal(leaf.shape)
-            while (out := np.abs(z) > 2.0).any():
-                z[out] = draws.standard_normal(int(out.sum()))
-            value = z * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
-        elif name.endswith(("scale", "var")):
-            value = np.ones(leaf.shape)
-        else:  # conv biases, BatchNorm offsets and means
-            value = np.zeros(leaf.shape)
-        return jax.numpy.asarray(value, leaf.dtype)
-
-    return jax.tree_util.tree_map_with_path(draw, shapes)
+    return _draw_like(rng, lambda r: real(r, dummy, arch), small_normal=("conv_head/kernel",))
 
 
 def patch_corner_init_drawn(patch: pytest.MonkeyPatch) -> None:
@@ -169,33 +152,11 @@ def patch_corner_init_drawn(patch: pytest.MonkeyPatch) -> None:
 
 
 def _drawn_baseline_init(module, rng, dummy):
-    """A Table I baseline's fresh variables drawn with numpy from ``rng``'s bits, on the tree of
-    its init (``jax.eval_shape``): He-normal kernels truncated at two standard deviations (every
-    kernel of gatejax.detectors.baselines.layers, conv and head), zero biases, BatchNorm at scale
-    1, offset 0, mean 0 and variance 1."""
+    """A Table I baseline's fresh variables drawn with numpy (:func:`_draw_like`): He-normal
+    kernels (every kernel of gatejax.detectors.baselines.layers, conv and head), zero biases,
+    fresh BatchNorm."""
     real = _REAL_INIT["baselines"]
-    try:
-        key = jax.random.key_data(rng) if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
-        bits = np.asarray(key)
-    except jax.errors.TracerArrayConversionError:  # called inside a trace (eval_shape, jit): the real one
-        return real(module, rng, dummy)
-    shapes = jax.eval_shape(lambda r, d: real(module, r, d), rng, dummy)
-    draws = np.random.default_rng([int(v) for v in bits.ravel()])
-
-    def draw(path, leaf):
-        name = jax.tree_util.keystr(path, simple=True, separator="/")
-        if name.endswith("kernel"):  # variance_scaling(2, fan_in, truncated_normal)
-            z = draws.standard_normal(leaf.shape)
-            while (out := np.abs(z) > 2.0).any():
-                z[out] = draws.standard_normal(int(out.sum()))
-            value = z * np.sqrt(2.0 / np.prod(leaf.shape[:-1])) / 0.87962566103423978
-        elif name.endswith(("scale", "var")):
-            value = np.ones(leaf.shape)
-        else:  # conv and head biases, BatchNorm offsets and means
-            value = np.zeros(leaf.shape)
-        return jax.numpy.asarray(value, leaf.dtype)
-
-    return jax.tree_util.tree_map_with_path(draw, shapes)
+    return _draw_like(rng, lambda r: real(module, r, dummy))
 
 
 def patch_baseline_init_drawn(patch: pytest.MonkeyPatch) -> None:
