@@ -1,7 +1,7 @@
 """Evaluate a detector: Table I of the paper (E_c, E_d, E_theta per scene), detection, fps.
 
     python -m experiments.evaluate --model NAME_OR_PATH [--data DIR] [--split test]
-        [--threshold T] [--by-distance] [--json OUT.json] [--markdown OUT.md]
+        [--threshold T] [--by-distance] [--worst N [--worst-label LABEL]] [--json OUT.json] [--markdown OUT.md]
 
 ``--model`` is any detector (``gatejax.detectors``): a shipped
 model's name (``python -m experiments.predict --list``), a run folder (its ``best``
@@ -13,7 +13,10 @@ gate cells; detections are cells with confidence above the threshold (the model'
 default; ``gatejax.detectors.scoring``, as the sweep scores). Throughput is frames per second at
 batch 1 on this machine, counting resize (nearest, from the stored image size),
 normalisation, inference and decoding (for the corner families also the grouping and PnP),
-as Table I's fps. The Eq. 1 loss is reported for GateNet only.
+as Table I's fps. The Eq. 1 loss is reported for GateNet only. ``--worst N`` lists the N images
+of a label (single gate by default) with the largest distance error, each gate's true and
+predicted distance, and their share of the label's E_d: a mean of a few hundred images can be
+decided by a handful (a wild distance, a missed gate counting its whole distance).
 
 The report goes to ``--json`` (and ``--markdown``, default the JSON path with ``.md``);
 by default into a run folder's own folder (``eval-<split>.json``), and for a shipped model into
@@ -85,6 +88,11 @@ def main(argv=None) -> int:
     ap.add_argument("--by-distance", action="store_true",
                     help="also print the errors per gate cell in bins of the true distance, with the yaw's "
                          "regression slope and sign flips (gatejax.detectors.metrics.by_distance)")
+    ap.add_argument("--worst", type=int, default=0, metavar="N",
+                    help="also list the N images with the largest distance error (Eq. 2's E_d per image) of "
+                         "--worst-label, and their share of its mean (gatejax.detectors.metrics.worst; default 0)")
+    ap.add_argument("--worst-label", default=None, metavar="LABEL",
+                    help="the scene label --worst ranks (default: single, where the data has it, else every image)")
     ap.add_argument("--fps-frames", type=int, default=200, help="frames timed for the throughput (default 200)")
     args = ap.parse_args(argv)
     if args.threshold is not None and not 0.0 < args.threshold < 1.0:
@@ -148,6 +156,25 @@ def main(argv=None) -> int:
         result["by_distance"] = by_distance(pred, target, threshold=det.threshold)
         print("\nErrors per gate cell by true distance (not Eq. 2: every gate cell counts once)")
         print(format_by_distance(result["by_distance"], markdown=False))
+    if args.worst:
+        from gatejax.detectors.metrics import worst
+
+        scenes = data.ds.scene[scored.indices]
+        label = args.worst_label or ("single" if "single" in set(scenes.tolist()) else None)
+        if label is not None and label not in set(scenes.tolist()):
+            raise cli.UsageError(f"--worst-label {label}: no image of the {args.split} split has that label "
+                                 f"(labels: {', '.join(sorted(set(scenes.tolist()) - {''})) or 'none'})")
+        result["worst"] = w = worst(pred, target, scenes, det.threshold, args.worst, label)
+        names = data.ds.image_names
+        print(f"\nLargest distance errors, {label or 'all images'}: mean E_d {w['e_d']:.3f} m over {w['n_samples']} "
+              f"images (median {w['e_d_median']:.3f} m); these {len(w['samples'])} carry {100 * w['share']:.0f} % of it")
+        for s in w["samples"]:
+            i = int(scored.indices[s["index"]])
+            s["image"] = names[i] if names else str(i)
+            cells = "; ".join(f"cell ({c['row']},{c['col']}): d {c['distance_m']:.2f} m, predicted "
+                              f"{c['predicted_m']:.2f} m" + ("" if c["detected"] else f", missed (confidence "
+                                                             f"{c['confidence']:.2f})") for c in s["cells"])
+            print(f"  {s['image']}  E_d {s['e_d']:.2f} m  {cells}")
     json_path = args.json or default_json(det, args.split, _other_data(data_root, meta.get("data")))
     md_path = args.markdown or json_path.with_suffix(".md")
     json_path.parent.mkdir(parents=True, exist_ok=True)

@@ -56,3 +56,22 @@ def test_tables_in_table_i_layout(report, capsys):
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     assert ev.main(["--checkpoint", str(tmp_path / "absent")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_worst_lists_the_largest_distance_errors_of_a_label(report, tmp_path, capsys):
+    run, out = report
+    capsys.readouterr()
+    assert ev.main(["--checkpoint", str(run), "--json", str(tmp_path / "w.json"), "--fps-frames", "2",
+                    "--worst", "3"]) == 0
+    printed = capsys.readouterr().out
+    result = json.loads((tmp_path / "w.json").read_text())
+    w = result["worst"]
+    assert w["label"] == "single" and len(w["samples"]) == 3
+    assert w["e_d"] == pytest.approx(result["labels"]["single"]["e_d"], rel=1e-6)  # Eq. 2's mean of the label
+    errors = [s["e_d"] for s in w["samples"]]
+    assert errors == sorted(errors, reverse=True) and all(s["scene"] == "single" for s in w["samples"])
+    assert f"Largest distance errors, single: mean E_d {w['e_d']:.3f} m" in printed
+    assert all(f"{s['image']}  E_d {s['e_d']:.2f} m" in printed for s in w["samples"])
+    assert ev.main(["--checkpoint", str(run), "--json", str(tmp_path / "x.json"), "--fps-frames", "2",
+                    "--worst", "3", "--worst-label", "underwater"]) == 2
+    assert "--worst-label underwater: no image" in capsys.readouterr().err

@@ -177,3 +177,26 @@ def test_cell_errors_summed_over_gate_cells_are_eq2s_per_sample_sums():
     for k, name in enumerate(("e_c", "e_d", "e_theta")):
         np.testing.assert_allclose(np.where(gate, cells[..., k], 0).sum((1, 2)), sums[name], rtol=1e-12)
     assert cells[..., 2].max() <= np.pi / 2
+
+
+def test_worst_ranks_the_distance_errors_with_their_share_and_cells(example):
+    pred, target, scene = example
+    # per-sample e_d: 0.5 (single), 1.0 + 2.0 (multiple), 0.0 (single, missed but d right), 0 (no gate)
+    w = metrics.worst(pred, target, scene, threshold=0.7, n=2)
+    assert [s["index"] for s in w["samples"]] == [1, 0]
+    assert w["samples"][0]["e_d"] == pytest.approx(3.0) and w["e_d"] == pytest.approx(3.5 / 4)
+    assert w["share"] == pytest.approx(1.0) and w["n_samples"] == 4 and w["e_d_median"] == pytest.approx(0.25)
+    cells = w["samples"][0]["cells"]
+    assert [(c["col"], c["distance_m"], c["predicted_m"], c["detected"]) for c in cells] == [
+        (0, 2.0, 3.0, True), (2, 6.0, 4.0, False)]  # col 2: confidence 0.6, under the threshold
+    assert cells[1]["confidence"] == pytest.approx(0.6)
+    single = metrics.worst(pred, target, scene, threshold=0.7, n=1, label="single")
+    assert [s["index"] for s in single["samples"]] == [0] and single["n_samples"] == 2
+    assert single["e_d"] == pytest.approx(0.25) and single["share"] == pytest.approx(1.0)
+    # the mean is Eq. 2's: the group's e_d in metrics.evaluate
+    assert single["e_d"] == pytest.approx(metrics.evaluate(pred, target, scene, 0.7)["labels"]["single"]["e_d"])
+    assert metrics.worst(pred, target, scene, n=0)["samples"] == []
+    with pytest.raises(ValueError, match="n must be"):
+        metrics.worst(pred, target, scene, n=-1)
+    with pytest.raises(ValueError, match="scene must have shape"):
+        metrics.worst(pred, target, scene[:2])

@@ -195,3 +195,40 @@ def by_distance(pred: Any, target: Any, bins_m: Iterable[float] = DISTANCE_BINS_
     for lo, hi in zip(edges[:-1], edges[1:]):
         out["bins"].append({"from_m": lo, "to_m": hi, **summary((d >= lo) & (d < hi))})
     return out
+
+
+def worst(pred: Any, target: Any, scene: Any = None, threshold: float = DEFAULT_THRESHOLD, n: int = 10,
+          label: str | None = None) -> dict[str, Any]:
+    """Whether a group's Eq. 2 distance error is decided by a few images: its samples ranked by their
+    ``e_d`` (the sum over their gate cells of ``|d^ - d|``, a missed gate's cell counting its
+    prediction's distance as any other), largest first.
+
+    Returns ``{"label", "n_samples", "e_d" (mean), "e_d_median", "share" (of the group's summed
+    e_d carried by the ``n`` listed), "samples": [...]}``, each sample ``index`` (into ``pred``),
+    ``scene``, ``e_d`` and its gate ``cells``: ``row``, ``col``, ``distance_m`` (true),
+    ``predicted_m``, ``confidence`` and ``detected`` (above ``threshold``). ``label``: only samples
+    of that scene label (None: all).
+    """
+    pred = np.asarray(pred, np.float64)
+    target = np.asarray(target, np.float64)
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    sums = per_sample(pred, target, threshold)
+    total = sums["e_c"].shape[0]
+    scene = np.full(total, "", dtype=object) if scene is None else np.asarray(scene).astype(str)
+    if scene.shape != (total,):
+        raise ValueError(f"scene must have shape ({total},), got {scene.shape}")
+    members = np.flatnonzero(scene == label) if label is not None else np.arange(total)
+    e_d = sums["e_d"][members]
+    order = members[np.argsort(-e_d, kind="stable")[:n]]
+    samples = []
+    for i in order:
+        cells = np.argwhere(target[i][..., CONF] > 0.5)
+        samples.append({"index": int(i), "scene": str(scene[i]), "e_d": float(sums["e_d"][i]), "cells": [
+            {"row": int(r), "col": int(c), "distance_m": float(target[i, r, c, DIST]),
+             "predicted_m": float(pred[i, r, c, DIST]), "confidence": float(pred[i, r, c, CONF]),
+             "detected": bool(pred[i, r, c, CONF] > threshold)} for r, c in cells]})
+    summed = float(np.sum(e_d))
+    return {"label": label, "n_samples": int(len(members)), "e_d": _ratio(summed, len(members)),
+            "e_d_median": float(np.median(e_d)) if len(e_d) else float("nan"),
+            "share": _ratio(sum(s["e_d"] for s in samples), summed), "samples": samples}
