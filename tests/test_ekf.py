@@ -258,26 +258,30 @@ def _world_frames(rng, truth, n_frames, k=3, dtype=jnp.float32):
 
 
 def test_run_map_converges_and_vmaps_over_flights(model="camera"):
-    """(The world model's run_map is exercised end to end by tests/test_track.py.)"""
-    rng = np.random.default_rng(3)
-    truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
-    camera, frames = _world_frames(rng, truth, 60)
-    config = ekf.default_config()
-    coarse = truth + np.array([[0.5, -0.3, 0.2, 0.2], [-0.4, 0.4, -0.2, -0.15]])
-    init = ekf.initial_map(jnp.asarray(coarse, jnp.float32), 0.5, 0.3)
-    run = jax.jit(ekf.run_map, static_argnames="model")
-    out = run(init, frames, camera, config, model=model)
-    err = np.abs(np.asarray(out.posterior.mean[-1]) - truth)
-    assert err[:, :3].max() < 0.25 and err[:, 3].max() < 0.05
-    assert np.asarray(out.association.gate_mask).sum() > 60
-    # two flights at once (the first one the flight above) equal separate runs
-    frames2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a[::-1]]), frames)
-    init2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a + 0.1]), init)
-    both = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)),
-                   static_argnums=4)(init2, frames2, camera, config, model)
-    np.testing.assert_allclose(both.posterior.mean[0], out.posterior.mean, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(both.posterior.cov[0], out.posterior.cov, rtol=1e-5, atol=1e-8)
-    assert np.abs(np.asarray(both.posterior.mean[1] - both.posterior.mean[0])).max() > 1e-3
+    """(The world model's run_map is exercised end to end by tests/test_track.py, float32 here by
+    test_float32_map_as_experiments_track_runs_it_matches_filterpy.) Float64, 60 frames, 2 gates:
+    the single run is the map program of test_map_step_equals_single_gate_filter (one compile)."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        truth = np.array([[4.0, -1.0, 1.6, 0.1], [4.5, 1.5, 2.0, -0.2]])
+        camera, frames = _world_frames(rng, truth, 60, dtype=jnp.float64)
+        config = ekf.default_config()
+        coarse = truth + np.array([[0.5, -0.3, 0.2, 0.2], [-0.4, 0.4, -0.2, -0.15]])
+        init = ekf.initial_map(jnp.asarray(coarse), 0.5, 0.3)
+        run = jax.jit(ekf.run_map, static_argnames="model")
+        out = run(init, frames, camera, config, model=model)
+        assert out.posterior.mean.dtype == jnp.float64
+        err = np.abs(np.asarray(out.posterior.mean[-1]) - truth)
+        assert err[:, :3].max() < 0.25 and err[:, 3].max() < 0.05
+        assert np.asarray(out.association.gate_mask).sum() > 60
+        # two flights at once (the first one the flight above) equal separate runs
+        frames2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a[::-1]]), frames)
+        init2 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a + 0.1]), init)
+        both = jax.jit(jax.vmap(ekf.run_map, in_axes=(0, 0, None, None, None)),
+                       static_argnums=4)(init2, frames2, camera, config, model)
+        np.testing.assert_allclose(both.posterior.mean[0], out.posterior.mean, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(both.posterior.cov[0], out.posterior.cov, rtol=1e-5, atol=1e-8)
+        assert np.abs(np.asarray(both.posterior.mean[1] - both.posterior.mean[0])).max() > 1e-3
 
 
 def test_map_step_equals_single_gate_filter():
@@ -311,7 +315,7 @@ def test_map_step_equals_single_gate_filter():
 def test_batched_filter_equals_per_gate_and_vmap(model):
     """Leading batch axes (F, G) give each filter's own result, like vmap and single runs."""
     rng = np.random.default_rng(11)
-    F, G, n = 2, 3, 12
+    F, G, n = 2, 3, T  # T steps and the Mount: the single run is test_matches_filterpy's program
     with jax.enable_x64(True):
         camera = fe.authors_camera()
         truth, poses = camera_problem(rng)
@@ -323,7 +327,7 @@ def test_batched_filter_equals_per_gate_and_vmap(model):
             z = np.stack([np.asarray(ekf.camera_measurement(rows, camera, pose_at(poses, t)))
                           for t in range(n)])
             z = z + rng.normal(size=z.shape) * [2, 2, 0.1, 0.1]
-            h_args = (camera, poses, None)
+            h_args = (camera, poses, fe.Mount())
         else:
             z = truth + rng.normal(size=(n, F, G, 4)) * 0.2
             h_args = ()
@@ -333,12 +337,13 @@ def test_batched_filter_equals_per_gate_and_vmap(model):
         Q = random_spd(rng, 4, 1e-3)
         run = jax.jit(ekf.filter_sequence, static_argnames="model")
         out = run(ekf.GaussState(jnp.asarray(mean0), jnp.asarray(cov0)), jnp.asarray(z),
-                  jnp.asarray(R), jnp.asarray(mask), jnp.asarray(Q), model=model, h_args=h_args)
+                  jnp.asarray(R), jnp.asarray(mask), jnp.asarray(Q), model=model, h_args=h_args,
+                  yaw_period_rad=math.pi)
         assert out.mean.shape == (n, F, G, 4) and out.cov.shape == (n, F, G, 4, 4)
         f, g = 1, 2
         # the same filter under vmap over gates (time axis first inside)
         vm = jax.jit(jax.vmap(lambda m, P, zz, RR, mm: ekf.filter_sequence(
-            ekf.GaussState(m, P), zz, RR, mm, jnp.asarray(Q), model, h_args),
+            ekf.GaussState(m, P), zz, RR, mm, jnp.asarray(Q), model, h_args, math.pi),
             in_axes=(0, 0, 1, 1, 1), out_axes=1))(
             jnp.asarray(mean0[f]), jnp.asarray(cov0[f]), jnp.asarray(z[:, f]),
             jnp.asarray(R[:, f]), jnp.asarray(mask[:, f]))
@@ -346,7 +351,8 @@ def test_batched_filter_equals_per_gate_and_vmap(model):
         np.testing.assert_allclose(out.cov[:, f], vm.cov, rtol=1e-12, atol=1e-14)
         # and filter (f, g) run on its own (no batch axes)
         one = run(ekf.GaussState(jnp.asarray(mean0[f, g]), jnp.asarray(cov0[f, g])), jnp.asarray(z[:, f, g]),
-                  jnp.asarray(R[:, f, g]), jnp.asarray(mask[:, f, g]), jnp.asarray(Q), model=model, h_args=h_args)
+                  jnp.asarray(R[:, f, g]), jnp.asarray(mask[:, f, g]), jnp.asarray(Q), model=model, h_args=h_args,
+                  yaw_period_rad=math.pi)
         np.testing.assert_allclose(out.mean[:, f, g], one.mean, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(out.cov[:, f, g], one.cov, rtol=1e-12, atol=1e-14)
 
@@ -374,6 +380,7 @@ def _filterpy_map(init_mean, init_cov, Q, out, raw, poses, model, camera, period
     the camera model's h is numpy + cv2 and its H central differences (no JAX)."""
     G, T = init_mean.shape[0], out.association.gate_mask.shape[0]
     noise = ekf.default_noise()
+    poses = jax.tree_util.tree_map(np.asarray, poses)  # once, not per h(x) call of pose_at
     means, covs = [], []
     for g in range(G):
         k = out.association.det_of_gate[:, g]
@@ -650,11 +657,11 @@ def test_crowded_detections_need_two_predicted_gates_near_the_detection():
     np.testing.assert_array_equal(crowded(frame, gates, camera, sep - 1.0), [False, False])
     np.testing.assert_array_equal(crowded(frame, gates, camera, 0.0), [False, False])
     np.testing.assert_array_equal(crowded(frame, gates, camera, 500.0), [True, True])  # 3 seen gates
-    np.testing.assert_array_equal(crowded(frame, gates[jnp.array([0, 3])], camera, 500.0), [False, False])
+    # gate 0 and only gates behind the drone (the same shape: the same program)
+    np.testing.assert_array_equal(crowded(frame, gates[jnp.array([0, 3, 3, 3])], camera, 500.0), [False, False])
 
     # in the map step: the crowded detection is neither fused nor unmatched
     init = ekf.initial_map(gates, 0.3, 0.1)
-    world, _ = ekf.detections_to_world(frame, camera)
     for radius, fused in ((0.0, [True, False, True, False]), (sep + 1.0, [False, False, True, False])):
         config = ekf.default_config(crowd_radius_px=radius)
         post, out = jax.jit(ekf.map_step)(init, frame, camera, config)
