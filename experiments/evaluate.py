@@ -95,6 +95,8 @@ def main(argv=None) -> int:
                     help="the scene label --worst ranks (default: single, where the data has it, else every image)")
     ap.add_argument("--fps-frames", type=int, default=200, help="frames timed for the throughput (default 200)")
     args = ap.parse_args(argv)
+    if args.worst < 0:
+        raise cli.UsageError(f"--worst must be >= 0, got {args.worst}")
     if args.threshold is not None and not 0.0 < args.threshold < 1.0:
         raise cli.UsageError(f"--threshold must be in (0, 1), got {args.threshold}")
     if args.fps_frames < 1:

@@ -75,3 +75,5 @@ def test_worst_lists_the_largest_distance_errors_of_a_label(report, tmp_path, ca
     assert ev.main(["--checkpoint", str(run), "--json", str(tmp_path / "x.json"), "--fps-frames", "2",
                     "--worst", "3", "--worst-label", "underwater"]) == 2
     assert "--worst-label underwater: no image" in capsys.readouterr().err
+    assert ev.main(["--checkpoint", str(run), "--worst", "-1"]) == 2
+    assert "--worst must be >= 0" in capsys.readouterr().err

@@ -114,6 +114,14 @@ def label_order(labels: Iterable[str]) -> list[str]:
     return known + sorted(present - set(known))
 
 
+def _scenes(scene: Any, n: int) -> np.ndarray:
+    """``scene`` as ``(n,)`` strings (``""`` for every sample when None); a wrong shape is refused."""
+    scene = np.full(n, "", dtype=object) if scene is None else np.asarray(scene).astype(str)
+    if scene.shape != (n,):
+        raise ValueError(f"scene must have shape ({n},), got {scene.shape}")
+    return scene
+
+
 def evaluate(
     pred: Any, target: Any, scene: Any = None, threshold: float = DEFAULT_THRESHOLD
 ) -> dict[str, Any]:
@@ -129,10 +137,7 @@ def evaluate(
       :func:`aggregate`; labels in :func:`label_order`.
     """
     sums = per_sample(pred, target, threshold)
-    n = sums["e_c"].shape[0]
-    scene = np.full(n, "", dtype=object) if scene is None else np.asarray(scene).astype(str)
-    if scene.shape != (n,):
-        raise ValueError(f"scene must have shape ({n},), got {scene.shape}")
+    scene = _scenes(scene, sums["e_c"].shape[0])
     labels = {}
     for label in label_order(scene):
         sel = scene == label
@@ -214,11 +219,8 @@ def worst(pred: Any, target: Any, scene: Any = None, threshold: float = DEFAULT_
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     sums = per_sample(pred, target, threshold)
-    total = sums["e_c"].shape[0]
-    scene = np.full(total, "", dtype=object) if scene is None else np.asarray(scene).astype(str)
-    if scene.shape != (total,):
-        raise ValueError(f"scene must have shape ({total},), got {scene.shape}")
-    members = np.flatnonzero(scene == label) if label is not None else np.arange(total)
+    scene = _scenes(scene, sums["e_c"].shape[0])
+    members = np.flatnonzero(scene == label) if label is not None else np.arange(len(scene))
     e_d = sums["e_d"][members]
     order = members[np.argsort(-e_d, kind="stable")[:n]]
     samples = []
