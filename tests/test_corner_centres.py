@@ -108,6 +108,13 @@ def test_explained_points_need_the_box_and_a_similar_distance():
     assert found.tolist() == [True, False] and yaw[0] == pytest.approx(0.7)
     with pytest.raises(ValueError, match="distance_tol"):
         CG.explained_points(xy, dist, quad, [3.0], distance_tol=0.0)
+    # a gate is supported by a centre it explains above the score: the two 0.9 ones are not its
+    two = CG.box_quads(np.array([[20.0, 10.0, 60.0, 50.0], [100.0, 10.0, 140.0, 50.0]]))
+    assert CG.supported(xy, dist, [0.5, 0.9, 0.9, 0.8], two, [3.0, 3.0]).tolist() == [True, False]
+    assert CG.supported(xy, dist, [0.2, 0.9, 0.9, 0.3], two, [3.0, 3.0]).tolist() == [False, False]
+    assert CG.supported(xy, dist, [0.2, 0.9, 0.9, 0.3], two, [3.0, 3.0], min_score=0.25).tolist() == [True, False]
+    assert CG.supported(xy, dist, [0.2, 0.9, 0.9, 0.8], two, [3.0, 3.0], distance_tol=0.4).tolist() == [False, False]
+    assert CG.supported(np.zeros((0, 2)), np.zeros(0), np.zeros(0), two, [3.0, 3.0]).tolist() == [False, False]
 
 
 def test_flip_mirrors_the_centre_and_negates_the_yaw():

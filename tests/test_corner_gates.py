@@ -201,3 +201,75 @@ def test_explained_cells_meet_the_gates_box_at_its_distance():
     assert not cg.explained(net, np.zeros((0, 4, 2)), np.zeros(0), SIZE).any()
     with pytest.raises(ValueError, match="distance_tol"):
         cg.explained(net, quad[None], np.array([4.5]), SIZE, distance_tol=0.0)
+
+
+def test_support_drops_the_corner_gates_the_centre_head_does_not_see(rendered):
+    """fusion.fuse(support=N): a solved corner gate of fewer than N corners stays only where a
+    centre peak above 0.3 lies in its box at a distance within 50 %; the others are untouched, and
+    a dropped gate's centre peak, if any, is what the cell detects."""
+    from gatejax.detectors import fusion
+    from gatejax.detectors.corners import decode as D
+
+    ds = rendered
+    whole = ds.mask & ds.corner_visible.all(-1)
+    one = [j for j in range(len(whole)) if whole[j].sum() == 1]
+    many = [j for j in range(len(whole)) if whole[j].any() and j not in one[:1]]
+    imgs = [one[0]] + many[:4]
+    assert len(imgs) == 5
+    found, centres = [], []
+    for j in imgs:
+        g = np.flatnonzero(whole[j])
+        found.append(D.Gates(ds.corners_px[j, g].astype(np.float64), np.ones((len(g), 4), bool), np.ones(len(g))))
+        centres.append(D.Centres(ds.center_px[j, g].astype(np.float64), np.full(len(g), 0.9),
+                                 ds.distance_m[j, g].astype(np.float64), ds.yaw_rad[j, g].astype(np.float64)))
+
+    def edit(i, gates=None, peaks=None):
+        found[i] = found[i]._replace(**(gates or {}))
+        centres[i] = centres[i]._replace(**(peaks or {}))
+
+    # image 0 (one gate): its peak weak (0.25) and 30 % farther: supports nothing above 0.3
+    edit(0, peaks={"score": np.array([0.25]), "distance_m": centres[0].distance_m * 1.3})
+    # image 1: its first gate seen as a bar (two corners) with its peak: supported
+    bar = found[1].present.copy()
+    bar[0, 2:] = False
+    edit(1, gates={"present": bar})
+    # image 2: the same bar, its peak gone
+    bar = found[2].present.copy()
+    bar[0, 2:] = False
+    edit(2, gates={"present": bar}, peaks={k: v[1:] for k, v in centres[2]._asdict().items()})
+    # image 3: two stray corners 3 px apart (a tiny, far bar), a strong peak there but 1 m away
+    stray = np.array([[[10.0, 10.0], [13.0, 10.0], [0.0, 0.0], [0.0, 0.0]]])
+    edit(3, gates={"corners_px": np.concatenate([found[3].corners_px, stray]),
+                   "present": np.concatenate([found[3].present, [[True, True, False, False]]]),
+                   "score": np.ones(len(found[3].score) + 1)},
+         peaks={"xy_px": np.concatenate([centres[3].xy_px, [[11.5, 10.0]]]),
+                "score": np.append(centres[3].score, 0.9), "distance_m": np.append(centres[3].distance_m, 1.0),
+                "yaw_rad": np.append(centres[3].yaw_rad, 0.0)})
+    # image 4: its first (four-corner) gate's peak gone
+    edit(4, peaks={k: v[1:] for k, v in centres[4]._asdict().items()})
+
+    args = (found, ds.camera, (3, 4), SIZE, 2, "centres")
+    base = fusion.fuse(*args, centres=centres)
+    assert base.counts["unsupported"] == 0
+    n = [len(p["distance_m"]) for p in base.poses]
+    assert n == [len(g.score) for g in found]  # every gate solved
+    assert base.poses[3]["distance_m"][-1] > 10.0  # the stray bar reads as a far gate
+    dropped = {3: (2, 3), 4: (2, 3), 5: (0, 2, 3, 4)}  # images losing their first (or the stray, last) gate
+    for support, images in dropped.items():
+        f = fusion.fuse(*args, centres=centres, support=support)
+        assert f.counts["unsupported"] == len(images) and f.counts["solved"] == base.counts["solved"]
+        for i, p in enumerate(f.poses):
+            gone = ([len(found[i].score) - 1] if i == 3 else [0]) if i in images else []
+            keep = [k for k in range(n[i]) if k not in gone]
+            assert len(p["distance_m"]) == len(keep), (support, i)
+            np.testing.assert_array_equal(p["distance_m"], base.poses[i]["distance_m"][keep])
+    # a gate dropped for a weak peak leaves that peak to the cell, counted above its threshold
+    r, c = (np.asarray(ds.center_px[imgs[0]][whole[imgs[0]]][0]) // 40).astype(int)[::-1]
+    f5 = fusion.fuse(*args, centres=centres, support=5)
+    assert fusion.combine(base, 0.2)[1][0, r, c, 3] == pytest.approx(base.poses[0]["distance_m"][0])
+    assert fusion.combine(f5, 0.45)[1][0, r, c, 0] == 0.0
+    assert fusion.combine(f5, 0.2)[1][0, r, c, 3] == pytest.approx(centres[0].distance_m[0])
+    with pytest.raises(ValueError, match="support must be"):
+        fusion.fuse(*args, centres=centres, support=2)
+    with pytest.raises(ValueError, match="support needs"):
+        fusion.fuse(found, ds.camera, (3, 4), SIZE, 2, "none", support=3)

@@ -17,7 +17,11 @@ from a *residual* source:
 A two-corner gate (``min_corners=2``) turns about its post: its yaw is taken from the
 residual source where the gate's first pose explains a detection (GateNet's cell or a centre
 peak) and the gate is solved again with that prior (``yaw_sigma_rad``), else it keeps the
-facing prior. :func:`combine` counts the residual source above a threshold: GateNet's cells
+facing prior. With ``support=N`` a corner gate of fewer than ``N`` corners is kept only where the
+centre head sees it too (:func:`~gatejax.detectors.corners.gates.supported`: a centre peak above 0.3
+in its box at a distance within 50 %); a gate PnP placed from stray or misgrouped corners (two
+corners a few pixels apart, read as a gate 30 m away) is dropped, and the centre peak, if any,
+is the detection. :func:`combine` counts the residual source above a threshold: GateNet's cells
 keep their confidence, a centre peak above it becomes a detection of confidence 1 (like a
 corner gate: its heatmap value is no probability).
 """
@@ -61,12 +65,13 @@ def centre_peaks(outputs: np.ndarray, stride: int, max_peaks: int = 12) -> list:
 
 def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, int], min_corners: int = 4,
          residual: str = "gatenet", net_pred: np.ndarray | None = None, centres: Sequence | None = None,
-         yaw_sigma_rad: float = GATENET_YAW_SIGMA_RAD) -> Fusion:
+         yaw_sigma_rad: float = GATENET_YAW_SIGMA_RAD, support: int = 0) -> Fusion:
     """Corner gates of every image's ``found`` (``Gates``) and the residual source (module docstring).
 
     ``net_pred (N, R, C, 5)`` is needed for ``residual="gatenet"``, ``centres`` (one
     ``decode.Centres`` per image) for ``"centres"``; centres given with ``"gatenet"`` only fill
-    :attr:`Fusion.centre_pred`.
+    :attr:`Fusion.centre_pred`. ``support``: 0 (keep every solved gate) or 3, 4, 5: the gates of
+    fewer corners need a centre peak's support (module docstring; needs ``centres``).
     """
     if residual not in RESIDUALS:
         raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
@@ -76,6 +81,10 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
         raise ValueError("residual 'gatenet' needs GateNet's predictions (net_pred)")
     if residual == "centres" and centres is None:
         raise ValueError("residual 'centres' needs the centre head's peaks (centres)")
+    if support not in (0, 3, 4, 5):
+        raise ValueError(f"support must be 0, 3, 4 or 5 (gates with fewer corners checked), got {support}")
+    if support and centres is None:
+        raise ValueError("support needs the centre head's peaks (centres)")
     n = len(found)
     whole = [(j, c, p) for j, g in enumerate(found) for c, p in zip(g.corners_px, g.present) if p.sum() >= min_corners]
     quads = np.stack([c for _, c, _ in whole]) if whole else np.zeros((0, 4, 2))
@@ -99,6 +108,15 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
                 q = cg.quantities(camera, quads, present=seen, min_corners=min_corners, yaw_prior=yaw,
                                   yaw_sigma=np.where(has_yaw, yaw_sigma_rad, 0.0))
         yaw_placed = int(has_yaw.sum())
+    solved = q["ok"]
+    unsupported = np.zeros(len(whole), bool)
+    if support and len(whole):
+        for k, (j, _, _) in enumerate(whole):
+            if q["ok"][k] and q["corners"][k] < support:
+                c = centres[j]
+                unsupported[k] = not cg.supported(c.xy_px, c.distance_m, c.score, cg.box_quads(q["box_px"][k:k + 1]),
+                                                  q["distance_m"][k:k + 1])[0]
+        q = dict(q, ok=q["ok"] & ~unsupported)
     per_image = [[] for _ in range(n)]
     for k, (j, _, _) in enumerate(whole):
         if q["ok"][k]:
@@ -126,9 +144,10 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
         left = [~cg.explained_points(c.xy_px, c.distance_m, cg.box_quads(q["box_px"][ks]), q["distance_m"][ks])
                 if ks else np.ones(len(c.score), bool) for c, ks in zip(centres, per_image)]
         source = centre_grid(left)
-    counts = {"corner_gates": len(whole), "solved": int(q["ok"].sum()), "two_corner_yaw_from_residual": yaw_placed,
+    counts = {"corner_gates": len(whole), "solved": int(solved.sum()), "two_corner_yaw_from_residual": yaw_placed,
+              "unsupported": int(unsupported.sum()),  # solved, then dropped (support)
               # gates with exactly 3 / 2 corners: (found, solved)
-              "with": {c: (int((q["corners"] == c).sum()), int(q["ok"][q["corners"] == c].sum())) for c in (3, 2)}}
+              "with": {c: (int((q["corners"] == c).sum()), int(solved[q["corners"] == c].sum())) for c in (3, 2)}}
     placed = [(q["center_px"][ks].reshape(-1, 2), quads[ks].reshape(-1, 4, 2), seen[ks].reshape(-1, 4))
               for ks in per_image]
     poses = [{k: q[k][ks] for k in ("center_px", "distance_m", "yaw_rad", "box_px", "corners")} for ks in per_image]

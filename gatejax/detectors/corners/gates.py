@@ -343,6 +343,23 @@ def explained(net_pred: np.ndarray, corners_px: np.ndarray, distance_m: np.ndarr
     return out
 
 
+def _explains(xy_px, distance_m, corners_px, gate_distance_m, distance_tol: float) -> np.ndarray:
+    """``(m, n)`` bool: centre ``i`` lies in gate ``j``'s corner box at a distance within
+    ``distance_tol`` (relative) of the gate's (:func:`explained_points`)."""
+    if not distance_tol > 0:
+        raise ValueError(f"distance_tol must be > 0, got {distance_tol}")
+    xy = np.asarray(xy_px, np.float64).reshape(-1, 2)
+    d = np.asarray(distance_m, np.float64).reshape(-1)
+    corners = np.asarray(corners_px, np.float64).reshape(-1, 4, 2)
+    dg = np.asarray(gate_distance_m, np.float64).reshape(-1)
+    if len(xy) == 0 or len(corners) == 0:
+        return np.zeros((len(xy), len(corners)), bool)
+    lo, hi = corners.min(1), corners.max(1)  # (n, 2)
+    inside = np.all((xy[:, None] >= lo[None]) & (xy[:, None] <= hi[None]), -1)  # (m, n)
+    close = np.abs(d[:, None] - dg[None]) <= distance_tol * dg[None]
+    return inside & close
+
+
 def explained_points(xy_px: np.ndarray, distance_m: np.ndarray, corners_px: np.ndarray, gate_distance_m: np.ndarray,
                      distance_tol: float = 0.5) -> np.ndarray:
     """Which detected gate centres ``xy_px (m, 2)`` (with their ``distance_m (m,)``, the
@@ -351,18 +368,18 @@ def explained_points(xy_px: np.ndarray, distance_m: np.ndarray, corners_px: np.n
     lies in the bounding box of the gate's corners and its distance is within ``distance_tol``
     (relative) of the gate's: the rule of :func:`explained` for a point instead of a cell (the
     distance test keeps a farther gate seen through a near gate's opening)."""
-    if not distance_tol > 0:
-        raise ValueError(f"distance_tol must be > 0, got {distance_tol}")
-    xy = np.asarray(xy_px, np.float64).reshape(-1, 2)
-    d = np.asarray(distance_m, np.float64).reshape(-1)
-    corners = np.asarray(corners_px, np.float64).reshape(-1, 4, 2)
-    dg = np.asarray(gate_distance_m, np.float64).reshape(-1)
-    if len(xy) == 0 or len(corners) == 0:
-        return np.zeros(len(xy), bool)
-    lo, hi = corners.min(1), corners.max(1)  # (n, 2)
-    inside = np.all((xy[:, None] >= lo[None]) & (xy[:, None] <= hi[None]), -1)  # (m, n)
-    close = np.abs(d[:, None] - dg[None]) <= distance_tol * dg[None]
-    return np.any(inside & close, 1)
+    return np.any(_explains(xy_px, distance_m, corners_px, gate_distance_m, distance_tol), 1)
+
+
+def supported(xy_px: np.ndarray, distance_m: np.ndarray, score: np.ndarray, corners_px: np.ndarray,
+              gate_distance_m: np.ndarray, min_score: float = 0.3, distance_tol: float = 0.5) -> np.ndarray:
+    """Which corner gates (``corners_px (n, 4, 2)``, ``gate_distance_m (n,)``) the centre head
+    sees too: ``(n,)`` bool, a centre of ``score`` above ``min_score`` that the gate explains
+    (:func:`explained_points`' rule). A gate PnP placed from misgrouped or stray corners has none,
+    or only one at another distance (a two-corner gate of a few pixels read as 30 m away)."""
+    score = np.asarray(score, np.float64).reshape(-1)
+    return np.any(_explains(xy_px, distance_m, corners_px, gate_distance_m, distance_tol) & (score > min_score)[:, None],
+                  0)
 
 
 def centre_yaw(xy_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, score: np.ndarray,
