@@ -250,7 +250,7 @@ def run_fused(det, images: np.ndarray, threshold: float, chunk: int = 64):
         found = [D.decode(o, config.stride, threshold=config.peak_threshold, max_peaks=config.max_peaks) for o in outs]
         peaks = fusion.centre_peaks(outs, config.stride, config.max_peaks) if centres else None
         f = fusion.fuse(found, det.camera, det.grid, det.image_size, det.settings["min_corners"],
-                        "centres" if centres else "none", centres=peaks)
+                        "centres" if centres else "none", centres=peaks, support=det.settings.get("support", 0))
         _, fused = fusion.combine(f, threshold)
         preds.append(fused)
         src = np.where(f.has, "corners", np.where(fused[..., 0] > threshold, "centres", "")).astype(object)

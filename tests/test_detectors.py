@@ -97,6 +97,28 @@ def test_fused_detector_is_corner_tables_fusion_and_meets_its_card(fresh):
     json.dumps([g.to_dict() for gs in gates for g in gs])  # JSON-ready
 
 
+def test_detector_json_support_is_fusions_support(fresh, tmp_path):
+    """``support`` in detector.json reaches the fusion: the detector's grid is fuse(support=5)'s,
+    and bad values are refused when the model loads."""
+    from gatejax.detectors.corners import driver as cdrv
+
+    model = tmp_path / "m"
+    shutil.copytree(SHIPPED_DIR / "corners-centres-synth10k", model)
+    (model / "detector.json").write_text(json.dumps({"threshold": 0.45, "support": 5}))
+    det = detectors.load(model)
+    assert det.settings["support"] == 5
+    images = fresh.ds.images
+    outs = cdrv.predict(det.variables, det.config.arch, images)
+    f = fusion.fuse(cdrv.detect(outs, det.config), det.camera, det.grid, det.image_size, 2, "centres",
+                    centres=fusion.centre_peaks(outs, det.config.stride, det.config.max_peaks), support=5)
+    assert f.counts["unsupported"] > 0
+    np.testing.assert_allclose(det.predict(images), fusion.combine(f, 0.45)[1], rtol=1e-5, atol=1e-5)
+    for bad in (2, True, "3"):
+        (model / "detector.json").write_text(json.dumps({"support": bad}))
+        with pytest.raises(ValueError, match="support must be"):
+            detectors.load(model)
+
+
 def test_corners_alone_places_only_corner_gates(fresh):
     det = detectors.load("corners-unet-synth10k")
     gates = det.detect(fresh.ds.images[:8])

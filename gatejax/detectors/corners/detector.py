@@ -9,7 +9,9 @@ threshold that no corner gate explains, and gives two-corner gates their yaw; wi
 (family ``corners``) the corner gates are the detections.
 
 ``detector.json`` beside the weights may set ``threshold`` (the centre peaks'; default the
-config's ``centre_threshold``) and ``min_corners`` (2, 3 or 4; default 2).
+config's ``centre_threshold``), ``min_corners`` (2, 3 or 4; default 2) and, with the centre head,
+``support`` (0, 3, 4 or 5; default 0): a corner gate of fewer corners is kept only where a centre
+peak supports it (:func:`gatejax.detectors.fusion.fuse`).
 """
 
 from __future__ import annotations
@@ -40,6 +42,11 @@ def load(path: Path, name: str, settings: dict[str, Any]) -> Detector:
     min_corners = int(settings.get("min_corners", DEFAULT_MIN_CORNERS))
     if min_corners not in (2, 3, 4):
         raise ValueError(f"{path}: detector.json's min_corners must be 2, 3 or 4, got {min_corners}")
+    support = settings.get("support", 0)
+    if support not in (0, 3, 4, 5) or isinstance(support, bool):
+        raise ValueError(f"{path}: detector.json's support must be 0, 3, 4 or 5, got {support!r}")
+    if support and not centres:
+        raise ValueError(f"{path}: detector.json's support needs the centre head (this UNet has none)")
     threshold = float(settings.get("threshold", config.centre_threshold if centres else 0.5))
     size = tuple(config.image_size)
     grid = tuple(config.train.grid)
@@ -58,7 +65,7 @@ def load(path: Path, name: str, settings: dict[str, Any]) -> Detector:
         found = [D.decode(o, config.stride, threshold=config.peak_threshold, max_peaks=config.max_peaks)
                  for o in outs]
         peaks = fusion.centre_peaks(outs, config.stride, config.max_peaks) if centres else None
-        f = fusion.fuse(found, camera, grid, size, min_corners, residual, centres=peaks)
+        f = fusion.fuse(found, camera, grid, size, min_corners, residual, centres=peaks, support=support)
         _, fused = fusion.combine(f, threshold)
         source = np.where(f.has, "corners", np.where(fused[..., 0] > threshold, label, ""))
         return fused, [{"placed": p, "cell_source": s} for p, s in zip(f.placed, source)]
@@ -66,4 +73,5 @@ def load(path: Path, name: str, settings: dict[str, Any]) -> Detector:
     params = int(sum(x.size for x in jax.tree_util.tree_leaves(variables["params"])))
     return Detector(name=name, family=family, path=path, step=step, image_size=size, grid=grid, camera=camera,
                     camera_note=note, threshold=threshold, params=params, variables=variables, config=config,
-                    settings={**settings, "threshold": threshold, "min_corners": min_corners}, meta=meta, _run=run)
+                    settings={**settings, "threshold": threshold, "min_corners": min_corners,
+                                                   **({"support": support} if centres else {})}, meta=meta, _run=run)
