@@ -1,7 +1,7 @@
 """Time to accuracy of the one-network route: the corner UNet with its centre head, fused alone.
 
     python -m benchmarks.corner_route --run runs/centres-5000 [--data data/synth10k-s0] [--split val]
-                                      [--thresholds 0.3,0.4,0.5,0.6,0.7] [--json OUT] [--plot OUT.png]
+                                      [--thresholds 0.3,0.4,0.5,0.6,0.7] [--support 0,3] [--json OUT] [--plot OUT.png]
 
 A corner UNet trained with ``python -m experiments.train_corners ... --centre-head 1
 --keep-validations`` keeps the inference checkpoint of every validation under
@@ -17,6 +17,11 @@ single-gate errors at the threshold that meets issue 13's target with the larges
 ``min(P, R)`` (else the best ``min(P, R)``), and whether the target is met
 (``benchmarks.time_to_accuracy.TARGET``). Choose the threshold on ``--split val``, then score
 ``--split test`` at it (``--thresholds T``).
+
+``--support N`` (a list: each value a choice the pick weighs beside the thresholds) keeps a
+corner gate with fewer than ``N`` corners only where the centre head sees it too
+(``fusion.fuse(support=N)``: a centre peak above 0.3 in its box at a distance within 50 %);
+0, the default, keeps every solved gate; 3 asks it of the two-corner gates, 5 of all.
 
 The training times are those the run recorded: they are idle-machine figures only if the
 run had the machine to itself. Runs since the load was recorded (``results.json``'s
@@ -93,6 +98,10 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="val", choices=("train", "val", "test", "all"))
     ap.add_argument("--thresholds", default="0.3,0.4,0.5,0.6,0.7", metavar="T1,T2,...",
                     help="centre-peak thresholds for the gates the corners miss (default 0.3,0.4,0.5,0.6,0.7)")
+    ap.add_argument("--support", default="0", metavar="N1,N2,...",
+                    help="corner gates with fewer than N corners kept only where a centre peak supports them "
+                         "(0: none checked, 3: two-corner gates, 5: all; a list is weighed with the thresholds; "
+                         "default 0)")
     ap.add_argument("--json", type=Path, default=None, help="write the points as JSON here")
     ap.add_argument("--plot", type=Path, default=None, help="draw P / R and the single-gate errors against time here")
     args = ap.parse_args(argv)
@@ -102,6 +111,13 @@ def main(argv=None) -> int:
         raise cli.UsageError(f"--thresholds takes numbers separated by commas, got {args.thresholds!r}") from None
     if not ts or not all(0.0 < v < 1.0 for v in ts):
         raise cli.UsageError("--thresholds must be one or more values in (0, 1)")
+    try:
+        supports = [int(v) for v in args.support.split(",") if v.strip()]
+    except ValueError:
+        raise cli.UsageError(f"--support takes integers separated by commas, got {args.support!r}") from None
+    if not supports or not all(v == 0 or 3 <= v <= 5 for v in supports):
+        raise cli.UsageError(f"--support values must be 0 (none) or 3, 4, 5 (gates with fewer corners checked), "
+                             f"got {args.support!r}")
     if not args.run.is_dir():
         raise cli.UsageError(f"--run {args.run} is not a folder")
     points_at = checkpoints(args.run)
@@ -142,28 +158,33 @@ def main(argv=None) -> int:
     for step, path in points_at:
         variables, cconf, _, _ = cck.load(path)
         outs = cdrv.predict(variables, cconf.arch, ds.images[idx])
-        f = fusion.fuse(cdrv.detect(outs, cconf), camera, grid, size, 2, "centres",
-                        centres=fusion.centre_peaks(outs, cconf.stride, cconf.max_peaks))
+        found, peaks = cdrv.detect(outs, cconf), fusion.centre_peaks(outs, cconf.stride, cconf.max_peaks)
         rows = []
-        for t in ts:
-            m = metrics.evaluate(fusion.combine(f, t)[1], target, scene, THRESHOLD)
-            single, o = m["labels"].get("single", {}), m["overall"]
-            rows.append({"threshold": t, "precision": o["precision"], "recall": o["recall"], "tp": o["tp"],
-                         "fp": o["fp"], "single": [single.get(k, float("nan")) for k in ("e_c", "e_d", "e_theta")]})
+        for sup in supports:
+            f = fusion.fuse(found, camera, grid, size, 2, "centres", centres=peaks, support=sup)
+            for t in ts:
+                m = metrics.evaluate(fusion.combine(f, t)[1], target, scene, THRESHOLD)
+                single, o = m["labels"].get("single", {}), m["overall"]
+                rows.append({"threshold": t, "support": sup, "unsupported": f.counts["unsupported"],
+                             "precision": o["precision"], "recall": o["recall"], "tp": o["tp"], "fp": o["fp"],
+                             "single": [single.get(k, float("nan")) for k in ("e_c", "e_d", "e_theta")]})
         v = timing.get(step, {})
         point = {"step": step, "checkpoint": str(path), "wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s"),
                  "thresholds": rows, "best": pick(rows)}
         points.append(point)
         b = point["best"]
-        print(f"step {step}: threshold {b['threshold']:g}  P {b['precision']:.3f} R {b['recall']:.3f}  single "
+        print(f"step {step}: threshold {b['threshold']:g}, support {b['support']}  P {b['precision']:.3f} "
+              f"R {b['recall']:.3f}  single "
               f"{b['single'][0]:.3f} / {b['single'][1]:.3f} m / {b['single'][2]:.3f}"
               + ("  target met" if b["met"] else ""), flush=True)
     fmt = lambda v, d=0: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
-    print("\n| step | train wall s | CPU s | centre threshold | all P | all R | single E_c | E_d (m) | E_θ | target |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("\n| step | train wall s | CPU s | centre threshold | support | all P | all R | single E_c | E_d (m) | E_θ | "
+          "target |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for p in points:
         b = p["best"]
-        print(f"| {p['step']} | {fmt(p['wall_s'])} | {fmt(p['cpu_s'])} | {b['threshold']:g} | {b['precision']:.3f} | "
+        print(f"| {p['step']} | {fmt(p['wall_s'])} | {fmt(p['cpu_s'])} | {b['threshold']:g} | {b['support']} | "
+              f"{b['precision']:.3f} | "
               f"{b['recall']:.3f} | {b['single'][0]:.3f} | {b['single'][1]:.3f} | {b['single'][2]:.3f} | "
               f"{'met' if b['met'] else 'not met'} |")
     segments = results.get("segments", [])
@@ -175,7 +196,8 @@ def main(argv=None) -> int:
         print("(the run recorded no load or steal: trained before gatejax.detectors.corners.driver wrote them)")
     first = next((p for p in points if p["best"]["met"]), None)
     print("\n" + (f"target first met at step {first['step']} ({fmt(first['wall_s'])} s of training, threshold "
-                  f"{first['best']['threshold']:g})" if first else "target not met at any kept validation"))
+                  f"{first['best']['threshold']:g}, support {first['best']['support']})" if first
+                  else "target not met at any kept validation"))
     if args.json:
         from gatejax.detectors.gatenet.checkpoint import clean_json
         from gatejax.training.machine import describe
@@ -183,9 +205,11 @@ def main(argv=None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(clean_json({
             "run": str(args.run), "data": str(args.data), "split": args.split, "target": TARGET, "thresholds": ts,
+            "supports": supports,
             "machine": describe(), "segments": segments, "points": points,
             "first_met": None if first is None else {"step": first["step"], "wall_s": first["wall_s"],
-                                                     "threshold": first["best"]["threshold"]}}), indent=1) + "\n")
+                                                     "threshold": first["best"]["threshold"],
+                                                     "support": first["best"]["support"]}}), indent=1) + "\n")
         print(f"wrote {args.json}")
     if args.plot:
         args.plot.parent.mkdir(parents=True, exist_ok=True)

@@ -160,14 +160,18 @@ def test_corner_route_scores_every_kept_validation(fresh, tmp_path, capsys):
         "segments": [{"from_step": 0, "to_step": 5000, "load_start": 1.5, "load_end": 2.25, "steal_share": 0.1}]}))
     out, png = tmp_path / "r.json", tmp_path / "r.png"
     assert corner_route.main(["--run", str(run), "--data", str(fresh), "--split", "all", "--thresholds", "0.45,0.7",
-                              "--json", str(out), "--plot", str(png)]) == 0
+                              "--support", "0,5", "--json", str(out), "--plot", str(png)]) == 0
     printed = capsys.readouterr().out
     assert "| 5000 | 812 | 1200 |" in printed
     assert "steps 0-5000: load 1.50 -> 2.25, CPU steal 10.0 %" in printed
     r = json.loads(out.read_text())
     (p,) = r["points"]
-    assert p["step"] == 5000 and p["wall_s"] == 812.5 and [x["threshold"] for x in p["thresholds"]] == [0.45, 0.7]
+    assert p["step"] == 5000 and p["wall_s"] == 812.5 and r["supports"] == [0, 5]
+    assert [(x["support"], x["threshold"]) for x in p["thresholds"]] == [(0, 0.45), (0, 0.7), (5, 0.45), (5, 0.7)]
     assert p["best"]["threshold"] in (0.45, 0.7) and png.stat().st_size > 1000
+    # support 5 drops the corner gates the centre head does not see: false ones, mostly
+    none, every = p["thresholds"][0], p["thresholds"][2]
+    assert none["unsupported"] == 0 and every["unsupported"] > 0 and every["fp"] < none["fp"]
     assert (r["first_met"] is None) == (not p["best"]["met"])
     # the pick: a row that meets the target wins over a better-balanced one that does not
     ok = {"threshold": 0.5, "precision": 0.91, "recall": 0.90, "single": [0.04, 0.2, 0.05]}
@@ -175,6 +179,9 @@ def test_corner_route_scores_every_kept_validation(fresh, tmp_path, capsys):
     assert corner_route.pick([unmet, ok])["threshold"] == 0.5 and corner_route.pick([unmet])["met"] is False
     assert corner_route.main(["--run", str(run), "--thresholds", "1.5"]) == 2
     assert "--thresholds must be" in capsys.readouterr().err
+    for bad in ("2", "0,x"):
+        assert corner_route.main(["--run", str(run), "--support", bad]) == 2
+        assert "--support" in capsys.readouterr().err
     plain = tmp_path / "plain"
     shutil.copytree(CORNERS / "10000", plain / "10000")
     assert corner_route.main(["--run", str(plain), "--data", str(fresh)]) == 2
