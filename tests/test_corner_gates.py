@@ -273,3 +273,9 @@ def test_support_drops_the_corner_gates_the_centre_head_does_not_see(rendered):
         fusion.fuse(*args, centres=centres, support=2)
     with pytest.raises(ValueError, match="support needs"):
         fusion.fuse(found, ds.camera, (3, 4), SIZE, 2, "none", support=3)
+    # a three-corner gate is checked from support 4 on, not at 3 (the gates above have two or four)
+    three = found[4].present.copy()
+    three[0, 3] = False
+    edit(4, gates={"present": three})
+    f3, f4 = (fusion.fuse(*args, centres=centres, support=s) for s in (3, 4))
+    assert f3.counts["with"][3] == (1, 1) and (f3.counts["unsupported"], f4.counts["unsupported"]) == (2, 3)

@@ -20,10 +20,10 @@ peak) and the gate is solved again with that prior (``yaw_sigma_rad``), else it 
 facing prior. With ``support=N`` a corner gate of fewer than ``N`` corners is kept only where the
 centre head sees it too (:func:`~gatejax.detectors.corners.gates.supported`: a centre peak above 0.3
 in its box at a distance within 50 %); a gate PnP placed from stray or misgrouped corners (two
-corners a few pixels apart, read as a gate 30 m away) is dropped, and the centre peak, if any,
-is the detection. :func:`combine` counts the residual source above a threshold: GateNet's cells
-keep their confidence, a centre peak above it becomes a detection of confidence 1 (like a
-corner gate: its heatmap value is no probability).
+corners a few pixels apart, read as a gate 30 m away) is dropped, and the residual's detection
+there, if any (the centre peak, or GateNet's cell), takes its cell. :func:`combine` counts the
+residual source above a threshold: GateNet's cells keep their confidence, a centre peak above it
+becomes a detection of confidence 1 (like a corner gate: its heatmap value is no probability).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ class Fusion(NamedTuple):
     binary: bool  # the source's confidence becomes 1 above the threshold (centres)
     centre_pred: np.ndarray | None  # every centre peak gridded (the centre head alone), if the UNet has one
     counts: dict  # corner gates with >= min_corners corners, solved, with 3 / 2 corners, two-corner yaws from the source
+    # and unsupported (solved, then dropped by ``support``: placed = solved - unsupported)
     placed: list | None = None  # per image, the solved corner gates: (center_px (k, 2), corners_px (k, 4, 2), present (k, 4))
     unexplained: list | None = None  # per image (residual "centres"): which centre peaks no corner gate explains
     poses: list | None = None  # per image, the solved corner gates (placed's order): center_px, distance_m, yaw_rad,
@@ -70,8 +71,9 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
 
     ``net_pred (N, R, C, 5)`` is needed for ``residual="gatenet"``, ``centres`` (one
     ``decode.Centres`` per image) for ``"centres"``; centres given with ``"gatenet"`` only fill
-    :attr:`Fusion.centre_pred`. ``support``: 0 (keep every solved gate) or 3, 4, 5: the gates of
-    fewer corners need a centre peak's support (module docstring; needs ``centres``).
+    :attr:`Fusion.centre_pred` and, with ``support``, check the corner gates. ``support``: 0 (keep
+    every solved gate) or 3, 4, 5: the gates of fewer corners need a centre peak's support (module
+    docstring; needs ``centres``).
     """
     if residual not in RESIDUALS:
         raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
