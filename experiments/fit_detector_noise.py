@@ -150,6 +150,7 @@ def main(argv=None) -> int:
         "checkpoint": str(args.model), "family": net.family, "step": int(net.step), "grid": list(net.grid),
         "image_size": list(net.image_size), "data": str(data_root), "data_fingerprint": data.fingerprint,
         "split": args.split, "images": found["images"], "threshold": threshold, "estimator": args.estimator,
+        "support": int(net.settings.get("support", 0)),
         "gate_cells": found["gate_cells"], "matched": found["matched"],
         "false_positive_cells": found["false_positive_cells"],
         "command": "python -m experiments.fit_detector_noise " + " ".join(sys.argv[1:] if argv is None else argv),

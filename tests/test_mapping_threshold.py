@@ -48,6 +48,15 @@ def test_the_shipped_fused_model_maps_at_its_mapping_threshold_with_noise_fitted
     assert noise is not None and warning is None
 
 
+def test_noise_fitted_at_another_support_is_named_in_the_warning(tmp_path):
+    """The shipped noise was fitted with every corner gate kept (support 0, unrecorded then): a
+    detector.json asking support 3 of the same weights gets a warning, not silence."""
+    det = detectors.load(_model_with(tmp_path, {"threshold": 0.45, "mapping_threshold": 0.9, "support": 3}))
+    _, _, warning = dn.for_checkpoint(det.path, det, None, det.mapping_threshold, 50.0)
+    assert warning is not None and "fitted at support 0; the detector's is 3" in warning
+    assert "threshold" not in warning
+
+
 def test_track_decodes_at_the_mapping_threshold_unless_told(capsys):
     from experiments import track
 

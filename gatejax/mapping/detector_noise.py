@@ -453,7 +453,7 @@ def for_checkpoint(checkpoint: str | Path, net, choice: str | None = None, thres
     (noise None: ``ekf.default_noise``). ``rate_hz``: the flight's frame rate for the
     correlation inflation (:func:`load`; None: per-frame stds). ``warning``: a line to show
     when the file was fitted at another decode threshold than ``threshold`` (None: the
-    config's). Raises :class:`NoiseFileError` (saying how to make the file when the
+    config's), or at another fusion ``support`` than the detector's ``detector.json``. Raises :class:`NoiseFileError` (saying how to make the file when the
     default one is missing).
     """
     if choice == "oracle":
@@ -469,9 +469,13 @@ def for_checkpoint(checkpoint: str | Path, net, choice: str | None = None, thres
     own = getattr(net, "threshold", None) or net.config.threshold
     noise, content = load(path, net.step, grid, size, rate_hz)
     used = float(own if threshold is None else threshold)
-    warning = None
+    warnings = []
     if abs(used - float(content.get("threshold", used))) > 1e-9:
-        warning = f"{path} was fitted at threshold {content['threshold']:g}; decoding at {used:g}"
+        warnings.append(f"{path} was fitted at threshold {content['threshold']:g}; decoding at {used:g}")
+    support = (getattr(net, "settings", None) or {}).get("support", 0)  # a corner UNet's (detector.json)
+    if content.get("support", 0) != support:  # files fitted before support existed: 0
+        warnings.append(f"{path} was fitted at support {content.get('support', 0)}; the detector's is {support}")
+    warning = "; ".join(warnings) or None
     corr = content.get("correlation")
     if rate_hz is None or corr is None:
         how = "per-frame stds, frames treated as independent"
