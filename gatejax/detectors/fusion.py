@@ -113,11 +113,13 @@ def fuse(found: Sequence, camera, grid: tuple[int, int], image_size: tuple[int, 
     solved = q["ok"]
     unsupported = np.zeros(len(whole), bool)
     if support and len(whole):
-        for k, (j, _, _) in enumerate(whole):
-            if q["ok"][k] and q["corners"][k] < support:
-                c = centres[j]
-                unsupported[k] = not cg.supported(c.xy_px, c.distance_m, c.score, cg.box_quads(q["box_px"][k:k + 1]),
-                                                  q["distance_m"][k:k + 1])[0]
+        image_of = np.array([j for j, _, _ in whole])
+        check = q["ok"] & (q["corners"] < support)
+        for j in np.unique(image_of[check]):  # each image's checked gates against its centre peaks at once
+            ks = np.flatnonzero(check & (image_of == j))
+            c = centres[j]
+            unsupported[ks] = ~cg.supported(c.xy_px, c.distance_m, c.score, cg.box_quads(q["box_px"][ks]),
+                                            q["distance_m"][ks])
         q = dict(q, ok=q["ok"] & ~unsupported)
     per_image = [[] for _ in range(n)]
     for k, (j, _, _) in enumerate(whole):

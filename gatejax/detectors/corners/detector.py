@@ -74,4 +74,4 @@ def load(path: Path, name: str, settings: dict[str, Any]) -> Detector:
     return Detector(name=name, family=family, path=path, step=step, image_size=size, grid=grid, camera=camera,
                     camera_note=note, threshold=threshold, params=params, variables=variables, config=config,
                     settings={**settings, "threshold": threshold, "min_corners": min_corners,
-                                                   **({"support": support} if centres else {})}, meta=meta, _run=run)
+                              **({"support": support} if centres else {})}, meta=meta, _run=run)

@@ -391,9 +391,8 @@ def centre_yaw(xy_px: np.ndarray, distance_m: np.ndarray, yaw_rad: np.ndarray, s
     box = np.asarray(box_px, np.float64).reshape(-1, 4)
     yaw, found = np.zeros(len(box)), np.zeros(len(box), bool)
     score = np.asarray(score, np.float64).reshape(-1)
-    for k in range(len(box)):
-        ex = explained_points(xy_px, distance_m, box_quads(box[k:k + 1]), np.asarray(gate_distance_m).reshape(-1)[k:k + 1])
-        s = np.where(ex, score, -np.inf)
-        if len(s) and s.max() > min_score:
-            yaw[k], found[k] = float(np.asarray(yaw_rad).reshape(-1)[np.argmax(s)]), True
+    if len(score) and len(box):
+        s = np.where(_explains(xy_px, distance_m, box_quads(box), gate_distance_m, 0.5), score[:, None], -np.inf)
+        found = s.max(0) > min_score  # (n,): the strongest centre each gate explains, above the score
+        yaw = np.where(found, np.asarray(yaw_rad, np.float64).reshape(-1)[np.argmax(s, 0)], 0.0)
     return yaw, found
